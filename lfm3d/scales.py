@@ -1,0 +1,118 @@
+"""Scale presets read by every stage: `smoke` (tests), `small` (default, `make figures` on a
+2-core CPU), `paper` (the paper's sizes, for a GPU).
+
+Each stage reads its own frozen section (`scale.data`, `scale.features`, ...). Generated
+artefacts go under `runs/<scale>/` (git ignores it); `LFM3D_RUNS` moves that root.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass(frozen=True)
+class DataScale:
+    image_size: int = 256            # longer image side in pixels (aspect ratio is randomized)
+    train_instances: int = 16        # instances per category used for training
+    test_instances: int = 4          # held-out instances per category
+    train_pairs: int = 256           # training pairs per category
+    test_pairs: int = 64             # evaluation pairs per category (90-120 deg)
+    pairs_per_shard: int = 32
+    train_angle: tuple[float, float] = (10.0, 120.0)  # optical-axis band for training pairs
+    test_angle: tuple[float, float] = (90.0, 120.0)   # the paper's evaluation band
+    homography_pairs: int = 512
+
+
+@dataclass(frozen=True)
+class FeatureScale:
+    max_keypoints: int = 512
+    extractor: str = "aliked"
+
+
+@dataclass(frozen=True)
+class MatcherScale:
+    dim: int = 128
+    layers: int = 4                  # self/cross pairs
+    heads: int = 4
+
+
+@dataclass(frozen=True)
+class TrainScale:
+    homography_steps: int = 1000
+    stage1_steps: int = 1000
+    stage2_steps: int = 1000
+    batch_size: int = 8
+    lr: float = 1e-4
+
+
+@dataclass(frozen=True)
+class SignalScale:
+    nocs_width: int = 16             # U-Net base channels
+    depth_width: int = 16
+    train_views: int = 1024
+    steps: int = 2000
+    batch_size: int = 16
+    image_size: int = 128            # network input (tight crop around the mask)
+
+
+@dataclass(frozen=True)
+class Scale:
+    name: str
+    seed: int = 0
+    data: DataScale = field(default_factory=DataScale)
+    features: FeatureScale = field(default_factory=FeatureScale)
+    matcher: MatcherScale = field(default_factory=MatcherScale)
+    train: TrainScale = field(default_factory=TrainScale)
+    signals: SignalScale = field(default_factory=SignalScale)
+
+
+SCALES: dict[str, Scale] = {
+    "smoke": Scale(
+        name="smoke",
+        data=DataScale(image_size=128, train_instances=2, test_instances=1, train_pairs=8,
+                       test_pairs=4, pairs_per_shard=4, homography_pairs=8),
+        features=FeatureScale(max_keypoints=128, extractor="sift"),
+        matcher=MatcherScale(dim=32, layers=1, heads=2),
+        train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2),
+        signals=SignalScale(nocs_width=4, depth_width=4, train_views=8, steps=3, batch_size=2,
+                            image_size=32),
+    ),
+    "small": Scale(name="small"),
+    "paper": Scale(
+        name="paper",
+        data=DataScale(image_size=640, train_instances=300, test_instances=27,
+                       train_pairs=100_000, test_pairs=1000, pairs_per_shard=256,
+                       homography_pairs=100_000),
+        features=FeatureScale(max_keypoints=1024, extractor="superpoint"),
+        matcher=MatcherScale(dim=256, layers=9, heads=4),
+        train=TrainScale(homography_steps=900_000, stage1_steps=900_000, stage2_steps=750_000,
+                         batch_size=56, lr=8e-5),
+        signals=SignalScale(nocs_width=128, depth_width=64, train_views=163_500, steps=300_000,
+                            batch_size=96, image_size=256),
+    ),
+}
+
+
+def get_scale(name: str | Scale) -> Scale:
+    """The preset called `name` (a Scale passes through); unknown names are an error."""
+    if isinstance(name, Scale):
+        return name
+    if name not in SCALES:
+        raise ValueError(f"unknown scale {name!r}; choose one of {sorted(SCALES)}")
+    return SCALES[name]
+
+
+def runs_root() -> Path:
+    return Path(os.environ.get("LFM3D_RUNS", REPO_ROOT / "runs"))
+
+
+def run_dir(scale: str | Scale, *parts: str) -> Path:
+    """`runs/<scale>/<parts...>`, created."""
+    path = runs_root() / get_scale(scale).name
+    for part in parts:
+        path = path / part
+    path.mkdir(parents=True, exist_ok=True)
+    return path
