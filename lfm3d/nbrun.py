@@ -1,0 +1,110 @@
+"""Run the paper notebooks with papermill, and the helpers every notebook starts with.
+
+`python -m lfm3d.nbrun --scale small` (what `make figures` runs) executes every
+`notebooks/NN_name.py` in order; executed copies (with outputs) go to
+`runs/<scale>/notebooks/`, the committed `.py`/`.ipynb` pair is never written.
+"""
+from __future__ import annotations
+
+import argparse
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .scales import REPO_ROOT, Scale, get_scale, run_dir
+
+NOTEBOOK_DIR = REPO_ROOT / "notebooks"
+
+
+def notebook_setup(scale: str, output_dir: str | Path, seed: int = 0) -> tuple[Scale, Path]:
+    """First call of every notebook: the validated preset, and the output folder (relative
+    paths are taken from the repository root), created. Seeds numpy, random and torch."""
+    import torch
+
+    S = get_scale(scale)
+    out = Path(output_dir)
+    if not out.is_absolute():
+        out = REPO_ROOT / out
+    out.mkdir(parents=True, exist_ok=True)
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    print(f"scale={S.name} seed={seed} output_dir={out}")
+    return S, out
+
+
+def discover(notebook_dir: Path = NOTEBOOK_DIR) -> list[Path]:
+    """The paper notebooks `NN_name.py`, in order."""
+    return sorted(p for p in notebook_dir.glob("[0-9][0-9]_*.py"))
+
+
+def _cells(nb) -> list[tuple[str, str]]:
+    return [(c.cell_type, c.source.strip()) for c in nb.cells]
+
+
+def unpaired(notebook_dir: Path = NOTEBOOK_DIR) -> list[str]:
+    """Problems with the .py/.ipynb pairs: a missing twin, or cells that differ."""
+    import jupytext
+
+    problems = []
+    for py in discover(notebook_dir):
+        ipynb = py.with_suffix(".ipynb")
+        if not ipynb.exists():
+            problems.append(f"{py.name}: no paired {ipynb.name}")
+        elif _cells(jupytext.read(py)) != _cells(jupytext.read(ipynb)):
+            problems.append(f"{py.name} and {ipynb.name} differ: run `jupytext --sync {py}`")
+    for ipynb in sorted(notebook_dir.glob("[0-9][0-9]_*.ipynb")):
+        if not ipynb.with_suffix(".py").exists():
+            problems.append(f"{ipynb.name}: no paired .py")
+    return problems
+
+
+def execute(py: Path, scale: str, output_dir: str | Path, seed: int = 0,
+            executed_dir: Path | None = None, timeout: int = 3600) -> Path:
+    """Execute one notebook with papermill; returns the executed copy's path."""
+    import jupytext
+    import papermill as pm
+
+    nb = jupytext.read(py)
+    if not any("parameters" in c.metadata.get("tags", []) for c in nb.cells):
+        raise ValueError(f"{py.name} has no cell tagged 'parameters': papermill would ignore the scale")
+    executed_dir = executed_dir or run_dir(scale, "notebooks")
+    Path(executed_dir).mkdir(parents=True, exist_ok=True)
+    target = Path(executed_dir) / py.with_suffix(".ipynb").name
+    pm.execute_notebook(
+        nb, str(target), parameters={"scale": scale, "seed": seed, "output_dir": str(output_dir)},
+        kernel_name="python3", execution_timeout=timeout, cwd=str(REPO_ROOT), progress_bar=False,
+    )
+    return target
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scale", default="small")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--output-dir", default="figures")
+    ap.add_argument("--only", default="", help="comma-separated notebook names or NN prefixes")
+    ap.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
+    args = ap.parse_args(argv)
+    get_scale(args.scale)
+    notebooks = discover()
+    if args.only:
+        wanted = [w.strip() for w in args.only.split(",") if w.strip()]
+        notebooks = [p for p in notebooks if any(p.stem == w or p.stem.startswith(w) for w in wanted)]
+        if not notebooks:
+            raise SystemExit(f"no notebook matches {args.only!r}")
+    total = time.perf_counter()
+    for py in notebooks:
+        t = time.perf_counter()
+        print(f"[nbrun] {py.name} (scale={args.scale}) ...", flush=True)
+        execute(py, args.scale, args.output_dir, args.seed, timeout=args.timeout)
+        print(f"[nbrun] {py.name} done in {time.perf_counter() - t:.0f} s", flush=True)
+    print(f"[nbrun] {len(notebooks)} notebooks in {time.perf_counter() - total:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
