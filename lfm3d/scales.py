@@ -55,7 +55,13 @@ class SignalScale:
     train_views: int = 1024
     steps: int = 2000
     batch_size: int = 16
-    image_size: int = 128            # network input (tight crop around the mask)
+    image_size: int = 64             # network input (tight square crop around the mask)
+    mults: tuple[int, ...] = (1, 2, 4)  # U-Net channel multiplier per level
+    blocks: int = 1                  # residual blocks per level
+    heads: int = 0                   # bottleneck self-attention heads (0 = none)
+    lr: float = 2e-3
+    mask_head: bool = False          # NOCS net also predicts the object mask
+    eval_views: int = 64             # held-out views per evaluation
 
 
 @dataclass(frozen=True)
@@ -78,7 +84,7 @@ SCALES: dict[str, Scale] = {
         matcher=MatcherScale(dim=32, layers=1, heads=2),
         train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2),
         signals=SignalScale(nocs_width=4, depth_width=4, train_views=8, steps=3, batch_size=2,
-                            image_size=32),
+                            image_size=32, eval_views=4),
     ),
     "small": Scale(name="small"),
     "paper": Scale(
@@ -90,8 +96,9 @@ SCALES: dict[str, Scale] = {
         matcher=MatcherScale(dim=256, layers=9, heads=4),
         train=TrainScale(homography_steps=900_000, stage1_steps=900_000, stage2_steps=750_000,
                          batch_size=56, lr=8e-5),
-        signals=SignalScale(nocs_width=128, depth_width=64, train_views=163_500, steps=300_000,
-                            batch_size=96, image_size=256),
+        signals=SignalScale(nocs_width=104, depth_width=64, train_views=163_500, steps=300_000,
+                            batch_size=96, image_size=256, mults=(1, 2, 3, 4), blocks=2, heads=4,
+                            lr=3e-4, eval_views=1000),  # NOCS U-Net: 28.4M parameters
     ),
 }
 
