@@ -1,0 +1,681 @@
+"""3D signal sources (paper Sec. 3.2 and 4.2): a view -> dense per-pixel 3D signal + validity.
+
+Every source is called the same way, `source(view) -> (signal (H,W,V) float32, valid (H,W) bool)`,
+where `view` is a dict (or an object with attributes) holding `rgb (H,W,3) uint8`, optionally
+`mask (H,W) bool`, and for the oracles the rendered `nocs (H,W,3)` / `depth (H,W)` maps (the
+pair-dict convention without the 0/1 suffix; `pair_views(pair)` splits a pair). Outside `valid`
+the signal is 0 (never NaN, so bilinear sampling at keypoints near the silhouette stays finite).
+
+Sources (`source.signal` is "nocs", V=3, or "inverse_depth", V=1):
+- `Oracle(signal)`: exactly the renderer's maps; inverse depth is 1/depth on the mask.
+- `NoisyOracle(signal, sigma, outlier_fraction, seed)`: the oracle + N(0, sigma^2) on every
+  valid value + a fraction of valid pixels replaced by uniform outliers (NOCS: U[0,1]^3; inverse
+  depth: U[min, max] of that view's values). Deterministic per view (seeded by seed + image).
+- `NetworkSource`: a U-Net on a tight square crop around the mask, resized to
+  `scale.signals.image_size`, its output pasted back at the input resolution. `nocs_net`
+  (class-specific, regression, optional mask head) and `depth_net` (class-agnostic inverse depth
+  up to scale and shift, MiDaS-style loss). `ensure_nocs_net(scale, category)` /
+  `ensure_depth_net(scale)` train (or reuse from `runs/<scale>/signals/<key>/`) and return them.
+- `ExternalDepth(fn)`: any callable `fn(rgb (H,W,3) uint8) -> inverse depth (h,w)` at any
+  resolution, resampled to the image size. To use DPT/MiDaS weights from disk, wrap the model:
+
+      model = torch.hub.load("/path/to/MiDaS", "DPT_Large", source="local", pretrained=False)
+      model.load_state_dict(torch.load("/path/to/dpt_large.pt", map_location="cpu"))
+      def dpt(rgb):  # resize to 384, normalize as MiDaS does, return the raw inverse depth
+          x = torch.from_numpy(cv2.resize(rgb, (384, 384))).permute(2, 0, 1)[None] / 255.0
+          return model((x - 0.5) / 0.5)[0].detach().numpy()
+      source = ExternalDepth(dpt)
+
+  Nothing is downloaded: the user supplies the code and the weights.
+"""
+from __future__ import annotations
+
+import time
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import cv2
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .io import load_checkpoint, params_key, save_checkpoint, write_json
+from .scales import Scale, get_scale, run_dir
+
+NOCS_EXTENT_CM = 30.0  # objects are normalized to a 30 cm longest side (shapes.EXTENT)
+SIGNAL_DIMS = {"nocs": 3, "inverse_depth": 1}
+
+
+# ----------------------------------------------------------------------------- views
+
+
+def _field(view: Any, name: str):
+    if isinstance(view, dict):
+        return view.get(name)
+    return getattr(view, name, None)
+
+
+def pair_views(pair: dict) -> list[dict]:
+    """The two views of a pair dict (`rgb0, mask0, depth0, nocs0, K0, ...`) as suffix-free dicts."""
+    views = []
+    for i in "01":
+        views.append({k[:-1]: v for k, v in pair.items() if k.endswith(i) and k[:-1] in
+                      ("rgb", "mask", "depth", "nocs", "K", "cam_from_world")})
+        views[-1]["category"] = pair.get("category")
+        views[-1]["instance"] = pair.get("instance")
+    return views
+
+
+def check_image(rgb: Any, mask: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Validate a view's image (H,W,3) uint8 and optional mask (H,W) bool; clear errors otherwise."""
+    if not isinstance(rgb, np.ndarray):
+        raise TypeError(f"image must be a numpy array (H,W,3) uint8, got {type(rgb).__name__}")
+    if rgb.dtype != np.uint8:
+        raise TypeError(f"image must be uint8 (H,W,3), got dtype {rgb.dtype}")
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] < 8 or rgb.shape[1] < 8:
+        raise ValueError(f"image must have shape (H,W,3) with H,W >= 8, got {rgb.shape}")
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.dtype != bool:
+            raise TypeError(f"mask must be bool (H,W), got dtype {mask.dtype}")
+        if mask.shape != rgb.shape[:2]:
+            raise ValueError(f"mask shape {mask.shape} does not match image shape {rgb.shape[:2]}")
+    return rgb, mask
+
+
+def oracle_map(view: Any, signal: str) -> tuple[np.ndarray, np.ndarray]:
+    """The rendered signal of a view: NOCS (H,W,3) or inverse depth 1/depth (H,W,1), valid where
+    the mask is set and the rendered value is finite (and depth > 0)."""
+    rgb, mask = check_image(_field(view, "rgb"), _field(view, "mask"))
+    H, W = rgb.shape[:2]
+    if signal == "nocs":
+        nocs = _field(view, "nocs")
+        if nocs is None or np.shape(nocs) != (H, W, 3):
+            raise ValueError(f"oracle NOCS needs a rendered nocs map (H,W,3)=({H},{W},3), got "
+                             f"{None if nocs is None else np.shape(nocs)}")
+        nocs = np.asarray(nocs, np.float32)
+        valid = np.isfinite(nocs).all(-1)
+        values = nocs
+    elif signal == "inverse_depth":
+        depth = _field(view, "depth")
+        if depth is None or np.shape(depth) != (H, W):
+            raise ValueError(f"oracle inverse depth needs a rendered depth map (H,W)=({H},{W}), got "
+                             f"{None if depth is None else np.shape(depth)}")
+        depth = np.asarray(depth, np.float32)
+        valid = np.isfinite(depth) & (depth > 0)
+        values = np.zeros((H, W, 1), np.float32)
+        values[valid, 0] = 1.0 / depth[valid]
+    else:
+        raise ValueError(f"unknown signal {signal!r}; choose one of {sorted(SIGNAL_DIMS)}")
+    if mask is not None:
+        valid &= mask
+    out = np.where(valid[..., None], values, 0).astype(np.float32)
+    return out, valid
+
+
+# ----------------------------------------------------------------------------- sources
+
+
+@dataclass(frozen=True)
+class Oracle:
+    """The rendered maps themselves (upper bound for every estimator)."""
+
+    signal: str = "nocs"
+
+    def __call__(self, view) -> tuple[np.ndarray, np.ndarray]:
+        return oracle_map(view, self.signal)
+
+
+@dataclass(frozen=True)
+class NoisyOracle:
+    """Oracle + Gaussian noise of std `sigma` (signal units: NOCS in [0,1], inverse depth in
+    1/m) on every valid value, then `outlier_fraction` of the valid pixels replaced by uniform
+    outliers. The noise is a fixed function of (seed, image bytes): same view, same noise."""
+
+    signal: str = "nocs"
+    sigma: float = 0.0
+    outlier_fraction: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.sigma < 0 or not 0 <= self.outlier_fraction <= 1:
+            raise ValueError(f"need sigma >= 0 and 0 <= outlier_fraction <= 1, got "
+                             f"{self.sigma}, {self.outlier_fraction}")
+
+    def __call__(self, view) -> tuple[np.ndarray, np.ndarray]:
+        clean, valid = oracle_map(view, self.signal)
+        rng = np.random.default_rng([self.seed, zlib.crc32(np.ascontiguousarray(_field(view, "rgb")).tobytes())])
+        values = clean[valid]                                   # (N, V)
+        noisy = values + rng.normal(0.0, self.sigma, values.shape).astype(np.float32)
+        n_out = int(round(self.outlier_fraction * len(values)))
+        if n_out:
+            idx = rng.choice(len(values), n_out, replace=False)
+            lo, hi = (0.0, 1.0) if self.signal == "nocs" else (values.min(), values.max())
+            noisy[idx] = rng.uniform(lo, hi, (n_out, values.shape[1]))
+        out = np.zeros_like(clean)
+        out[valid] = noisy
+        return out, valid
+
+
+@dataclass(frozen=True)
+class ExternalDepth:
+    """Slot for any monocular depth model: `fn(rgb (H,W,3) uint8) -> inverse depth (h,w)` or
+    (h,w,1), any resolution, resampled bilinearly to (H,W). Valid where the mask is set (all
+    pixels without a mask) and the output is finite."""
+
+    fn: Callable[[np.ndarray], Any]
+    signal: str = "inverse_depth"
+
+    def __call__(self, view) -> tuple[np.ndarray, np.ndarray]:
+        rgb, mask = check_image(_field(view, "rgb"), _field(view, "mask"))
+        H, W = rgb.shape[:2]
+        out = self.fn(rgb)
+        if isinstance(out, torch.Tensor):
+            out = out.detach().cpu().numpy()
+        out = np.asarray(out, np.float32).squeeze()
+        if out.ndim != 2:
+            raise ValueError(f"external depth model must return an (h,w) inverse depth map, got shape {out.shape}")
+        out = cv2.resize(out, (W, H), interpolation=cv2.INTER_LINEAR)
+        valid = np.isfinite(out) if mask is None else (mask & np.isfinite(out))
+        return np.where(valid, out, 0).astype(np.float32)[..., None], valid
+
+
+# ----------------------------------------------------------------------------- crops
+
+
+def square_box(mask: np.ndarray | None, shape: tuple[int, int], margin: float = 0.05) -> tuple[float, float, float]:
+    """Tight square box (x0, y0, side) in continuous pixel coordinates (pixel i spans [i, i+1))
+    around the mask's bounding box, enlarged by `margin`; the whole image's square without mask."""
+    H, W = shape
+    if mask is None:
+        x_lo, x_hi, y_lo, y_hi, margin = 0, W, 0, H, 0.0
+    else:
+        ys, xs = np.nonzero(mask)
+        x_lo, x_hi, y_lo, y_hi = xs.min(), xs.max() + 1, ys.min(), ys.max() + 1
+    side = max(x_hi - x_lo, y_hi - y_lo) * (1 + margin)
+    return (x_lo + x_hi - side) / 2, (y_lo + y_hi - side) / 2, side
+
+
+def crop_affine(box: tuple[float, float, float], size: int) -> np.ndarray:
+    """(2,3) affine from image pixel indices to crop pixel indices (centre convention of OpenCV):
+    crop pixel u covers image [x0 + u*side/size, x0 + (u+1)*side/size)."""
+    x0, y0, side = box
+    s = size / side
+    return np.array([[s, 0, s * (0.5 - x0) - 0.5], [0, s, s * (0.5 - y0) - 0.5]], np.float64)
+
+
+def crop(array: np.ndarray, box, size: int, nearest: bool = False) -> np.ndarray:
+    """Resample `array (H,W[,C])` into the (size,size[,C]) square `box`; outside the image is 0."""
+    flags = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA if box[2] > size else cv2.INTER_LINEAR
+    out = cv2.warpAffine(array, crop_affine(box, size), (size, size), flags=flags,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out.reshape((size, size) + array.shape[2:])
+
+
+def uncrop(array: np.ndarray, box, shape: tuple[int, int]) -> np.ndarray:
+    """Paste a (S,S[,C]) crop back into an (H,W[,C]) image by bilinear resampling (inverse of `crop`)."""
+    S = array.shape[0]
+    out = cv2.warpAffine(array, crop_affine(box, S), (shape[1], shape[0]),
+                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(tuple(shape) + array.shape[2:])
+
+
+def view_crop(view, signal: str, size: int, margin: float = 0.05) -> dict[str, np.ndarray]:
+    """Network training sample of a view: rgb (S,S,3) uint8, target (S,S,V) float32 (oracle),
+    mask (S,S) bool (target valid), all in the tight square crop around the mask."""
+    target, valid = oracle_map(view, signal)
+    box = square_box(valid, valid.shape, margin) if valid.any() else square_box(None, valid.shape)
+    return {"rgb": crop(np.ascontiguousarray(_field(view, "rgb")), box, size),
+            "target": crop(target, box, size, nearest=True).reshape(size, size, -1),
+            "mask": crop(valid.astype(np.uint8), box, size, nearest=True).astype(bool)}
+
+
+# ----------------------------------------------------------------------------- networks
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """A convolutional U-Net in the spirit of Imagen's (residual blocks, GroupNorm, SiLU, self-
+    attention at the coarsest level). width: base channels; mults: channel multiplier per level
+    (len(mults)-1 downsamplings); blocks: residual blocks per level; heads: attention heads
+    at the bottleneck (0 = none); out_channels: V (+1 with a mask head)."""
+
+    out_channels: int = 3
+    width: int = 16
+    mults: tuple[int, ...] = (1, 2, 4)
+    blocks: int = 1
+    heads: int = 0
+    mask_head: bool = False
+
+
+def _norm(c: int) -> nn.GroupNorm:
+    return nn.GroupNorm(min(8, c) if c % min(8, c) == 0 else 1, c)
+
+
+class ResBlock(nn.Module):
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.body = nn.Sequential(_norm(c_in), nn.SiLU(), nn.Conv2d(c_in, c_out, 3, padding=1),
+                                  _norm(c_out), nn.SiLU(), nn.Conv2d(c_out, c_out, 3, padding=1))
+        self.skip = nn.Identity() if c_in == c_out else nn.Conv2d(c_in, c_out, 1)
+
+    def forward(self, x):
+        return self.skip(x) + self.body(x)
+
+
+class SelfAttention(nn.Module):
+    def __init__(self, c: int, heads: int):
+        super().__init__()
+        self.norm, self.attn = _norm(c), nn.MultiheadAttention(c, heads, batch_first=True)
+
+    def forward(self, x):
+        B, C, H, W = x.shape
+        t = self.norm(x).flatten(2).transpose(1, 2)             # (B, HW, C)
+        return x + self.attn(t, t, t, need_weights=False)[0].transpose(1, 2).reshape(B, C, H, W)
+
+
+class UNet(nn.Module):
+    """image (B,3,S,S) float in [0,1] -> (B, out_channels, S, S); S divisible by 2^(levels-1)."""
+
+    def __init__(self, cfg: UNetConfig):
+        super().__init__()
+        self.cfg = cfg
+        chans = [cfg.width * m for m in cfg.mults]
+        self.stem = nn.Conv2d(3, chans[0], 3, padding=1)
+        self.down, self.pool = nn.ModuleList(), nn.ModuleList()
+        c = chans[0]
+        for i, ch in enumerate(chans):
+            self.down.append(nn.Sequential(*[ResBlock(c if b == 0 else ch, ch) for b in range(cfg.blocks)]))
+            c = ch
+            if i < len(chans) - 1:
+                self.pool.append(nn.Conv2d(ch, ch, 3, stride=2, padding=1))
+        mid = [ResBlock(c, c)] + ([SelfAttention(c, cfg.heads)] if cfg.heads else []) + [ResBlock(c, c)]
+        self.mid = nn.Sequential(*mid)
+        self.up = nn.ModuleList()
+        for i in reversed(range(len(chans) - 1)):
+            ch = chans[i]
+            self.up.append(nn.ModuleDict({
+                "conv": nn.Conv2d(c, ch, 3, padding=1),
+                "blocks": nn.Sequential(*[ResBlock(2 * ch if b == 0 else ch, ch) for b in range(cfg.blocks)])}))
+            c = ch
+        self.head = nn.Sequential(_norm(c), nn.SiLU(), nn.Conv2d(c, cfg.out_channels + cfg.mask_head, 1))
+
+    @property
+    def factor(self) -> int:
+        return 2 ** (len(self.cfg.mults) - 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.stem(x - 0.5)
+        skips = []
+        for i, block in enumerate(self.down):
+            x = block(x)
+            if i < len(self.pool):
+                skips.append(x)
+                x = self.pool[i](x)
+        x = self.mid(x)
+        for up in self.up:
+            x = up["conv"](F.interpolate(x, scale_factor=2, mode="nearest"))
+            x = up["blocks"](torch.cat([x, skips.pop()], 1))
+        return self.head(x)
+
+
+def count_parameters(net: nn.Module) -> int:
+    return sum(p.numel() for p in net.parameters())
+
+
+# ----------------------------------------------------------------------------- losses, metrics
+
+
+def align_scale_shift(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-image least squares (s, t) = argmin sum_mask (s*pred + t - target)^2 (Ranftl et al.,
+    MiDaS, Eq. 4). pred, target: (B,H,W); mask: (B,H,W) bool -> s, t: (B,). A constant prediction
+    gets s = 0, t = mean(target)."""
+    m = mask.to(pred.dtype)
+    n = m.sum((1, 2)).clamp_min(1)
+    mp, mt = (m * pred).sum((1, 2)) / n, (m * target).sum((1, 2)) / n
+    dp, dt = (pred - mp[:, None, None]) * m, (target - mt[:, None, None]) * m
+    var = (dp * dp).sum((1, 2))
+    s = torch.where(var > 1e-12 * n, (dp * dt).sum((1, 2)) / var.clamp_min(1e-30), torch.zeros_like(var))
+    return s, mt - s * mp
+
+
+def ssi_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Scale-and-shift-invariant loss for inverse depth (MiDaS, Ranftl et al. 2020): the target is
+    normalized per image (minus its masked median, divided by its mean absolute deviation), the
+    prediction aligned to it by least squares (`align_scale_shift`), then the masked mean squared
+    residual. pred, target: (B,H,W); mask: (B,H,W) bool -> scalar."""
+    m = mask.to(pred.dtype)
+    n = m.sum((1, 2)).clamp_min(1)
+    med = torch.stack([t[k].median() if k.any() else t.new_zeros(()) for t, k in zip(target, mask)])
+    scale = ((target - med[:, None, None]).abs() * m).sum((1, 2)) / n
+    tn = (target - med[:, None, None]) / scale.clamp_min(1e-6)[:, None, None]
+    s, t = align_scale_shift(pred, tn.detach(), mask)
+    res = (s[:, None, None] * pred + t[:, None, None] - tn) * m
+    return (res * res).sum() / m.sum().clamp_min(1)
+
+
+def nocs_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Masked L1 NOCS regression loss. pred, target: (B,3,H,W); mask (B,H,W) bool -> scalar."""
+    m = mask[:, None].to(pred.dtype)
+    return ((pred - torch.nan_to_num(target)).abs() * m).sum() / (3 * m.sum()).clamp_min(1)
+
+
+def nocs_error_cm(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """Mean ||pred - gt|| over `valid` pixels, in cm for objects of 30 cm extent (paper: 1.4 cm)."""
+    if not valid.any():
+        return float("nan")
+    return float(np.linalg.norm(pred[valid] - gt[valid], axis=-1).mean() * NOCS_EXTENT_CM)
+
+
+def depth_metrics(pred_inv: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray) -> dict[str, float]:
+    """AbsRel = mean |d - d*| / d* and delta<1.25 = mean[max(d/d*, d*/d) < 1.25] over `valid`,
+    after aligning the predicted inverse depth to 1/d* by per-image least-squares scale and shift
+    (the aligned inverse depth is clamped at 1/(10 max d*) before inverting)."""
+    if not valid.any():
+        return {"absrel": float("nan"), "delta1": float("nan")}
+    gt_inv = 1.0 / gt_depth[valid]
+    p = torch.from_numpy(np.asarray(pred_inv[valid], np.float64))[None, :, None]
+    t = torch.from_numpy(gt_inv.astype(np.float64))[None, :, None]
+    s, sh = align_scale_shift(p, t, torch.ones_like(p, dtype=torch.bool))
+    aligned = (s * p + sh).numpy().ravel()
+    d = 1.0 / np.maximum(aligned, 1.0 / (10 * gt_depth[valid].max()))
+    g = gt_depth[valid]
+    return {"absrel": float(np.mean(np.abs(d - g) / g)),
+            "delta1": float(np.mean(np.maximum(d / g, g / d) < 1.25))}
+
+
+# ----------------------------------------------------------------------------- network sources
+
+
+class NetworkSource:
+    """A trained U-Net as a signal source. The view is cropped to a tight square around its mask
+    (the whole image without a mask), resized to `image_size`, and the prediction pasted back at
+    the input resolution. valid = the mask (or, without a mask, the mask head's prediction if
+    the net has one, else every pixel). An empty mask gives an all-invalid map."""
+
+    def __init__(self, net: UNet, signal: str, image_size: int, margin: float = 0.05):
+        if signal not in SIGNAL_DIMS:
+            raise ValueError(f"unknown signal {signal!r}; choose one of {sorted(SIGNAL_DIMS)}")
+        if image_size % net.factor:
+            raise ValueError(f"image_size {image_size} must be divisible by {net.factor}")
+        self.net, self.signal, self.image_size, self.margin = net.eval(), signal, image_size, margin
+        self.dim = SIGNAL_DIMS[signal]
+
+    @torch.no_grad()
+    def predict_crops(self, rgb: np.ndarray) -> np.ndarray:
+        """rgb (B,S,S,3) uint8 -> (B,S,S,V[+1]) float32: NOCS clamped to [0,1] or raw inverse
+        depth, then the mask probability when the net has a mask head."""
+        x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float() / 255.0
+        y = self.net.eval()(x)
+        sig = y[:, : self.dim].clamp(0, 1) if self.signal == "nocs" else y[:, : self.dim]
+        out = torch.cat([sig, torch.sigmoid(y[:, self.dim:])], 1) if self.net.cfg.mask_head else sig
+        return out.permute(0, 2, 3, 1).numpy()
+
+    def __call__(self, view) -> tuple[np.ndarray, np.ndarray]:
+        rgb, mask = check_image(_field(view, "rgb"), _field(view, "mask"))
+        H, W = rgb.shape[:2]
+        if mask is not None and not mask.any():
+            return np.zeros((H, W, self.dim), np.float32), np.zeros((H, W), bool)
+        box = square_box(mask, (H, W), self.margin)
+        pred = self.predict_crops(crop(np.ascontiguousarray(rgb), box, self.image_size)[None])[0]
+        full = uncrop(np.ascontiguousarray(pred), box, (H, W)).reshape(H, W, -1)
+        if mask is not None:
+            valid = mask.copy()
+        elif self.net.cfg.mask_head:
+            valid = full[..., self.dim] > 0.5
+        else:
+            valid = np.ones((H, W), bool)
+        return np.where(valid[..., None], full[..., : self.dim], 0).astype(np.float32), valid
+
+
+@dataclass(frozen=True)
+class ConstantSource:
+    """Trivial baseline: the same value at every valid (mask) pixel, e.g. the mean training NOCS,
+    or a constant inverse depth (which scale-and-shift alignment turns into the mean)."""
+
+    value: tuple[float, ...]
+    signal: str = "nocs"
+
+    def __call__(self, view) -> tuple[np.ndarray, np.ndarray]:
+        rgb, mask = check_image(_field(view, "rgb"), _field(view, "mask"))
+        valid = np.ones(rgb.shape[:2], bool) if mask is None else mask.copy()
+        out = np.zeros(rgb.shape[:2] + (len(self.value),), np.float32)
+        out[valid] = np.asarray(self.value, np.float32)
+        return out, valid
+
+
+# ----------------------------------------------------------------------------- training
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 2000
+    batch_size: int = 16
+    lr: float = 2e-3                 # AdamW, cosine decay to 5% over `steps`
+    weight_decay: float = 1e-4
+    mask_weight: float = 0.2         # BCE weight of the optional mask head
+    color_jitter: float = 0.2        # random per-image brightness/contrast (+-) during training
+    checkpoint_every: int = 200
+    seed: int = 0
+
+
+def training_crops(views: Iterable, signal: str, size: int, margin: float = 0.05) -> dict[str, np.ndarray]:
+    """Stack `view_crop` of every view with a non-empty mask: rgb (N,S,S,3) uint8,
+    target (N,S,S,V) float32, mask (N,S,S) bool."""
+    crops = [view_crop(v, signal, size, margin) for v in views]
+    crops = [c for c in crops if c["mask"].any()]
+    if not crops:
+        raise ValueError("no training view has a visible object")
+    return {k: np.stack([c[k] for c in crops]) for k in ("rgb", "target", "mask")}
+
+
+def signal_loss(net: UNet, signal: str, rgb: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
+                mask_weight: float = 0.2) -> torch.Tensor:
+    """Loss of a batch: rgb (B,3,S,S) in [0,1], target (B,V,S,S), mask (B,S,S) bool. NOCS: masked
+    L1 (`nocs_loss`); inverse depth: `ssi_loss`; plus BCE of the mask head when there is one."""
+    y = net(rgb)
+    V = SIGNAL_DIMS[signal]
+    loss = nocs_loss(y[:, :V], target, mask) if signal == "nocs" else ssi_loss(y[:, 0], target[:, 0], mask)
+    if net.cfg.mask_head:
+        loss = loss + mask_weight * F.binary_cross_entropy_with_logits(y[:, V], mask.float())
+    return loss
+
+
+def _lr_at(step: int, cfg: TrainConfig) -> float:
+    return float(cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(step, cfg.steps) / max(cfg.steps, 1)))))
+
+
+def train_network(net: UNet, signal: str, data: dict[str, np.ndarray], cfg: TrainConfig,
+                  checkpoint: str | Path | None = None, progress: bool = True,
+                  until: int | None = None) -> list[float]:
+    """Train `net` on `data` (from `training_crops`) for `cfg.steps` AdamW steps of random batches.
+    With `checkpoint`, saves {model, optimizer, step, rng, losses} every `checkpoint_every` steps
+    and at the end, and resumes from it when it exists (an interrupted run continues exactly).
+    `until` stops early at that step (a run split in parts). Returns the loss of every step so far."""
+    from tqdm.auto import tqdm
+
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    rng, gen = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
+    step, losses = 0, []
+    if checkpoint is not None and Path(checkpoint).exists():
+        state = load_checkpoint(checkpoint)
+        net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        step, losses = int(state["step"]), list(state["losses"])
+        rng.bit_generator.state = state["rng"]["numpy"]
+        gen.set_state(state["rng"]["torch"])
+
+    def save():
+        if checkpoint is not None:
+            save_checkpoint(checkpoint, {"model": net.state_dict(), "optimizer": opt.state_dict(),
+                                         "step": step, "losses": losses, "config": asdict(cfg),
+                                         "rng": {"numpy": rng.bit_generator.state, "torch": gen.get_state()}})
+
+    rgb_all = torch.from_numpy(data["rgb"]).permute(0, 3, 1, 2)          # (N,3,S,S) uint8
+    tgt_all = torch.from_numpy(data["target"]).permute(0, 3, 1, 2)       # (N,V,S,S)
+    msk_all = torch.from_numpy(data["mask"])
+    net.train()
+    bar = tqdm(total=cfg.steps, initial=step, desc=f"train {signal}", disable=not progress, mininterval=2)
+    stop = cfg.steps if until is None else min(until, cfg.steps)
+    while step < stop:
+        idx = torch.from_numpy(rng.integers(0, len(rgb_all), cfg.batch_size))
+        x = rgb_all[idx].float() / 255.0
+        if cfg.color_jitter:
+            j = cfg.color_jitter
+            gain = 1 + (torch.rand(len(x), 1, 1, 1, generator=gen) * 2 - 1) * j
+            bias = (torch.rand(len(x), 1, 1, 1, generator=gen) * 2 - 1) * j / 2
+            x = ((x - 0.5) * gain + 0.5 + bias).clamp(0, 1)
+        for group in opt.param_groups:
+            group["lr"] = _lr_at(step, cfg)
+        loss = signal_loss(net, signal, x, tgt_all[idx], msk_all[idx], cfg.mask_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        losses.append(float(loss.detach()))
+        bar.update(1)
+        bar.set_postfix(loss=f"{losses[-1]:.4f}", refresh=False)
+        if step % cfg.checkpoint_every == 0 or step == stop:
+            save()
+    bar.close()
+    net.eval()
+    return losses
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def evaluate_source(source, views: Iterable, signal: str) -> dict[str, float]:
+    """Metrics of `source` against the rendered truth on `views`, over the pixels valid in both.
+    NOCS: `nocs_cm` = mean error in cm over all such pixels of all views. Inverse depth: `absrel`
+    and `delta1` per image after scale-and-shift alignment (`depth_metrics`), averaged over views."""
+    errors, count, per_view = 0.0, 0, []
+    for view in views:
+        gt, gt_valid = oracle_map(view, signal)
+        pred, valid = source(view)
+        valid = valid & gt_valid
+        if not valid.any():
+            continue
+        if signal == "nocs":
+            errors += float(np.linalg.norm(pred[valid] - gt[valid], axis=-1).sum() * NOCS_EXTENT_CM)
+            count += int(valid.sum())
+        else:
+            per_view.append(depth_metrics(pred[..., 0], np.asarray(_field(view, "depth")), valid))
+    if signal == "nocs":
+        return {"nocs_cm": errors / count if count else float("nan"), "pixels": count}
+    return {"absrel": float(np.mean([m["absrel"] for m in per_view])) if per_view else float("nan"),
+            "delta1": float(np.mean([m["delta1"] for m in per_view])) if per_view else float("nan"),
+            "views": len(per_view)}
+
+
+# ----------------------------------------------------------------------------- cached nets
+
+
+def net_config(scale: str | Scale, signal: str) -> UNetConfig:
+    """The U-Net of a scale: `paper` is the paper's 28M-parameter class (NOCS, width 104)."""
+    sig = get_scale(scale).signals
+    return UNetConfig(out_channels=SIGNAL_DIMS[signal],
+                      width=sig.nocs_width if signal == "nocs" else sig.depth_width,
+                      mults=tuple(sig.mults), blocks=sig.blocks, heads=sig.heads,
+                      mask_head=sig.mask_head and signal == "nocs")
+
+
+def train_config(scale: str | Scale) -> TrainConfig:
+    S = get_scale(scale)
+    sig = S.signals
+    return TrainConfig(steps=sig.steps, batch_size=sig.batch_size, lr=sig.lr, seed=S.seed,
+                       checkpoint_every=max(1, min(200, sig.steps)))
+
+
+def split_views(scale: str | Scale, split: str, categories: list[str], limit: int | None = None,
+                seed: int = 0) -> list[dict]:
+    """Views of the data engine's `split` pairs (`data.ensure_pairs`; two views a pair), a random
+    subset of at most `limit` of them (all categories mixed). Train and test instances are the
+    data engine's disjoint instance splits."""
+    from .data import ensure_pairs
+
+    pairs = ensure_pairs(get_scale(scale), split, list(categories))
+    order = np.random.default_rng(seed).permutation(2 * len(pairs))
+    if limit is not None:
+        order = order[:limit]
+    return [pair_views(pairs[int(i) // 2])[int(i) % 2] for i in order]
+
+
+def _cache_key(scale: str | Scale, signal: str, categories: list[str]) -> tuple[str, dict]:
+    S = get_scale(scale)
+    params = {"signal": signal, "categories": sorted(categories), "signals": asdict(S.signals),
+              "data": asdict(S.data), "seed": S.seed, "net": asdict(net_config(S, signal)),
+              "train": asdict(train_config(S))}
+    return f"{signal}-{'-'.join(sorted(categories)) if signal == 'nocs' else 'seen'}-{params_key(params)}", params
+
+
+def ensure_network(scale: str | Scale, signal: str, categories: list[str], progress: bool = True) -> NetworkSource:
+    """Train (resuming a partial run) or reuse the `signal` network of `scale` on the training
+    views of `categories`, cached under runs/<scale>/signals/<key>/: net.pt (checkpoint),
+    crops.npz (training crops), params.json, train.json (time, final loss)."""
+    from .io import load_npz, save_npz
+
+    S = get_scale(scale)
+    key, params = _cache_key(S, signal, categories)
+    folder = run_dir(S, "signals", key)
+    torch.manual_seed(S.seed)
+    net = UNet(net_config(S, signal))
+    cfg = train_config(S)
+    ckpt = folder / "net.pt"
+    done = ckpt.exists() and int(load_checkpoint(ckpt)["step"]) >= cfg.steps
+    if not done:
+        crops_path = folder / "crops.npz"
+        if crops_path.exists():
+            data = load_npz(crops_path)
+        else:
+            views = split_views(S, "train", categories, S.signals.train_views, S.seed)
+            data = training_crops(views, signal, S.signals.image_size)
+            save_npz(crops_path, data)
+        write_json(folder / "params.json", params)
+        t0 = time.perf_counter()
+        losses = train_network(net, signal, data, cfg, ckpt, progress=progress)
+        write_json(folder / "train.json", {"seconds": time.perf_counter() - t0, "views": len(data["rgb"]),
+                                           "final_loss": float(np.mean(losses[-20:])), "steps": len(losses),
+                                           "parameters": count_parameters(net)})
+        mean_target = np.nanmean(data["target"][data["mask"]], axis=0) if signal == "nocs" else None
+        if mean_target is not None:
+            np.save(folder / "mean_target.npy", mean_target.astype(np.float32))
+    else:
+        net.load_state_dict(load_checkpoint(ckpt)["model"])
+    source = NetworkSource(net, signal, S.signals.image_size)
+    source.folder = folder
+    return source
+
+
+def ensure_nocs_net(scale: str | Scale, category: str = "shoe", progress: bool = True) -> NetworkSource:
+    """The class-specific NOCS regressor of `category` (trained on its training instances)."""
+    return ensure_network(scale, "nocs", [category], progress)
+
+
+def ensure_depth_net(scale: str | Scale, progress: bool = True) -> NetworkSource:
+    """The class-agnostic inverse-depth network (trained on every SEEN category)."""
+    from .shapes import SEEN_CATEGORIES
+
+    return ensure_network(scale, "inverse_depth", list(SEEN_CATEGORIES), progress)
+
+
+def mean_nocs_baseline(source: NetworkSource) -> ConstantSource:
+    """The trivial NOCS baseline of a trained net: its training views' mean NOCS everywhere."""
+    return ConstantSource(tuple(float(v) for v in np.load(source.folder / "mean_target.npy")), "nocs")
+
+
+def make_source(spec: str, scale: str | Scale = "small", category: str = "shoe", **kwargs):
+    """A source by name: "oracle_nocs", "oracle_depth", "noisy_nocs", "noisy_depth" (kwargs:
+    sigma, outlier_fraction, seed), "nocs_net", "depth_net"."""
+    if spec in ("oracle_nocs", "oracle_depth"):
+        return Oracle("nocs" if spec.endswith("nocs") else "inverse_depth")
+    if spec in ("noisy_nocs", "noisy_depth"):
+        return NoisyOracle("nocs" if spec.endswith("nocs") else "inverse_depth", **kwargs)
+    if spec == "nocs_net":
+        return ensure_nocs_net(scale, category)
+    if spec == "depth_net":
+        return ensure_depth_net(scale)
+    raise ValueError(f"unknown signal source {spec!r}")
