@@ -17,3 +17,47 @@ def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
     fig.savefig(path, dpi=dpi, bbox_inches="tight", metadata={"Software": None})
     plt.close(fig)
     return path
+
+
+def signal_examples_figure(examples: list[dict], rows: list[tuple[str, str]], error_label: str = "error",
+                           error_vmax: float | None = None, column_titles: list[str] | None = None):
+    """A grid like the paper's Fig. 3 (NOCS) and appendix Fig. 6 (depth): one column per example,
+    one row per (key, title) of `rows`. Each example maps a key to an image: (H,W,3) uint8 or
+    float NOCS in [0,1] (NaN = background, shown white), (H,W) bool mask, or (H,W) float map
+    (NaN = invalid; key "error" gets a shared colour bar labelled `error_label`)."""
+    import numpy as np
+
+    n_rows, n_cols = len(rows), max(1, len(examples))
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(1.9 * n_cols + 0.8, 1.9 * n_rows), squeeze=False)
+    err_img = None
+    if error_vmax is None:
+        errs = [np.asarray(ex["error"])[np.isfinite(ex["error"])] for ex in examples if ex.get("error") is not None]
+        errs = np.concatenate(errs) if errs else np.zeros(0)
+        error_vmax = float(np.percentile(errs, 99)) if errs.size else 1.0
+    for c, ex in enumerate(examples):
+        for r, (key, title) in enumerate(rows):
+            ax = axes[r, c]
+            ax.set_xticks([]), ax.set_yticks([])
+            if c == 0:
+                ax.set_ylabel(title, fontsize=9)
+            img = ex.get(key)
+            if img is None:
+                ax.text(0.5, 0.5, "n/a", ha="center", va="center", transform=ax.transAxes, fontsize=8)
+                continue
+            img = np.asarray(img)
+            if img.dtype == bool:
+                ax.imshow(img, cmap="gray", vmin=0, vmax=1)
+            elif img.ndim == 3:
+                shown = img if img.dtype == np.uint8 else np.where(np.isnan(img), 1.0, np.clip(img, 0, 1))
+                ax.imshow(shown)
+            elif key == "error":
+                err_img = ax.imshow(np.ma.masked_invalid(img), cmap="magma", vmin=0, vmax=error_vmax)
+            else:  # maps of one column share the range of its ground truth ("gt") when it has one
+                ref = np.asarray(ex["gt"]) if ex.get("gt") is not None and np.asarray(ex["gt"]).ndim == 2 else img
+                lo, hi = (np.nanmin(ref), np.nanmax(ref)) if np.isfinite(ref).any() else (0, 1)
+                ax.imshow(np.ma.masked_invalid(img), cmap="turbo", vmin=lo, vmax=hi)
+        if column_titles:
+            axes[0, c].set_title(column_titles[c], fontsize=8)
+    if err_img is not None:
+        fig.colorbar(err_img, ax=axes.ravel().tolist(), shrink=0.9 / n_rows, label=error_label)
+    return fig

@@ -679,3 +679,82 @@ def make_source(spec: str, scale: str | Scale = "small", category: str = "shoe",
     if spec == "depth_net":
         return ensure_depth_net(scale)
     raise ValueError(f"unknown signal source {spec!r}")
+
+
+# ----------------------------------------------------------------------------- reports
+
+
+def example_maps(source, view, signal: str) -> dict[str, np.ndarray]:
+    """What a figure shows of one view: rgb, mask, pred and (when the view has it) gt as (H,W,3)
+    NOCS or (H,W) inverse depth with NaN off the valid pixels, and error: NOCS error in cm, or
+    |d - d*| / d* after scale-and-shift alignment. A depth prediction without ground truth is
+    shown min-max normalized on its valid pixels."""
+    rgb = _field(view, "rgb")
+    pred, valid = source(view)
+    out = {"rgb": rgb, "mask": valid}
+    has_gt = _field(view, "nocs" if signal == "nocs" else "depth") is not None
+    gt, gt_valid = oracle_map(view, signal) if has_gt else (None, valid)
+    both = valid & gt_valid
+    nan = np.full(valid.shape, np.nan, np.float32)
+    if signal == "nocs":
+        out["pred"] = np.where(valid[..., None], pred, np.nan)
+        if has_gt:
+            out["gt"] = np.where(gt_valid[..., None], gt, np.nan)
+            err = nan.copy()
+            err[both] = np.linalg.norm(pred[both] - gt[both], axis=-1) * NOCS_EXTENT_CM
+            out["error"] = err
+        return out
+    p = pred[..., 0]
+    if has_gt and both.any():
+        s, t = align_scale_shift(torch.from_numpy(p.astype(np.float64))[None], torch.from_numpy(gt[..., 0].astype(np.float64))[None],
+                                 torch.from_numpy(both)[None])
+        aligned = float(s) * p + float(t)
+        out["pred"] = np.where(both, aligned, np.nan)
+        out["gt"] = np.where(gt_valid, gt[..., 0], np.nan)
+        d = 1.0 / np.maximum(aligned, 1e-6)
+        depth = np.asarray(_field(view, "depth"))
+        err = nan.copy()
+        err[both] = np.abs(d[both] - depth[both]) / depth[both]
+        out["error"] = err
+    else:
+        lo, hi = (p[valid].min(), p[valid].max()) if valid.any() else (0.0, 1.0)
+        out["pred"] = np.where(valid, (p - lo) / max(hi - lo, 1e-9), np.nan)
+    return out
+
+
+def evaluate_nocs(scale: str | Scale, category: str = "shoe", source=None) -> dict[str, dict]:
+    """NOCS error (cm) of the category's net on `eval_views` views of unseen (test) instances and
+    of training instances, beside the mean-NOCS baseline: {row name: metrics}."""
+    S = get_scale(scale)
+    source = source or ensure_nocs_net(S, category)
+    test = split_views(S, "test", [category], S.signals.eval_views, S.seed)
+    train = split_views(S, "train", [category], S.signals.eval_views, S.seed + 1)
+    return {"nocs_net, unseen instances": evaluate_source(source, test, "nocs"),
+            "nocs_net, training instances": evaluate_source(source, train, "nocs"),
+            "mean-NOCS baseline, unseen instances": evaluate_source(mean_nocs_baseline(source), test, "nocs")}
+
+
+def evaluate_depth(scale: str | Scale, source=None) -> dict[str, dict]:
+    """AbsRel and delta<1.25 of the depth net on unseen instances of the seen categories and on
+    the unseen categories, beside a constant inverse depth: {row name: metrics}."""
+    from .shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
+
+    S = get_scale(scale)
+    source = source or ensure_depth_net(S)
+    seen = split_views(S, "test", list(SEEN_CATEGORIES), S.signals.eval_views, S.seed)
+    unseen = split_views(S, "test", list(UNSEEN_CATEGORIES), S.signals.eval_views, S.seed)
+    const = ConstantSource((1.0,), "inverse_depth")
+    return {"depth_net, seen categories (unseen instances)": evaluate_source(source, seen, "inverse_depth"),
+            "depth_net, unseen categories": evaluate_source(source, unseen, "inverse_depth"),
+            "constant baseline, seen categories": evaluate_source(const, seen, "inverse_depth"),
+            "constant baseline, unseen categories": evaluate_source(const, unseen, "inverse_depth")}
+
+
+def metrics_markdown(rows: dict[str, dict], columns: dict[str, str]) -> str:
+    """A Markdown table: one row per entry of `rows`, `columns` = {metric key: header}."""
+    lines = ["| source | " + " | ".join(columns.values()) + " |",
+             "| --- |" + " --- |" * len(columns)]
+    for name, m in rows.items():
+        lines.append(f"| {name} | " + " | ".join(f"{m[k]:.3f}" if isinstance(m[k], float) else str(m[k])
+                                                 for k in columns) + " |")
+    return "\n".join(lines) + "\n"

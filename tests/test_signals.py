@@ -137,8 +137,8 @@ def _overfit(signal, views, steps=120):
 
 
 def test_nocs_net_overfits_a_few_views():
-    before, after = _overfit("nocs", [synthetic_view(s) for s in range(4)])
-    assert after["nocs_cm"] < before["nocs_cm"] / 4, (before, after)
+    before, after = _overfit("nocs", [synthetic_view(s) for s in range(4)], steps=200)
+    assert after["nocs_cm"] < before["nocs_cm"] / 5, (before, after)
 
 
 def test_depth_net_overfits_a_few_views():
