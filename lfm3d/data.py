@@ -1,0 +1,451 @@
+"""Wide-baseline pairs of rendered views, on-disk shards, torch datasets, homography pairs.
+
+A *pair* is a dict of numpy arrays (the convention every stage uses):
+`rgb0 (H,W,3) uint8, depth0 (H,W) float32 m (0 = no object), mask0 (H,W) bool,
+nocs0 (H,W,3) float32 in [0,1] (NaN outside the mask), K0 (3,3), cam_from_world0 (4,4)` and the
+same with `1`, `world_from_nocs (4,4)`, `category` (str), `instance` (int), `angle` (deg).
+
+Co-visibility rule (`covisible_fraction`): a view-0 object pixel is co-visible when its
+unprojected surface point projects inside view 1 onto an object pixel whose depth agrees with
+the point's depth in view 1 within `depth_tolerance` (1 cm; the objects are 30 cm). A pair is
+kept when at least `min_covisible` (10 %) of view 0's object pixels are co-visible.
+
+Datasets are folders of shards `shard-00000.npz` (written with `lfm3d.io.save_npz`: atomic and
+byte-deterministic) plus `manifest.json` holding every parameter. Shard k's content depends
+only on the parameters and k (its random generator is seeded with (seed, k)), so shards can be
+written in any order, by independent processes (`shard=(k, n)`), and a rerun after a crash
+skips the shards that load and redoes the others.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from lfm3d import geometry, io
+from lfm3d.render import (Camera, CameraDistribution, Renderer, View, bounding_sphere, elevation_deg,
+                          random_background, random_light, sample_camera)
+from lfm3d.shapes import ObjectMesh
+
+PAIR_KEYS = ("rgb", "depth", "mask", "nocs", "K", "cam_from_world")
+MANIFEST = "manifest.json"
+
+
+# --------------------------------------------------------------------------- co-visibility
+def reproject(view0: View, view1: View) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Project view 0's object pixels into view 1 with view 0's depth.
+
+    Returns (uv0 (N,2) int pixels of view 0's mask, uv1 (N,2) float pixels in view 1,
+    z1 (N,) float depths of those points in view 1's camera)."""
+    v, u = np.nonzero(view0.mask)
+    uv0 = np.stack([u, v], axis=1)
+    X = geometry.unproject(view0.K, view0.cam_from_world, uv0.astype(np.float64), view0.depth[v, u].astype(np.float64))
+    uv1, z1 = geometry.project(view1.K, view1.cam_from_world, X)
+    return uv0, uv1, z1
+
+
+def covisible(view0: View, view1: View, depth_tolerance: float = 0.01) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which of view 0's object pixels are seen in view 1 (see the module docstring).
+
+    Returns (uv0 (N,2), uv1 (N,2), ok (N,) bool) over view 0's object pixels."""
+    uv0, uv1, z1 = reproject(view0, view1)
+    H, W = view1.depth.shape
+    iu, iv = np.rint(uv1[:, 0]), np.rint(uv1[:, 1])
+    inside = (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H) & (z1 > 0)
+    d1 = np.zeros(len(uv0))
+    d1[inside] = view1.depth[iv[inside].astype(int), iu[inside].astype(int)]
+    ok = inside & (d1 > 0) & (np.abs(d1 - z1) < depth_tolerance)
+    return uv0, uv1, ok
+
+
+def covisible_fraction(view0: View, view1: View, depth_tolerance: float = 0.01) -> float:
+    """Fraction of view 0's object pixels that are co-visible in view 1 (0 when view 0 is empty)."""
+    _, _, ok = covisible(view0, view1, depth_tolerance)
+    return float(ok.mean()) if len(ok) else 0.0
+
+
+# --------------------------------------------------------------------------- pair sampling
+def rotate_away(rng: np.random.Generator, direction: np.ndarray, angle_deg: float) -> np.ndarray:
+    """A unit vector at exactly `angle_deg` from `direction`, about a random perpendicular axis."""
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    axis = np.cross(d, geometry.random_unit_vectors(rng, 1)[0])
+    while np.linalg.norm(axis) < 1e-6:
+        axis = np.cross(d, geometry.random_unit_vectors(rng, 1)[0])
+    axis /= np.linalg.norm(axis)
+    a = np.radians(angle_deg)
+    return d * np.cos(a) + np.cross(axis, d) * np.sin(a)  # Rodrigues, axis perpendicular to d
+
+
+def pair_from_views(obj: ObjectMesh, view0: View, view1: View) -> dict:
+    """The pair dict (module docstring) of two views of `obj`."""
+    pair = {}
+    for i, view in enumerate((view0, view1)):
+        for key in PAIR_KEYS:
+            pair[f"{key}{i}"] = getattr(view, key)
+    pair["world_from_nocs"] = np.asarray(obj.world_from_nocs, dtype=np.float64)
+    pair["category"] = obj.category
+    pair["instance"] = int(obj.instance)
+    pair["angle"] = geometry.optical_axis_angle(view0.cam_from_world, view1.cam_from_world)
+    return pair
+
+
+def sample_pair(obj: ObjectMesh, rng: np.random.Generator, angle_range: tuple[float, float] = (90.0, 120.0),
+                renderer: Renderer | None = None, image_size: int = 256,
+                cameras: CameraDistribution = CameraDistribution(), min_covisible: float = 0.1,
+                depth_tolerance: float = 0.01, photos: list[np.ndarray] | None = None,
+                max_tries: int = 100) -> dict:
+    """Render a pair of views of `obj` whose optical axes differ by an angle drawn uniformly
+    in `angle_range` (degrees), re-drawing until at least `min_covisible` of view 0's object
+    pixels are co-visible in view 1 (`covisible_fraction`). Each view gets its own random
+    camera (distance, focal, aspect, crop, roll), light, and background (plain, or a crop of
+    one of `photos` (list of (H,W,3) uint8)). Raises RuntimeError after `max_tries` draws."""
+    lo, hi = angle_range
+    if not 0.0 <= lo <= hi <= 180.0:
+        raise ValueError(f"angle_range must satisfy 0 <= lo <= hi <= 180, got {angle_range}")
+    own = renderer is None
+    renderer = renderer or Renderer()
+    centre, radius = bounding_sphere(obj)
+    best = 0.0
+    try:
+        for _ in range(max_tries):
+            cam0 = sample_camera(rng, image_size, radius, centre, cameras)
+            dir0 = geometry.camera_center(cam0.cam_from_world) - centre
+            dir1 = rotate_away(rng, dir0, rng.uniform(lo, hi))
+            e_lo, e_hi = cameras.elevation_deg
+            if not e_lo <= elevation_deg(dir1) <= e_hi:
+                continue
+            cam1 = sample_camera(rng, image_size, radius, centre, cameras, direction=dir1)
+            views = [renderer.render(obj, cam, background=random_background(rng, cam.width, cam.height, photos),
+                                     light=random_light(rng)) for cam in (cam0, cam1)]
+            fraction = covisible_fraction(views[0], views[1], depth_tolerance)
+            best = max(best, fraction)
+            if fraction >= min_covisible:
+                return pair_from_views(obj, *views)
+    finally:
+        if own:
+            renderer.close()
+    raise RuntimeError(f"no pair of {obj.name} in {angle_range} deg with co-visible fraction >= "
+                       f"{min_covisible} after {max_tries} draws (best {best:.3f})")
+
+
+# --------------------------------------------------------------------------- shards
+def shard_name(index: int) -> str:
+    return f"shard-{index:05d}.npz"
+
+
+def _pack(items: list[dict]) -> dict[str, np.ndarray]:
+    """Items (dicts of arrays / str / numbers) as one flat dict `0003_rgb0 -> array`."""
+    out = {"count": np.array(len(items), dtype=np.int64)}
+    for i, item in enumerate(items):
+        for key, value in item.items():
+            out[f"{i:04d}_{key}"] = np.asarray(value)
+    return out
+
+
+def _unpack(arrays: dict[str, np.ndarray], i: int) -> dict:
+    prefix = f"{i:04d}_"
+    item = {}
+    for name, value in arrays.items():
+        if name.startswith(prefix):
+            key = name[len(prefix):]
+            item[key] = value.item() if value.ndim == 0 else value
+    return item
+
+
+def _shard_ok(path: Path, count: int) -> bool:
+    """True if `path` is a complete shard holding `count` items."""
+    try:
+        arrays = io.load_npz(path)
+    except (FileNotFoundError, io.CorruptFileError):
+        return False
+    return "count" in arrays and int(arrays["count"]) == count
+
+
+def write_shards(root: str | Path, kind: str, params: dict, n_items: int, items_per_shard: int,
+                 make_items: Callable[[np.random.Generator, range], list[dict]],
+                 shard: tuple[int, int] | None = None, progress: bool = True) -> Path:
+    """Write the shards of a dataset (shared by pairs and homography pairs).
+
+    make_items(rng, item_indices) -> list of item dicts; called once per shard with that
+    shard's generator, seeded with (params["seed"], shard index). shard=(k, n) writes only the
+    shards k, k+n, k+2n, ... Complete shards are skipped; leftover temporary files of this
+    process's shards are removed. Returns `root`."""
+    import tqdm
+
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    n_shards = -(-n_items // items_per_shard)
+    manifest = {"kind": kind, "params": params, "n_items": n_items, "items_per_shard": items_per_shard,
+                "n_shards": n_shards, "shards": [shard_name(k) for k in range(n_shards)]}
+    manifest = json.loads(json.dumps(manifest, sort_keys=True, default=str))  # tuples -> lists
+    mpath = root / MANIFEST
+    if mpath.exists():
+        existing = json.loads(mpath.read_text())
+        if existing != manifest:
+            raise ValueError(f"{root} holds a different dataset (its {MANIFEST} has other parameters)")
+    else:
+        io.write_json(mpath, manifest)
+    k0, step = shard or (0, 1)
+    if not (0 <= k0 < step):
+        raise ValueError(f"shard must be (k, n) with 0 <= k < n, got {shard}")
+    mine = range(k0, n_shards, step)
+    for k in tqdm.tqdm(mine, desc=f"{kind} {root.name}", disable=not progress, unit="shard"):
+        path = root / shard_name(k)
+        for tmp in root.glob(f".{path.name}.*.tmp"):
+            tmp.unlink(missing_ok=True)
+        indices = range(k * items_per_shard, min(n_items, (k + 1) * items_per_shard))
+        if _shard_ok(path, len(indices)):
+            continue
+        rng = np.random.default_rng([int(params["seed"]), k])
+        io.save_npz(path, _pack(make_items(rng, indices)))
+    return root
+
+
+class ShardDataset:
+    """Items of a shard folder written by `write_shards`, read back as dicts (a torch Dataset:
+    `len`, indexing; keeps the last shard read in memory). A corrupt shard raises
+    `io.CorruptFileError` naming it; a missing one FileNotFoundError."""
+
+    def __init__(self, root: str | Path):
+        import torch.utils.data  # noqa: F401  (a torch Dataset by protocol)
+
+        self.root = Path(root)
+        mpath = self.root / MANIFEST
+        if not mpath.exists():
+            raise FileNotFoundError(f"no {MANIFEST} in {self.root}: write the dataset first")
+        self.manifest = json.loads(mpath.read_text())
+        self.params = self.manifest["params"]
+        self._cached: tuple[int, dict] | None = None
+
+    def __len__(self) -> int:
+        return int(self.manifest["n_items"])
+
+    def missing_shards(self) -> list[str]:
+        return [name for name in self.manifest["shards"] if not (self.root / name).exists()]
+
+    def _shard(self, k: int) -> dict:
+        if self._cached is None or self._cached[0] != k:
+            path = self.root / self.manifest["shards"][k]
+            if not path.exists():
+                raise FileNotFoundError(f"missing shard {path}: rerun the writer to complete the dataset")
+            self._cached = (k, io.load_npz(path))
+        return self._cached[1]
+
+    def __getitem__(self, index: int) -> dict:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} items in {self.root}")
+        index %= len(self)
+        per = int(self.manifest["items_per_shard"])
+        return _unpack(self._shard(index // per), index % per)
+
+
+class PairDataset(ShardDataset):
+    """Rendered pairs (pair dicts, module docstring) from a folder written by `write_pairs`."""
+
+    def __getitem__(self, index: int) -> dict:
+        pair = super().__getitem__(index)
+        pair["category"], pair["instance"], pair["angle"] = str(pair["category"]), int(pair["instance"]), float(pair["angle"])
+        return pair
+
+
+# --------------------------------------------------------------------------- pair datasets
+@dataclass(frozen=True)
+class PairSetConfig:
+    """Everything a rendered pair dataset depends on. Pair j shows category
+    `categories[j % C]`, instance `instances[(j // C) % I]` (made with `object_seed`)."""
+
+    categories: tuple[str, ...]
+    instances: tuple[int, ...]
+    n_pairs: int
+    angle_range: tuple[float, float] = (90.0, 120.0)
+    image_size: int = 256
+    seed: int = 0
+    pairs_per_shard: int = 32
+    object_seed: int = 0
+    min_covisible: float = 0.1
+    photo_backgrounds: bool = True
+    cameras: CameraDistribution = field(default_factory=CameraDistribution)
+
+    def params(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+@functools.lru_cache(maxsize=32)
+def cached_object(category: str, instance: int, seed: int = 0) -> ObjectMesh:
+    """`shapes.make_object`, memoized (building textured meshes is not free)."""
+    from lfm3d import shapes
+
+    return shapes.make_object(category, instance, seed)
+
+
+@functools.lru_cache(maxsize=1)
+def background_photos() -> tuple[np.ndarray, ...]:
+    """The photos and textures used as backgrounds, as (H,W,3) uint8 arrays."""
+    from lfm3d import shapes
+
+    return tuple(np.asarray(p)[..., :3].astype(np.uint8) for p in shapes.photo_images())
+
+
+def write_pairs(root: str | Path, config: PairSetConfig, shard: tuple[int, int] | None = None,
+                progress: bool = True) -> Path:
+    """Render the pair dataset `config` into `root` (shards + manifest; resumable, see module)."""
+    if not config.categories or not config.instances:
+        raise ValueError("a pair dataset needs at least one category and one instance")
+    photos = list(background_photos()) if config.photo_backgrounds else None
+
+    def make_items(rng: np.random.Generator, indices: range) -> list[dict]:
+        C, I = len(config.categories), len(config.instances)
+        with Renderer() as renderer:
+            return [sample_pair(cached_object(config.categories[j % C], config.instances[(j // C) % I],
+                                              config.object_seed),
+                                rng, tuple(config.angle_range), renderer, config.image_size, config.cameras,
+                                config.min_covisible, photos=photos)
+                    for j in indices]
+
+    return write_shards(root, "pairs", config.params(), config.n_pairs, config.pairs_per_shard, make_items,
+                        shard, progress)
+
+
+def pair_config(scale, split: str, categories: tuple[str, ...] | list[str]) -> PairSetConfig:
+    """The pair dataset of a scale preset: split "train" uses instances [0, train_instances)
+    and `train_angle`; "test" the held-out [train_instances, train_instances + test_instances)
+    and `test_angle`. Pairs per category come from `train_pairs` / `test_pairs`."""
+    from lfm3d.scales import get_scale
+
+    S = get_scale(scale)
+    d = S.data
+    if split == "train":
+        instances, angle, per_cat, seed = range(d.train_instances), d.train_angle, d.train_pairs, S.seed
+    elif split == "test":
+        instances = range(d.train_instances, d.train_instances + d.test_instances)
+        angle, per_cat, seed = d.test_angle, d.test_pairs, S.seed + 1
+    else:
+        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    categories = tuple(categories)
+    return PairSetConfig(categories=categories, instances=tuple(instances), n_pairs=per_cat * len(categories),
+                         angle_range=tuple(angle), image_size=d.image_size, seed=seed,
+                         pairs_per_shard=d.pairs_per_shard)
+
+
+def pairs_dir(scale, config: PairSetConfig) -> Path:
+    """runs/<scale>/pairs/<params_key>/"""
+    from lfm3d.scales import run_dir
+
+    return run_dir(scale, "pairs", io.params_key(config.params()))
+
+
+def ensure_pairs(scale, split: str, categories=None, shard: tuple[int, int] | None = None,
+                 progress: bool = True) -> PairDataset:
+    """The cached pair dataset of `scale` (name or Scale) for `split` ("train" / "test") and
+    `categories` (default: the seen categories), rendered on first use under
+    runs/<scale>/pairs/<params_key>/."""
+    if categories is None:
+        from lfm3d.shapes import SEEN_CATEGORIES
+
+        categories = SEEN_CATEGORIES
+    config = pair_config(scale, split, categories)
+    return PairDataset(write_pairs(pairs_dir(scale, config), config, shard, progress))
+
+
+# --------------------------------------------------------------------------- homographies
+def random_homography(rng: np.random.Generator, size: tuple[int, int], max_angle_deg: float = 30.0,
+                      scale_range: tuple[float, float] = (0.7, 1.3), max_perspective: float = 0.3,
+                      max_shift: float = 0.15, min_overlap: float = 0.5) -> np.ndarray:
+    """A plausible random homography H (3,3) for an image of size (width, height): rotation
+    about the centre, isotropic scale, a perspective tilt, a translation (fractions of the
+    size); re-drawn until the warped image stays convex and covers at least `min_overlap` of
+    the target frame."""
+    import cv2
+
+    w, h = size
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+    corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=np.float64)
+    frame = corners.astype(np.float32)
+    for _ in range(1000):
+        a = np.radians(rng.uniform(-max_angle_deg, max_angle_deg))
+        s = np.exp(rng.uniform(*np.log(scale_range)))
+        to_centre = np.array([[1, 0, -c[0]], [0, 1, -c[1]], [0, 0, 1.0]])
+        rot_scale = np.array([[s * np.cos(a), -s * np.sin(a), 0], [s * np.sin(a), s * np.cos(a), 0], [0, 0, 1.0]])
+        persp = np.eye(3)
+        persp[2, :2] = rng.uniform(-max_perspective, max_perspective, size=2) / np.array([w, h])
+        shift = rng.uniform(-max_shift, max_shift, size=2) * np.array([w, h])
+        back = np.array([[1, 0, c[0] + shift[0]], [0, 1, c[1] + shift[1]], [0, 0, 1.0]])
+        H = back @ persp @ rot_scale @ to_centre
+        H /= H[2, 2]
+        warped = apply_homography(H, corners)
+        wz = (np.c_[corners, np.ones(4)] @ H.T)[:, 2]
+        if np.any(wz <= 0) or not cv2.isContourConvex(warped.astype(np.float32)):
+            continue
+        area, _ = cv2.intersectConvexConvex(warped.astype(np.float32), frame)
+        if area >= min_overlap * (w - 1) * (h - 1):
+            return H
+    raise RuntimeError("could not draw a homography with the requested overlap")
+
+
+def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (N,2) mapped by H (3,3)."""
+    p = np.c_[points, np.ones(len(points))] @ np.asarray(H).T
+    return p[:, :2] / p[:, 2:3]
+
+
+def homography_pair(image: np.ndarray, rng: np.random.Generator, size: tuple[int, int]) -> dict:
+    """A 2D training pair from a photo: image0 = a random crop of `image` resized to `size`
+    (width, height); image1 = image0 warped by a random homography H, with H (3,3) mapping
+    image0 pixels to image1 pixels (pixel centres at integer coordinates, as OpenCV)."""
+    import cv2
+
+    w, h = size
+    ph, pw = image.shape[:2]
+    scale = rng.uniform(0.5, 1.0)
+    cw = min(pw, max(8, int(scale * min(pw, ph * w / h))))
+    ch = min(ph, max(8, int(round(cw * h / w))))
+    x0, y0 = int(rng.integers(0, pw - cw + 1)), int(rng.integers(0, ph - ch + 1))
+    image0 = cv2.resize(np.ascontiguousarray(image[y0:y0 + ch, x0:x0 + cw]), (w, h), interpolation=cv2.INTER_AREA)
+    H = random_homography(rng, (w, h))
+    image1 = cv2.warpPerspective(image0, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return {"image0": image0, "image1": image1, "H": H}
+
+
+@dataclass(frozen=True)
+class HomographySetConfig:
+    n_pairs: int
+    image_size: int = 256
+    seed: int = 0
+    pairs_per_shard: int = 64
+
+    def params(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def write_homography_pairs(root: str | Path, config: HomographySetConfig, photos: list[np.ndarray] | None = None,
+                           shard: tuple[int, int] | None = None, progress: bool = True) -> Path:
+    """Homography pairs (square images of `image_size`) from `photos` (default: the background
+    photos and textures), cycling through the photos."""
+    photos = list(background_photos()) if photos is None else list(photos)
+    if not photos:
+        raise ValueError("homography pairs need at least one photo")
+    size = (config.image_size, config.image_size)
+
+    def make_items(rng: np.random.Generator, indices: range) -> list[dict]:
+        return [homography_pair(photos[j % len(photos)], rng, size) for j in indices]
+
+    return write_shards(root, "homography", config.params(), config.n_pairs, config.pairs_per_shard, make_items,
+                        shard, progress)
+
+
+def ensure_homography_pairs(scale, shard: tuple[int, int] | None = None, progress: bool = True) -> ShardDataset:
+    """The cached homography pairs of `scale` under runs/<scale>/homography/<params_key>/;
+    items are dicts image0, image1 (H,W,3) uint8 and H (3,3)."""
+    from lfm3d.scales import get_scale, run_dir
+
+    S = get_scale(scale)
+    config = HomographySetConfig(n_pairs=S.data.homography_pairs, image_size=S.data.image_size, seed=S.seed,
+                                 pairs_per_shard=S.data.pairs_per_shard)
+    root = run_dir(S, "homography", io.params_key(config.params()))
+    return ShardDataset(write_homography_pairs(root, config, shard=shard, progress=progress))
