@@ -1,0 +1,125 @@
+import numpy as np
+import pytest
+
+from lfm3d import geometry, groundtruth, metrics
+
+RADIUS = 0.15
+SIZE = (240, 320)   # (H, W)
+
+
+def sphere_depth(K, cam_from_world, shape=SIZE, radius=RADIUS):
+    """Analytic depth (z) of a sphere at the origin: first ray-sphere intersection per pixel."""
+    uv = geometry.pixel_grid(*shape).reshape(-1, 2)
+    rays_cam = np.concatenate([uv, np.ones((len(uv), 1))], 1) @ np.linalg.inv(K).T   # z = 1
+    R = cam_from_world[:3, :3]
+    c = geometry.camera_center(cam_from_world)
+    d = rays_cam @ R                                     # world directions (R^T d)
+    a, b, cc = (d * d).sum(1), 2 * d @ c, c @ c - radius ** 2
+    disc = b * b - 4 * a * cc
+    s = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0.0)
+    return np.where((disc >= 0) & (s > 0), s, 0.0).reshape(shape).astype(np.float32)
+
+
+def two_view_sphere(angle_deg=60.0):
+    K = geometry.intrinsics(400.0, 400.0, 159.5, 119.5)
+    cams = []
+    for a in (0.0, np.radians(angle_deg)):
+        eye = 0.6 * np.array([np.cos(a), np.sin(a), 0.25])
+        cams.append(geometry.look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0])))
+    depths = [sphere_depth(K, c) for c in cams]
+    return {"K0": K, "K1": K, "cam_from_world0": cams[0], "cam_from_world1": cams[1],
+            "depth0": depths[0], "depth1": depths[1], "mask0": depths[0] > 0, "mask1": depths[1] > 0}
+
+
+def facing(cam, X, min_cos=0.3):
+    """Points X (N,3) on the sphere facing the camera, away from grazing angles."""
+    c = geometry.camera_center(cam)
+    return (X / RADIUS * (c - X)).sum(1) / np.linalg.norm(c - X, axis=1) > min_cos
+
+
+def planted_points(rng, n=300, min_sep=0.03):
+    X = geometry.random_unit_vectors(rng, n) * RADIUS
+    keep = []
+    for i in range(n):                     # spread points so reprojections are far apart
+        if all(np.linalg.norm(X[i] - X[j]) > min_sep for j in keep):
+            keep.append(i)
+    return X[keep]
+
+
+def test_planted_sphere_gives_exact_correspondences_and_pose():
+    rng = np.random.default_rng(0)
+    pair = two_view_sphere()
+    X = planted_points(rng)
+    # visible in view 0, and either clearly visible or clearly hidden in view 1 (no grazing angles)
+    X = X[facing(pair["cam_from_world0"], X)
+          & (facing(pair["cam_from_world1"], X) | ~facing(pair["cam_from_world1"], X, -0.1))]
+    both = facing(pair["cam_from_world1"], X)
+    kp0, _ = geometry.project(pair["K0"], pair["cam_from_world0"], X)
+    kp1_all, _ = geometry.project(pair["K1"], pair["cam_from_world1"], X[both])
+    perm = rng.permutation(len(kp1_all))
+    kp1 = kp1_all[perm]                                   # shuffled order in view 1
+    # a keypoint on the background of view 0 has no depth
+    kp0 = np.concatenate([kp0, [[2.0, 2.0]]])
+    gt0, gt1 = groundtruth.match_labels(kp0, kp1, pair)
+
+    expected = np.full(len(kp0), -99)
+    expected[np.flatnonzero(both)] = np.argsort(perm)     # index of each point in kp1
+    np.testing.assert_array_equal(gt0[:-1][both], expected[:-1][both])
+    assert np.all(np.isin(gt0[:-1][~both], [-1, -2])), "occluded points are never matched"
+    assert (gt0[:-1][~both] == -1).sum() > 0
+    assert gt0[-1] == -2, "no depth -> ignored"
+    assert np.all(gt1 >= 0) and np.array_equal(gt0[gt1], np.arange(len(kp1)))
+
+    # the ground-truth correspondences give the planted relative pose
+    m = gt0 >= 0
+    R, t, _ = metrics.estimate_relative_pose(kp0[m], kp1[gt0[m]], pair["K0"], pair["K1"])
+    T = geometry.relative_pose(pair["cam_from_world0"], pair["cam_from_world1"])
+    rot_err, t_err = metrics.relative_pose_error(T, R, t)
+    assert rot_err < 0.1 and t_err < 0.5
+
+
+def test_unmatched_when_far_and_ignored_when_ambiguous():
+    rng = np.random.default_rng(1)
+    pair = two_view_sphere(30.0)
+    X = planted_points(rng, 200, 0.05)
+    X = X[facing(pair["cam_from_world0"], X) & facing(pair["cam_from_world1"], X)][:6]
+    kp0, _ = geometry.project(pair["K0"], pair["cam_from_world0"], X)
+    kp1, _ = geometry.project(pair["K1"], pair["cam_from_world1"], X)
+    kp1 = kp1 + np.array([[0, 0], [10, 0], [4, 0], [0, 0], [0, 0], [0, 0]])  # 10 px: unmatched; 4 px: ignored
+    gt0, gt1 = groundtruth.match_labels(kp0, kp1, pair)
+    np.testing.assert_array_equal(gt0, [0, -1, -2, 3, 4, 5])
+    np.testing.assert_array_equal(gt1, [0, -1, -2, 3, 4, 5])
+
+
+def test_zero_keypoints_and_outside_keypoints():
+    pair = two_view_sphere()
+    kp0 = np.array([[160.0, 120.0], [1.0, 1.0]])
+    gt0, gt1 = groundtruth.match_labels(kp0, np.zeros((0, 2)), pair)
+    np.testing.assert_array_equal(gt0, [-1, -2])
+    assert gt1.shape == (0,) and gt1.dtype == np.int64
+    gt0, gt1 = groundtruth.match_labels(np.zeros((0, 2)), np.zeros((0, 2)), pair)
+    assert gt0.shape == (0,) and gt1.shape == (0,)
+    with pytest.raises(ValueError, match="outside"):
+        groundtruth.match_labels(np.array([[330.0, 5.0]]), kp0, pair)
+
+
+def test_homography_labels_recover_the_planted_matches():
+    rng = np.random.default_rng(2)
+    H = np.array([[0.9, 0.1, 12.0], [-0.05, 1.1, -6.0], [1e-4, -2e-4, 1.0]])
+    w1, h1 = 140, 100
+    kp0 = rng.uniform([0, 0], [160, 120], size=(60, 2))
+    warped = groundtruth.warp_homography(H, kp0)
+    inside = (warped[:, 0] >= 0) & (warped[:, 0] < w1 - 1) & (warped[:, 1] >= 0) & (warped[:, 1] < h1 - 1)
+    # keep well-separated keypoints so nearest neighbours are unambiguous
+    sep = np.linalg.norm(warped[:, None] - warped[None], axis=-1) + np.eye(60) * 1e9
+    ok = sep.min(1) > 12
+    kp0, warped, inside = kp0[ok], warped[ok], inside[ok]
+    idx_in = np.flatnonzero(inside)
+    perm = rng.permutation(len(idx_in))
+    kp1 = warped[idx_in][perm] + rng.normal(0, 0.3, (len(idx_in), 2))
+    gt0, gt1 = groundtruth.homography_labels(kp0, kp1, H, (w1, h1))
+    expected = np.full(len(kp0), -1)
+    expected[idx_in[perm]] = np.arange(len(idx_in))
+    np.testing.assert_array_equal(gt0, expected)
+    np.testing.assert_array_equal(gt1[gt0[gt0 >= 0]], np.flatnonzero(gt0 >= 0))
+    assert (gt0 == -1).sum() == (~inside).sum() > 0
