@@ -758,3 +758,18 @@ def metrics_markdown(rows: dict[str, dict], columns: dict[str, str]) -> str:
         lines.append(f"| {name} | " + " | ".join(f"{m[k]:.3f}" if isinstance(m[k], float) else str(m[k])
                                                  for k in columns) + " |")
     return "\n".join(lines) + "\n"
+
+
+def temple_views(n: int = 4) -> list[dict]:
+    """`n` evenly spaced real views of the Middlebury temple (`lfm3d.realdata`): rgb, the
+    brightness mask, K, cam_from_world, name. No depth or NOCS: qualitative use only."""
+    from . import realdata
+
+    views = realdata.load_temple_views()
+    picks = np.linspace(0, len(views) - 1, min(n, len(views))).round().astype(int)
+    out = []
+    for i in picks:
+        rgb = realdata.read_rgb(views[i].path)
+        out.append({"rgb": rgb, "mask": realdata.brightness_mask(rgb), "K": views[i].K,
+                    "cam_from_world": views[i].cam_from_world, "name": Path(views[i].name).stem})
+    return out
