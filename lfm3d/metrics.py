@@ -1,0 +1,201 @@
+"""Evaluation metrics: match precision/recall and PR curves (paper Sec. 4.3, Fig. 4), relative
+pose from matches with known intrinsics, Acc@N (paper Table 1), pose AUC (SuperGlue's
+convention) and 95% bootstrap intervals, including paired differences between two methods.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from . import geometry
+
+FAILED_DEG = 180.0
+
+
+# ----------------------------------------------------------------------- precision / recall
+def match_counts(matches0: np.ndarray, gt0: np.ndarray) -> dict[str, int]:
+    """Counts of predicted matches (matches0 (N0,) int, -1 unmatched) against labels gt0 (N0,)
+    (index / -1 / -2): `predicted` excludes predictions from ignored keypoints, `correct` are
+    those equal to the label, `gt` is the number of ground-truth matches."""
+    matches0, gt0 = np.asarray(matches0), np.asarray(gt0)
+    if matches0.shape != gt0.shape:
+        raise ValueError(f"matches0 {matches0.shape} and gt0 {gt0.shape} differ in shape")
+    pred = (matches0 >= 0) & (gt0 != -2)
+    return {"predicted": int(pred.sum()), "correct": int((pred & (matches0 == gt0)).sum()),
+            "gt": int((gt0 >= 0).sum())}
+
+
+def precision_recall(matches0: np.ndarray, gt0: np.ndarray) -> tuple[float, float]:
+    """Precision = correct / predicted (1.0 when nothing is predicted), recall = correct / GT
+    matches (NaN when the pair has none)."""
+    c = match_counts(matches0, gt0)
+    precision = c["correct"] / c["predicted"] if c["predicted"] else 1.0
+    recall = c["correct"] / c["gt"] if c["gt"] else float("nan")
+    return precision, recall
+
+
+def pr_curve(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+             thresholds: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Pooled precision/recall over pairs while sweeping the confidence threshold over [0,1]
+    (paper Fig. 4). pairs: (matches0 (N0,), matching_scores0 (N0,), gt0 (N0,)) per pair.
+    Returns thresholds (T,), precision (T,) (NaN where nothing is kept), recall (T,)."""
+    t = np.linspace(0.0, 1.0, 101) if thresholds is None else np.asarray(thresholds, float)
+    predicted, correct, gt = np.zeros(len(t)), np.zeros(len(t)), 0
+    for matches0, scores0, gt0 in pairs:
+        matches0, scores0, gt0 = np.asarray(matches0), np.asarray(scores0), np.asarray(gt0)
+        pred = (matches0 >= 0) & (gt0 != -2)
+        ok = pred & (matches0 == gt0)
+        keep = scores0[None, :] >= t[:, None]
+        predicted += (keep & pred).sum(1)
+        correct += (keep & ok).sum(1)
+        gt += int((gt0 >= 0).sum())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(predicted > 0, correct / predicted, np.nan)
+    recall = correct / gt if gt else np.full(len(t), np.nan)
+    return {"thresholds": t, "precision": precision, "recall": recall}
+
+
+# ------------------------------------------------------------------------------ relative pose
+@dataclass(frozen=True)
+class PoseConfig:
+    threshold_px: float = 1.0     # inlier threshold in pixels (converted with the mean focal)
+    confidence: float = 0.99999
+    max_iters: int = 10000
+    min_matches: int = 5
+
+
+def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
+    """K (3,3) float64 with positive focal lengths and last row (0,0,1), else ValueError."""
+    K = np.asarray(K, np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise ValueError(f"{name} must be a finite (3,3) matrix, got shape {K.shape}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+        raise ValueError(f"{name} is not an intrinsic matrix: {K.tolist()}")
+    return K
+
+
+def normalize_points(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N,2) -> normalized image coordinates (N,2) = K^-1 [u v 1]."""
+    p = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ np.linalg.inv(K).T
+    return p[:, :2] / p[:, 2:]
+
+
+def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                           cfg: PoseConfig = PoseConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """cam1_from_cam0 rotation R (3,3), unit translation t (3,) and inlier mask (N,) from
+    matched pixels pts0, pts1 (N,2): essential matrix with OpenCV USAC_MAGSAC on normalized
+    coordinates, then the cheirality check of recoverPose. None when fewer than
+    `min_matches` or no estimate."""
+    K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
+    pts0, pts1 = np.asarray(pts0, np.float64).reshape(-1, 2), np.asarray(pts1, np.float64).reshape(-1, 2)
+    if len(pts0) != len(pts1):
+        raise ValueError(f"pts0 ({len(pts0)}) and pts1 ({len(pts1)}) must be matched point lists")
+    if len(pts0) < cfg.min_matches:
+        return None
+    n0, n1 = normalize_points(pts0, K0), normalize_points(pts1, K1)
+    f = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    try:
+        E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.USAC_MAGSAC, prob=cfg.confidence,
+                                       threshold=cfg.threshold_px / f, maxIters=cfg.max_iters)
+    except cv2.error:
+        return None
+    if E is None or mask is None:
+        return None
+    best = None
+    for Ei in np.split(E, len(E) // 3):       # OpenCV may return several stacked solutions
+        n_in, R, t, m = cv2.recoverPose(Ei, n0, n1, np.eye(3), mask=mask.copy())
+        if best is None or n_in > best[0]:
+            best = (n_in, R, t[:, 0], m.ravel() > 0)
+    if best is None or best[0] == 0:
+        return None
+    return best[1], best[2], best[3]
+
+
+def translation_angle_deg(t_gt: np.ndarray, t_est: np.ndarray | None) -> float:
+    """Angle between translation directions, sign-agnostic (essential-matrix translations
+    have no sign): min(a, 180 - a); 180 for a failure or a zero ground truth."""
+    if t_est is None or not np.all(np.isfinite(t_est)):
+        return FAILED_DEG
+    n = np.linalg.norm(t_gt) * np.linalg.norm(t_est)
+    if n < 1e-12:
+        return FAILED_DEG
+    a = float(np.degrees(np.arccos(np.clip(np.dot(t_gt, t_est) / n, -1.0, 1.0))))
+    return min(a, 180.0 - a)
+
+
+# ------------------------------------------------------------------------------- aggregates
+def accuracy_at(errors: np.ndarray, threshold_deg: float) -> float:
+    """Acc@N (paper Table 1): percentage of pairs with error below N degrees."""
+    errors = np.asarray(errors, float)
+    return 100.0 * float(np.mean(errors < threshold_deg)) if len(errors) else float("nan")
+
+
+def pose_auc(errors: np.ndarray, threshold_deg: float) -> float:
+    """Area under the cumulative error curve up to `threshold_deg`, normalized to [0,1] and
+    reported in percent (SuperGlue's evaluation: trapezoidal integral through the points
+    (0,0), (e_k, k/n) of the sorted errors, closed at the threshold)."""
+    errors = np.sort(np.asarray(errors, float))
+    if len(errors) == 0:
+        return float("nan")
+    recall = np.r_[0.0, np.arange(1, len(errors) + 1) / len(errors)]
+    errors = np.r_[0.0, errors]
+    last = int(np.searchsorted(errors, threshold_deg))
+    r = np.r_[recall[:last], recall[last - 1]]
+    e = np.r_[errors[:last], threshold_deg]
+    return 100.0 * float(np.trapezoid(r, x=e) / threshold_deg)
+
+
+def bootstrap_ci(values: np.ndarray, statistic: Callable[[np.ndarray], float], n_boot: int = 1000,
+                 seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
+    """(statistic(values), low, high): percentile bootstrap over pairs (rows of `values`),
+    fixed seed so that tables are reproducible."""
+    values = np.asarray(values)
+    est = statistic(values)
+    if len(values) == 0:
+        return est, float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(values), size=(n_boot, len(values)))
+    stats = np.array([statistic(values[i]) for i in idx])
+    a = (1 - level) / 2
+    return float(est), float(np.nanquantile(stats, a)), float(np.nanquantile(stats, 1 - a))
+
+
+def paired_bootstrap_diff(values_a: np.ndarray, values_b: np.ndarray, statistic: Callable[[np.ndarray], float],
+                          n_boot: int = 1000, seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
+    """statistic(a) - statistic(b) with a 95% interval from resampling the SAME pairs for both
+    methods (paired bootstrap): the interval excludes 0 when the difference is resolved."""
+    a, b = np.asarray(values_a), np.asarray(values_b)
+    if a.shape != b.shape:
+        raise ValueError(f"paired bootstrap needs the same pairs: {a.shape} vs {b.shape}")
+    est = statistic(a) - statistic(b)
+    if len(a) == 0:
+        return est, float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(a), size=(n_boot, len(a)))
+    diffs = np.array([statistic(a[i]) - statistic(b[i]) for i in idx])
+    q = (1 - level) / 2
+    return float(est), float(np.nanquantile(diffs, q)), float(np.nanquantile(diffs, 1 - q))
+
+
+ACC_THRESHOLDS = (5.0, 10.0, 15.0)
+AUC_THRESHOLDS = (5.0, 10.0, 20.0)
+
+
+def pose_summary(errors: np.ndarray, n_boot: int = 1000, seed: int = 0) -> dict[str, tuple[float, float, float]]:
+    """Acc@5/10/15 and AUC@5/10/20 of per-pair errors (degrees), each (value, low, high)."""
+    out = {}
+    for t in ACC_THRESHOLDS:
+        out[f"Acc@{t:g}"] = bootstrap_ci(errors, lambda e, t=t: accuracy_at(e, t), n_boot, seed)
+    for t in AUC_THRESHOLDS:
+        out[f"AUC@{t:g}"] = bootstrap_ci(errors, lambda e, t=t: pose_auc(e, t), n_boot, seed)
+    return out
+
+
+def relative_pose_error(cam1_from_cam0_gt: np.ndarray, R_est: np.ndarray | None, t_est: np.ndarray | None
+                        ) -> tuple[float, float]:
+    """(rotation error, translation-direction error) in degrees; failures are 180."""
+    R_gt, t_gt = cam1_from_cam0_gt[:3, :3], cam1_from_cam0_gt[:3, 3]
+    return geometry.rotation_error_deg(R_gt, R_est), translation_angle_deg(t_gt, t_est)

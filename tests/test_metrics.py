@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+
+from lfm3d import geometry, metrics
+
+
+def test_precision_of_planted_outliers():
+    rng = np.random.default_rng(0)
+    n = 200
+    gt0 = rng.permutation(n)                 # every keypoint has a true match
+    gt0[:20] = -2                            # 20 ignored keypoints
+    matches0 = gt0.copy()
+    matches0[:20] = 5                        # predictions from ignored keypoints do not count
+    wrong = rng.choice(np.arange(20, n), 45, replace=False)   # 45 of 180 counted are wrong
+    matches0[wrong] = (gt0[wrong] + 1) % n
+    matches0[rng.choice(np.setdiff1d(np.arange(20, n), wrong), 15, replace=False)] = -1   # 15 not predicted
+    p, r = metrics.precision_recall(matches0, gt0)
+    assert p == pytest.approx((180 - 45 - 15) / (180 - 15))
+    assert r == pytest.approx((180 - 45 - 15) / 180)
+
+
+def test_pr_curve_sweeps_confidence():
+    gt0 = np.array([0, 1, 2, 3, -1, -1])
+    matches0 = np.array([0, 1, 3, 3, 4, -1])
+    scores = np.array([0.9, 0.6, 0.8, 0.2, 0.5, 0.0])
+    c = metrics.pr_curve([(matches0, scores, gt0)], thresholds=[0.0, 0.55, 0.85, 0.95])
+    # t=0: 5 predicted (3 correct) ; t=.55: 0,1,2 (2 correct) ; t=.85: 0 ; t=.95: none
+    np.testing.assert_allclose(c["precision"], [3 / 5, 2 / 3, 1.0, np.nan])
+    np.testing.assert_allclose(c["recall"], [3 / 4, 2 / 4, 1 / 4, 0.0])
+
+
+def test_auc_on_hand_computed_errors():
+    # sorted errors 1, 3, 10 -> curve (0,0),(1,1/3),(3,2/3) closed at t=5 with 2/3:
+    # area = 1/6 + 1 + 4/3 = 2.5, over 5 -> 50 %
+    assert metrics.pose_auc([10.0, 1.0, 3.0], 5.0) == pytest.approx(50.0)
+    assert metrics.pose_auc([0.0, 0.0], 20.0) == pytest.approx(100.0)
+    assert metrics.pose_auc([180.0], 5.0) == 0.0
+    assert metrics.accuracy_at([1.0, 3.0, 10.0, 180.0], 5.0) == 50.0
+
+
+def test_bootstrap_intervals_contain_the_estimate_and_shrink():
+    rng = np.random.default_rng(1)
+    small, large = rng.uniform(0, 30, 30), rng.uniform(0, 30, 3000)
+    v, lo, hi = metrics.bootstrap_ci(small, lambda e: metrics.accuracy_at(e, 10), n_boot=500)
+    assert lo <= v <= hi
+    _, lo2, hi2 = metrics.bootstrap_ci(large, lambda e: metrics.accuracy_at(e, 10), n_boot=500)
+    assert hi2 - lo2 < hi - lo
+    assert metrics.bootstrap_ci(small, np.mean, seed=3) == metrics.bootstrap_ci(small, np.mean, seed=3)
+
+
+def test_paired_bootstrap_resolves_a_consistent_small_difference():
+    rng = np.random.default_rng(2)
+    base = rng.uniform(0, 40, 300)
+    better = np.maximum(base - 1.0, 0)       # every pair 1 deg better: a small paired gain
+    d, lo, hi = metrics.paired_bootstrap_diff(better, base, np.mean, n_boot=500)
+    assert d == pytest.approx(-np.mean(base - better))
+    assert hi < 0, "paired resampling resolves the consistent difference"
+    _, ulo, uhi = metrics.bootstrap_ci(better, np.mean, n_boot=500)
+    assert (uhi - ulo) > 5 * (hi - lo)
+    with pytest.raises(ValueError, match="same pairs"):
+        metrics.paired_bootstrap_diff(base[:10], base[:11], np.mean)
+
+
+def synthetic_scene(rng, n=80, angle=40.0):
+    X = rng.uniform(-0.2, 0.2, (n, 3))
+    K = geometry.intrinsics(300.0, 310.0, 128.0, 120.0)
+    eyes = [np.array([0.8, 0.0, 0.2]), 0.8 * np.array([np.cos(np.radians(angle)), np.sin(np.radians(angle)), 0.25])]
+    cams = [geometry.look_at(e, np.zeros(3), np.array([0, 0, 1.0])) for e in eyes]
+    uv = [geometry.project(K, c, X)[0] for c in cams]
+    return K, cams, uv
+
+
+def test_relative_pose_from_exact_and_contaminated_matches():
+    rng = np.random.default_rng(3)
+    K, cams, (uv0, uv1) = synthetic_scene(rng)
+    T = geometry.relative_pose(*cams)
+    R, t, inl = metrics.estimate_relative_pose(uv0, uv1, K, K)
+    rot, tra = metrics.relative_pose_error(T, R, t)
+    assert rot < 0.05 and tra < 0.5
+    uv1_bad = uv1.copy()
+    uv1_bad[:20] = rng.uniform(0, 256, (20, 2))              # 25 % outliers
+    R, t, inl = metrics.estimate_relative_pose(uv0, uv1_bad, K, K)
+    assert metrics.relative_pose_error(T, R, t)[0] < 0.5
+    assert inl[20:].mean() > 0.9 and inl[:20].mean() < 0.3
+
+
+def test_pose_failures_and_bad_intrinsics():
+    rng = np.random.default_rng(4)
+    K, cams, (uv0, uv1) = synthetic_scene(rng, n=4)
+    assert metrics.estimate_relative_pose(uv0, uv1, K, K) is None            # < 5 matches
+    assert metrics.relative_pose_error(np.eye(4), None, None) == (180.0, 180.0)
+    with pytest.raises(ValueError, match="K1"):
+        metrics.estimate_relative_pose(uv0, uv1, K, K[:2])
+    with pytest.raises(ValueError, match="not an intrinsic"):
+        metrics.estimate_relative_pose(uv0, uv1, np.diag([-1.0, 1.0, 1.0]), K)
+    with pytest.raises(ValueError, match="matched point lists"):
+        metrics.estimate_relative_pose(uv0, uv1[:3], K, K)
