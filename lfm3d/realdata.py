@@ -1,0 +1,178 @@
+"""Real image pairs: the Middlebury templeSparseRing views shipped in `data/templeSparseRing/`
+(Seitz, Curless, Diebel, Scharstein, Szeliski 2006) and a generic pairs file for a user's own
+data (Objectron, ScanNet-style exports).
+
+Real pairs are pair dicts like the rendered ones but without depth or NOCS: `rgb0/1`, `K0/1`,
+`cam_from_world0/1`, `mask0/1` (None when unknown), `angle`, `name`.
+
+Pairs file (JSON): a list of objects, paths relative to the file's folder,
+    {"image0": "a.png", "image1": "b.png",
+     "K0": [[fx,0,cx],[0,fy,cy],[0,0,1]], "K1": [...],
+     "R_1_0": 3x3 rotation cam1_from_cam0, "t_1_0": [tx,ty,tz] (any scale),
+     "mask0": "a_mask.png", "mask1": "b_mask.png"}      # masks optional (non-zero = object)
+or a CSV with columns image0,image1,K0,K1,R_1_0,t_1_0[,mask0,mask1], the matrices as 9 / 3
+space-separated numbers, row-major.
+"""
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import geometry
+from .metrics import check_intrinsics
+from .scales import REPO_ROOT
+
+TEMPLE_DIR = REPO_ROOT / "data" / "templeSparseRing"
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """(H,W,3) uint8 RGB, or FileNotFoundError naming the file."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_mask(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise FileNotFoundError(f"cannot read mask {path}")
+    if m.shape != shape:
+        raise ValueError(f"mask {path} is {m.shape}, its image is {shape}")
+    return m > 0
+
+
+def brightness_mask(rgb: np.ndarray, threshold: int = 60, open_px: int = 5) -> np.ndarray:
+    """Object mask of a bright object on a dark background: grey > threshold, a morphological
+    opening, then the largest connected component (H,W) bool."""
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    m = (gray > threshold).astype(np.uint8)
+    m = cv2.morphologyEx(m, cv2.MORPH_OPEN, np.ones((open_px, open_px), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m)
+    if n <= 1:
+        return np.zeros(m.shape, bool)
+    return labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+@dataclass(frozen=True)
+class View:
+    name: str
+    path: Path
+    K: np.ndarray
+    cam_from_world: np.ndarray
+
+
+def load_temple_views(folder: str | Path = TEMPLE_DIR) -> list[View]:
+    """Views of a Middlebury `*_par.txt` (first line: count; then `name k11..k33 r11..r33 t1 t2 t3`,
+    P = K [R | t]), sorted by name."""
+    folder = Path(folder)
+    pars = sorted(folder.glob("*_par.txt"))
+    if not pars:
+        raise FileNotFoundError(f"no *_par.txt camera file in {folder}")
+    lines = pars[0].read_text().split("\n")
+    views = []
+    for k, line in enumerate(lines[1:], start=2):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 22:
+            raise ValueError(f"{pars[0]}:{k}: expected a name and 21 numbers, got {len(parts)} fields")
+        v = np.array(parts[1:], np.float64)
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = v[9:18].reshape(3, 3), v[18:21]
+        views.append(View(parts[0], folder / parts[0], check_intrinsics(v[:9].reshape(3, 3), f"{parts[0]} K"), T))
+    if len(views) != int(lines[0].split()[0]):
+        raise ValueError(f"{pars[0]} announces {lines[0].split()[0]} views, holds {len(views)}")
+    return sorted(views, key=lambda w: w.name)
+
+
+def view_pairs_in_band(views: list[View], band: tuple[float, float]) -> list[tuple[int, int, float]]:
+    """(i, j, angle) for i < j whose optical axes make an angle in [low, high) degrees."""
+    out = []
+    for i, j in itertools.combinations(range(len(views)), 2):
+        a = geometry.optical_axis_angle(views[i].cam_from_world, views[j].cam_from_world)
+        if band[0] <= a < band[1]:
+            out.append((i, j, a))
+    return out
+
+
+def temple_pairs(band: tuple[float, float], folder: str | Path = TEMPLE_DIR, mask_threshold: int = 60
+                 ) -> list[dict]:
+    """Real pair dicts of the temple views whose optical-axis angle lies in `band`, each with a
+    brightness mask (the background cloth otherwise draws matches)."""
+    views = load_temple_views(folder)
+    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def load(i):
+        if i not in cache:
+            rgb = read_rgb(views[i].path)
+            cache[i] = (rgb, brightness_mask(rgb, mask_threshold))
+        return cache[i]
+
+    pairs = []
+    for i, j, angle in view_pairs_in_band(views, band):
+        (rgb0, m0), (rgb1, m1) = load(i), load(j)
+        pairs.append({"rgb0": rgb0, "rgb1": rgb1, "mask0": m0, "mask1": m1,
+                      "K0": views[i].K, "K1": views[j].K,
+                      "cam_from_world0": views[i].cam_from_world, "cam_from_world1": views[j].cam_from_world,
+                      "angle": angle, "name": f"{Path(views[i].name).stem}-{Path(views[j].name).stem}",
+                      "category": "temple", "instance": 0})
+    return pairs
+
+
+# ------------------------------------------------------------------------------- pairs file
+def _matrix(value, shape, where: str) -> np.ndarray:
+    a = np.array(value.split() if isinstance(value, str) else value, np.float64)
+    if a.size != int(np.prod(shape)):
+        raise ValueError(f"{where}: expected {int(np.prod(shape))} numbers, got {a.size}")
+    return a.reshape(shape)
+
+
+def check_principal_point(K: np.ndarray, shape: tuple[int, int], where: str) -> None:
+    """Intrinsics that belong to another image size (principal point outside the image) are
+    an error naming the entry."""
+    h, w = shape
+    if not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
+        raise ValueError(f"{where}: principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is outside the "
+                         f"{w}x{h} image: intrinsics for another image size?")
+
+
+def load_pairs_file(path: str | Path) -> list[dict]:
+    """Real pair dicts from a JSON or CSV pairs file (format in the module docstring). View 0 is
+    the world frame: cam_from_world0 = I, cam_from_world1 = [R_1_0 | t_1_0]."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"no such pairs file: {path}")
+    if path.suffix.lower() == ".csv":
+        with open(path, newline="") as f:
+            entries = list(csv.DictReader(f))
+    else:
+        entries = json.loads(path.read_text())
+    pairs = []
+    for k, e in enumerate(entries):
+        where = f"{path} entry {k}"
+        missing = [f for f in ("image0", "image1", "K0", "K1", "R_1_0", "t_1_0") if not e.get(f)]
+        if missing:
+            raise ValueError(f"{where}: missing fields {missing}")
+        rgb = [read_rgb(path.parent / e[f"image{i}"]) for i in (0, 1)]
+        K = [check_intrinsics(_matrix(e[f"K{i}"], (3, 3), f"{where} K{i}"), f"{where} K{i}") for i in (0, 1)]
+        for i in (0, 1):
+            check_principal_point(K[i], rgb[i].shape[:2], f"{where} K{i}")
+        R = _matrix(e["R_1_0"], (3, 3), f"{where} R_1_0")
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+            raise ValueError(f"{where}: R_1_0 is not a rotation")
+        T1 = np.eye(4)
+        T1[:3, :3], T1[:3, 3] = R, _matrix(e["t_1_0"], (3,), f"{where} t_1_0")
+        masks = [read_mask(path.parent / e[f"mask{i}"], rgb[i].shape[:2]) if e.get(f"mask{i}") else None
+                 for i in (0, 1)]
+        pairs.append({"rgb0": rgb[0], "rgb1": rgb[1], "mask0": masks[0], "mask1": masks[1],
+                      "K0": K[0], "K1": K[1], "cam_from_world0": np.eye(4), "cam_from_world1": T1,
+                      "angle": geometry.optical_axis_angle(np.eye(4), T1),
+                      "name": e.get("name", f"{Path(e['image0']).stem}-{Path(e['image1']).stem}")})
+    return pairs
