@@ -30,6 +30,9 @@ class DataScale:
 class FeatureScale:
     max_keypoints: int = 512
     extractor: str = "aliked"
+    real_max_keypoints: int = 1024   # real photographs (temple, pairs files)
+    real_image_scale: float = 1.0    # resize factor applied to real photographs
+    real_pairs_per_band: int = 0     # at most this many temple pairs per angle band (0: all)
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,8 @@ SCALES: dict[str, Scale] = {
         name="smoke",
         data=DataScale(image_size=128, train_instances=2, test_instances=1, train_pairs=8,
                        test_pairs=4, pairs_per_shard=4, homography_pairs=8),
-        features=FeatureScale(max_keypoints=128, extractor="sift"),
+        features=FeatureScale(max_keypoints=128, extractor="sift", real_max_keypoints=256,
+                              real_image_scale=0.5, real_pairs_per_band=2),
         matcher=MatcherScale(dim=32, layers=1, heads=2),
         train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2),
         signals=SignalScale(nocs_width=4, depth_width=4, train_views=8, steps=3, batch_size=2,
