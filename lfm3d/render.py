@@ -9,12 +9,14 @@ Cameras are OpenCV (see `lfm3d.geometry`): x right, y down, z forward, `cam_from
   it measures pixels from the image's top-left *corner*; OpenCV measures from the top-left
   pixel's *centre*, so pyrender gets cx + 0.5 and cy + 0.5.
 
-Depth comes from pyrender's float32 depth buffer (linear z in metres, 0 where no object); the
-mask is `depth > 0`; NOCS is computed per pixel in float64 from that depth (unproject, then
+Depth comes from pyrender's float32 depth buffer (linear z in metres, 0 where no object),
+rendered without multisampling so that it is the depth at each pixel's centre; the mask is
+`depth > 0`; NOCS is computed per pixel in float64 from that depth (unproject, then
 `obj.nocs_from_world`), which is exact up to the depth buffer's precision (far below a pixel)
-and cheaper than a second render pass. Colour is rendered over a transparent background and
-composited with the requested background (plain colour or an image) using the anti-aliased
-alpha, so the object's edges blend naturally while the mask stays exact.
+and cheaper than a second render pass. Rendering is single-sample (see
+`Renderer._single_sample_framebuffer`), so colour, depth, mask and NOCS all describe the pixel
+centre; colour is rendered over a transparent background and composited with the requested
+background (plain colour or an image) through its alpha, which then equals the mask.
 """
 from __future__ import annotations
 
@@ -172,6 +174,9 @@ def random_background(rng: np.random.Generator, width: int, height: int,
     return np.broadcast_to(colour, (height, width, 3)).copy()
 
 
+_OPEN = 0  # open Renderers in this process (their EGL contexts share one display)
+
+
 def _gl_pose_from_cv(cam_from_world: np.ndarray) -> np.ndarray:
     """world_from_glcam (4,4) for pyrender from an OpenCV cam_from_world."""
     return geometry.invert(cam_from_world) @ geometry.GL_FROM_CV
@@ -199,6 +204,9 @@ class Renderer:
         self._light_node = self._scene.add(self._light, pose=np.eye(4))
         self._object: ObjectMesh | None = None
         self._mesh_nodes: list = []
+        self._framebuffer_key = None
+        global _OPEN
+        _OPEN += 1
         self._sphere = (np.zeros(3), 1.0)
 
     def __enter__(self) -> "Renderer":
@@ -208,9 +216,50 @@ class Renderer:
         self.close()
 
     def close(self) -> None:
-        if self._offscreen is not None:
+        """Free the OpenGL context. pyrender's `delete` also terminates the EGL display, which
+        every context of the process shares, so while other Renderers are open only this
+        renderer's resources and context are freed."""
+        global _OPEN
+        if self._scene is None:
+            return
+        _OPEN -= 1
+        self._scene = None
+        if self._offscreen is None:
+            return
+        platform = self._offscreen._platform
+        if _OPEN > 0 and hasattr(platform, "_egl_context"):
+            from OpenGL.EGL import eglDestroyContext
+
+            platform.make_current()
+            self._offscreen._renderer.delete()
+            platform.make_uncurrent()
+            eglDestroyContext(platform._egl_display, platform._egl_context)
+            platform._egl_context = platform._egl_display = None  # so its __del__ terminates nothing
+        else:
             self._offscreen.delete()
-            self._offscreen = None
+        self._offscreen = None
+
+    def _single_sample_framebuffer(self) -> bool:
+        """pyrender renders into a framebuffer with 4x multisampling (hard-coded) and resolves
+        it for reading; a multisampled depth buffer resolves to one off-centre sample, so depth
+        (and NOCS, mask) would be taken up to 0.4 px away from the pixel centres. Re-allocate
+        its multisampled buffers with a single sample: every value is then the pixel centre's
+        (colour is not anti-aliased, and exactly covers the mask) and the resolve is a copy.
+        Returns True when it did (a new framebuffer appeared)."""
+        from OpenGL import GL
+
+        r = self._offscreen._renderer
+        key = (r._main_cb_ms, r._main_db_ms, r._main_fb_dims)
+        if key == self._framebuffer_key:
+            return False
+        width, height = r._main_fb_dims
+        self._offscreen._platform.make_current()
+        for buffer, fmt in ((r._main_cb_ms, GL.GL_RGBA), (r._main_db_ms, GL.GL_DEPTH_COMPONENT24)):
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, buffer)
+            GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, 0, fmt, width, height)
+        self._offscreen._platform.make_uncurrent()
+        self._framebuffer_key = key
+        return True
 
     def _set_object(self, obj: ObjectMesh) -> None:
         if obj is self._object:
@@ -266,6 +315,8 @@ class Renderer:
 
         flags = pyrender.RenderFlags.RGBA | pyrender.RenderFlags.SKIP_CULL_FACES
         rgba, depth = self._offscreen.render(self._scene, flags=flags)
+        if self._single_sample_framebuffer():  # a new framebuffer: render again into it
+            rgba, depth = self._offscreen.render(self._scene, flags=flags)
         rgba = rgba[:H, :W]
         depth = np.ascontiguousarray(depth[:H, :W], dtype=np.float32)
         mask = depth > 0
@@ -286,16 +337,19 @@ def nocs_from_depth(obj: ObjectMesh, K: np.ndarray, cam_from_world: np.ndarray, 
 
 
 def _composite(rgba: np.ndarray, background, width: int, height: int) -> np.ndarray:
-    """rgb (H,W,3) uint8 = premultiplied colour + (1 - alpha) * background."""
+    """rgb (H,W,3) uint8: the rendered colour where it covers the pixel (alpha > 0; rendering
+    is single-sample, so coverage is the mask), the background elsewhere."""
+    rgb = np.array(rgba[..., :3])  # a writable copy
     if background is None:
-        return np.ascontiguousarray(rgba[..., :3])
+        return rgb
+    empty = rgba[..., 3] == 0
     bg = np.asarray(background)
     if bg.ndim == 1:
-        bg = np.broadcast_to(bg.astype(np.uint8), (height, width, 3))
-    elif bg.shape[:2] != (height, width):
+        rgb[empty] = bg.astype(np.uint8)[:3]
+        return rgb
+    if bg.shape[:2] != (height, width):
         import cv2
 
         bg = cv2.resize(np.ascontiguousarray(bg[..., :3]), (width, height), interpolation=cv2.INTER_AREA)
-    alpha = rgba[..., 3:4].astype(np.float32) / 255.0
-    out = rgba[..., :3].astype(np.float32) + (1.0 - alpha) * bg[..., :3].astype(np.float32)
-    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+    rgb[empty] = bg[..., :3][empty]
+    return rgb
