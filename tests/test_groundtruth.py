@@ -123,3 +123,30 @@ def test_homography_labels_recover_the_planted_matches():
     np.testing.assert_array_equal(gt0, expected)
     np.testing.assert_array_equal(gt1[gt0[gt0 >= 0]], np.flatnonzero(gt0 >= 0))
     assert (gt0 == -1).sum() == (~inside).sum() > 0
+
+
+def test_rendered_pair_labels_agree_with_an_independent_check():
+    """On a rendered pair, every ground-truth match (a) reprojects within 3 px when recomputed
+    with the full-resolution depth unprojection, and (b) has agreeing rendered NOCS values (a
+    signal the labelling never reads)."""
+    from lfm3d import data, features, shapes
+    from lfm3d.render import Renderer
+
+    rng = np.random.default_rng(5)
+    with Renderer() as renderer:
+        pair = data.sample_pair(shapes.make_object("shoe", 0), rng, (15.0, 30.0), renderer, image_size=192)
+    f0 = features.extract(pair["rgb0"], pair["mask0"], "aliked", 300)
+    f1 = features.extract(pair["rgb1"], pair["mask1"], "aliked", 300)
+    gt0, gt1 = groundtruth.match_labels(f0["keypoints"], f1["keypoints"], pair)
+    i = np.flatnonzero(gt0 >= 0)
+    assert len(i) >= 10
+    X0 = geometry.unproject_depth(pair["K0"], pair["cam_from_world0"], pair["depth0"])
+    px = np.rint(f0["keypoints"][i]).astype(int)
+    uv, _ = geometry.project(pair["K1"], pair["cam_from_world1"], X0[px[:, 1], px[:, 0]])
+    err = np.linalg.norm(uv - f1["keypoints"][gt0[i]], axis=1)
+    assert np.all(err < 3.0 + 1.5), "within the 3 px threshold (+ the rounding of a pixel look-up)"
+    n0 = pair["nocs0"][px[:, 1], px[:, 0]]
+    px1 = np.rint(f1["keypoints"][gt0[i]]).astype(int)
+    n1 = pair["nocs1"][px1[:, 1], px1[:, 0]]
+    assert np.nanmedian(np.linalg.norm(n0 - n1, axis=1)) < 0.03
+    np.testing.assert_array_equal(gt1[gt0[i]], i)
