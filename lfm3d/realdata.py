@@ -122,8 +122,27 @@ def temple_pairs(band: tuple[float, float], folder: str | Path = TEMPLE_DIR, mas
                       "K0": views[i].K, "K1": views[j].K,
                       "cam_from_world0": views[i].cam_from_world, "cam_from_world1": views[j].cam_from_world,
                       "angle": angle, "name": f"{Path(views[i].name).stem}-{Path(views[j].name).stem}",
+                      "view0": views[i].name, "view1": views[j].name,   # lets evaluation reuse features
                       "category": "temple", "instance": 0})
     return pairs
+
+
+def resize_pair(pair: dict, factor: float) -> dict:
+    """The pair with both images (and masks) resized by `factor` and intrinsics to match
+    (pixel centres at integers: u' = factor (u + 0.5) - 0.5)."""
+    if factor == 1.0:
+        return pair
+    out = dict(pair)
+    S = np.array([[factor, 0, 0.5 * factor - 0.5], [0, factor, 0.5 * factor - 0.5], [0, 0, 1]])
+    for i in (0, 1):
+        rgb = pair[f"rgb{i}"]
+        size = (max(1, round(rgb.shape[1] * factor)), max(1, round(rgb.shape[0] * factor)))
+        out[f"rgb{i}"] = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)
+        if pair.get(f"mask{i}") is not None:
+            out[f"mask{i}"] = cv2.resize(pair[f"mask{i}"].astype(np.uint8), size,
+                                         interpolation=cv2.INTER_NEAREST) > 0
+        out[f"K{i}"] = S @ pair[f"K{i}"]
+    return out
 
 
 # ------------------------------------------------------------------------------- pairs file

@@ -95,3 +95,36 @@ def test_pose_failures_and_bad_intrinsics():
         metrics.estimate_relative_pose(uv0, uv1, np.diag([-1.0, 1.0, 1.0]), K)
     with pytest.raises(ValueError, match="matched point lists"):
         metrics.estimate_relative_pose(uv0, uv1[:3], K, K)
+
+
+def test_evaluate_pipeline_on_planted_matches(tmp_path):
+    """A callable matcher returning the planted correspondences: ~0 rotation error; a matcher
+    returning nothing: a 180 deg failure; tables computed from the records."""
+    from lfm3d import evaluate
+
+    rng = np.random.default_rng(5)
+    K, cams, (uv0, uv1) = synthetic_scene(rng)
+    pair = {"rgb0": np.zeros((240, 256, 3), np.uint8), "rgb1": np.zeros((240, 256, 3), np.uint8),
+            "K0": K, "K1": K, "cam_from_world0": cams[0], "cam_from_world1": cams[1], "name": "planted"}
+    perm = rng.permutation(len(uv1))
+    feats = ({"keypoints": uv0.astype(np.float32)}, {"keypoints": uv1[perm].astype(np.float32)})
+    planted = evaluate.Method("planted", "none", lambda p, f0, f1: (np.argsort(perm), np.ones(len(perm))))
+    empty = evaluate.Method("empty", "none", lambda p, f0, f1: (np.full(len(perm), -1), np.zeros(len(perm))))
+    labels = (np.argsort(perm), perm)
+    good = evaluate.evaluate_pair(pair, planted, feats, labels)
+    bad = evaluate.evaluate_pair(pair, empty, feats, labels)
+    assert good["rot_err"] < 0.05 and good["precision"] == 1.0 and good["recall"] == 1.0
+    assert bad["rot_err"] == 180.0 and bad["n_matches"] == 0 and bad["recall"] == 0.0
+
+    records = []
+    for k, err in enumerate([1.0, 3.0, 10.0, 180.0]):
+        records.append({**good, "pair": k, "method": "A", "rot_err": err})
+        records.append({**good, "pair": k, "method": "B", "rot_err": err + 6.0})
+    rows = {r["method"]: r for r in evaluate.summarize(records, n_boot=200)}
+    assert rows["A"]["Acc@5"] == 50.0 and rows["B"]["Acc@5"] == 0.0 and rows["B"]["Acc@10"] == 50.0
+    assert rows["A"]["AUC@5"] == pytest.approx(metrics.pose_auc([1, 3, 10, 180], 5))
+    (diff,) = evaluate.paired_differences(records, "A", "Acc@5", n_boot=200)
+    assert diff["method"] == "B" and diff["difference"] == -50.0
+    evaluate.write_results({"planted": records}, tmp_path, "t", "planted", reference="A", n_boot=100)
+    md = (tmp_path / "t.md").read_text()
+    assert "| A | 4 | 50.0 [" in md and (tmp_path / "t.csv").exists() and (tmp_path / "t_pairs.csv").exists()

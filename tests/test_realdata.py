@@ -116,3 +116,14 @@ def test_bad_camera_file(tmp_path):
         realdata.load_temple_views(tmp_path)
     with pytest.raises(FileNotFoundError):
         realdata.load_temple_views(tmp_path / "nothing")
+
+
+def test_resize_pair_scales_images_and_intrinsics_together():
+    (pair,) = realdata.temple_pairs((22.0, 23.0))[:1]
+    small = realdata.resize_pair(pair, 0.5)
+    assert small["rgb0"].shape == (240, 320, 3) and small["mask1"].shape == (240, 320)
+    X = BOX.mean(0)[None]
+    (u, v), = geometry.project(pair["K0"], pair["cam_from_world0"], X)[0]
+    (us, vs), = geometry.project(small["K0"], small["cam_from_world0"], X)[0]
+    assert (us, vs) == pytest.approx((0.5 * (u + 0.5) - 0.5, 0.5 * (v + 0.5) - 0.5))
+    assert realdata.resize_pair(pair, 1.0) is pair
