@@ -8,11 +8,13 @@ x = object front, y = object left, z = up, bounding-box centre at the origin, lo
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import trimesh
+from PIL import Image
 
-from lfm3d.textures import keyboard_texture, make_texture, stable_seed, textured
+from lfm3d.textures import keyboard_texture, make_texture, paste_in_tile, stable_seed, textured
 
 EXTENT = 0.30  # metres, longest bounding-box side of every object
 
@@ -182,8 +184,16 @@ def _surface_height(mesh: trimesh.Trimesh, xy: np.ndarray, k: int = 6) -> np.nda
 
 
 # ---------------------------------------------------------------- categories
-# Each builder takes an rng and returns [(mesh in the canonical frame, texture image,
-# UV mapping)], one entry per textured part; make_object normalizes and textures them.
+# Each builder takes an rng and returns [(mesh in the canonical frame, texture image, UV
+# mapping "box" or "cylinder")], one entry per textured part (parts sharing a texture are
+# merged); make_object normalizes the meshes and attaches UVs and textures.
+
+LARGE_TEXTURE = (480, 320)  # (width, height) of a main part's texture (3:2 for box_uv)
+SMALL_TEXTURE = (240, 160)  # small parts
+
+
+def _tex(rng: np.random.Generator, style: str, small: bool = False, colour=None):
+    return make_texture(rng, *(SMALL_TEXTURE if small else LARGE_TEXTURE), style=style, colour=colour)
 
 
 def _shoe(rng: np.random.Generator):
@@ -204,7 +214,7 @@ def _shoe(rng: np.random.Generator):
     half_w = 0.5 * width * (0.72 + 0.28 * _smoothstep(0.1, 0.7, xn) - 0.25 * _smoothstep(0.85, 1.0, xn) ** 2)
     y = half_w * np.sign(su) * np.abs(su) ** 0.85
     y -= (su > 0) * width * rng.uniform(0.0, 0.08) * np.exp(-(((xn - 0.45) / 0.12) ** 2))  # arch, inner side
-    z_bottom = toe_spring * _smoothstep(0.75, 1.0, xn) ** 2 + heel_h * 0.15 * (1 - _smoothstep(0.2, 0.3, xn))
+    z_bottom = toe_spring * _smoothstep(0.75, 1.0, xn) ** 2
     z_sole = z_bottom + sole_t + heel_h * (1 - _smoothstep(0.25, 0.5, xn))
     flare = rng.uniform(1.02, 1.07)
     sole = loft([np.column_stack([x * flare, y * flare, z_bottom]), np.column_stack([x * flare, y * flare, z_sole])])
@@ -217,7 +227,7 @@ def _shoe(rng: np.random.Generator):
         ring_xy = centre + (np.column_stack([x, y]) - centre) * (1 - shrink)
         rings.append(np.column_stack([ring_xy, z_sole + height * np.sin(a)]))
     upper = loft(rings)
-    parts = [(upper, "fabric", "box"), (sole, "rubber", "box")]
+    parts = [(upper, _tex(rng, "fabric"), "box"), (sole, _tex(rng, "rubber"), "box")]
     # the foot opening with a rim, near the heel on top of the upper
     open_x = -0.5 * length + rng.uniform(0.17, 0.24) * length
     open_a, open_b = rng.uniform(0.13, 0.17) * length, 0.3 * width
@@ -230,7 +240,7 @@ def _shoe(rng: np.random.Generator):
         ring_xy = np.column_stack([open_x + s * open_a * np.cos(theta), s * open_b * np.sin(theta)])
         lid.append(np.column_stack([ring_xy, _surface_height(upper, ring_xy).max() + 0.003 + 0 * theta]))
     opening = loft(lid)
-    parts.append((opening, "rubber", "box"))
+    parts.append((opening, _tex(rng, "rubber", small=True), "box"))
     extras = []
     if rng.random() < 0.7:
         path = np.column_stack([rim_xy, rim_z])
@@ -245,14 +255,250 @@ def _shoe(rng: np.random.Generator):
         zt = float(_surface_height(upper, np.array([[-0.5 * length + 0.01, 0.0]]))[0])
         extras.append(box([0.008, 0.03, 0.035], [-0.5 * length + 0.006, 0, zt - 0.005]))
     if extras:
-        parts.append((merge(extras), "print", "box"))
+        parts.append((merge(extras), _tex(rng, "print", small=True), "box"))
     return parts
 
 
-_BUILDERS = {"shoe": _shoe}
+def _camera(rng: np.random.Generator):
+    """A camera: lens along +x, standing on z = 0, grip at -y (the photographer's right hand).
+    Kinds compact / mirrorless / DSLR vary body size, lens radius and length (1-3 barrel
+    segments), grip, viewfinder hump, flash window, buttons and rear screen."""
+    kind = rng.choice(["compact", "mirrorless", "dslr"])
+    d, w, h, lens_r, lens_len = {
+        "compact": (rng.uniform(0.025, 0.04), rng.uniform(0.095, 0.12), rng.uniform(0.055, 0.07), rng.uniform(0.33, 0.42), rng.uniform(0.015, 0.04)),
+        "mirrorless": (rng.uniform(0.035, 0.05), rng.uniform(0.11, 0.13), rng.uniform(0.065, 0.08), rng.uniform(0.38, 0.46), rng.uniform(0.03, 0.08)),
+        "dslr": (rng.uniform(0.06, 0.08), rng.uniform(0.13, 0.15), rng.uniform(0.09, 0.11), rng.uniform(0.32, 0.4), rng.uniform(0.05, 0.12)),
+    }[kind]
+    lens_z = h / 2 + rng.uniform(-0.05, 0.05) * h
+    max_lens_r = min(lens_z, h - lens_z) - 0.03 * h  # the lens never reaches below the body
+    lens_r = min(lens_r * h, max_lens_r)
+    lens_len = min(lens_len, 1.5 * d)  # longer lenses would tip the camera over
+    body = [rounded_box([d, w, h], min(0.008, rng.uniform(0.1, 0.2) * min(d, h)), centre=(0, 0, h / 2))]
+    lens_y = rng.uniform(-0.05, 0.2) * w if kind == "compact" else rng.uniform(0.0, 0.08) * w
+    x0 = d / 2 - 0.002
+    barrel = []
+    segments = int(rng.integers(1, 4))
+    lengths = rng.dirichlet(np.ones(segments)) * lens_len
+    radius = lens_r
+    for seg_len in lengths:
+        barrel.append(cylinder(radius, seg_len + 0.002, centre=(x0 + seg_len / 2, lens_y, lens_z), axis="x", sections=28))
+        x0 += seg_len
+        radius = min(radius * rng.uniform(0.85, 1.08), max_lens_r)
+    glass = [cylinder(0.8 * min(radius, lens_r), 0.003, centre=(x0, lens_y, lens_z), axis="x", sections=28)]
+    glass.append(box([0.003, 0.55 * w, 0.6 * h], (-d / 2 - 0.001, 0.1 * w, 0.5 * h)))  # rear screen
+    if kind != "compact" and rng.random() < 0.85:  # grip, shorter than the lens
+        grip_d = min(0.6 * lens_len, rng.uniform(0.012, 0.03))
+        grip_w = rng.uniform(0.18, 0.26) * w
+        barrel.append(rounded_box([grip_d + 0.004, grip_w, 0.92 * h], 0.008, centre=(d / 2 + grip_d / 2 - 0.002, -w / 2 + grip_w / 2 + 0.003, 0.46 * h)))
+    if kind == "dslr" or (kind == "mirrorless" and rng.random() < 0.6):  # viewfinder hump
+        hump_h = rng.uniform(0.15, 0.3) * h
+        hw, hd = rng.uniform(0.25, 0.4) * w, 0.8 * d
+        rings = []
+        for z, s in ((h - 0.004, 1.0), (h + hump_h, rng.uniform(0.5, 0.8))):
+            ring = rounded_rect(s * hd / 2, s * hw / 2, 0.004)
+            rings.append(np.column_stack([ring + [0, lens_y], np.full(len(ring), z)]))
+        body.append(loft(rings))
+    if kind == "compact" or rng.random() < 0.3:  # flash window on the front
+        body.append(box([0.004, rng.uniform(0.12, 0.2) * w, rng.uniform(0.1, 0.16) * h], (d / 2 + 0.001, rng.choice([-0.3, 0.32]) * w, 0.82 * h)))
+    body.append(cylinder(rng.uniform(0.004, 0.007), 0.008, centre=(0.15 * d, -0.33 * w, h + 0.003)))  # shutter
+    if rng.random() < 0.7:  # mode dial
+        body.append(cylinder(rng.uniform(0.008, 0.013), 0.008, centre=(-0.1 * d, 0.33 * w, h + 0.003), sections=20))
+    body_style = "metal" if kind == "compact" and rng.random() < 0.6 else "rubber"
+    return [
+        (merge(body), _tex(rng, body_style), "box"),
+        (merge(barrel), _tex(rng, "rubber"), "box"),
+        (merge(glass), _tex(rng, "screen", small=True), "box"),
+    ]
 
-# texture size (width, height) per part role: main parts larger, small parts smaller
-TEXTURE_SIZE = (384, 256)
+
+def _mug(rng: np.random.Generator):
+    """A mug: axis z, standing on z = 0, handle at +y. Varies radius, height, taper, bulge,
+    wall thickness, handle shape (round / squarish / ear) and cross-section."""
+    radius, height = rng.uniform(0.035, 0.05), rng.uniform(0.08, 0.12)
+    bottom_r = radius * rng.uniform(0.75, 1.0)
+    bulge = rng.uniform(-0.1, 0.15) * radius
+    wall, floor = rng.uniform(0.004, 0.007), rng.uniform(0.006, 0.012)
+    z_out = np.linspace(0, height, 10)
+    r_out = bottom_r + (radius - bottom_r) * z_out / height + bulge * np.sin(np.pi * z_out / height)
+    z_in = np.linspace(height, floor, 10)
+    r_in = np.interp(z_in, z_out, r_out) - wall
+    profile = np.vstack([np.column_stack([r_out, z_out]), np.column_stack([r_in, z_in])])
+    body = revolve(profile, sections=40)
+    z_top, z_bot = height * rng.uniform(0.72, 0.88), height * rng.uniform(0.15, 0.35)
+    z_mid, half = (z_top + z_bot) / 2, (z_top - z_bot) / 2
+    reach = rng.uniform(0.022, 0.042)
+    squareness = rng.choice([1.0, rng.uniform(0.3, 0.6)])
+    asym = rng.uniform(0.0, 0.35)
+    phi = np.linspace(np.pi / 2, -np.pi / 2, 20)
+    c, s = np.cos(phi), np.sin(phi)
+    attach = np.interp(z_mid, z_out, r_out) - wall / 2
+    y = attach + reach * np.abs(c) ** squareness * (1 + asym * s)
+    z = z_mid + half * np.sign(s) * np.abs(s) ** squareness
+    handle = tube(np.column_stack([np.zeros_like(y), y, z]), rng.uniform(0.005, 0.009), sides=10, aspect=rng.uniform(0.5, 1.5))
+    return [(body, _tex(rng, "print"), "cylinder"), (handle, _tex(rng, "fabric", small=True), "box")]
+
+
+def _bottle(rng: np.random.Generator):
+    """A bottle: axis z, standing on z = 0, label facing all around. Varies body radius and
+    height, shoulder, neck, cap, label band and an oval cross-section."""
+    radius, height = rng.uniform(0.03, 0.045), rng.uniform(0.18, 0.32)
+    cap_h = rng.uniform(0.012, 0.03)
+    body_h = height * rng.uniform(0.45, 0.7)
+    shoulder_h = height * rng.uniform(0.06, 0.2)
+    neck_r = radius * rng.uniform(0.25, 0.45)
+    neck_top = height - cap_h
+    t = np.linspace(0, 1, 8)
+    profile = np.vstack([
+        [[0.9 * radius, 0.0], [radius, 0.008]],
+        np.column_stack([np.full(3, radius), np.linspace(0.02, body_h, 3)]),
+        np.column_stack([neck_r + (radius - neck_r) * np.cos(t * np.pi / 2) ** rng.uniform(0.6, 1.5), body_h + t * shoulder_h])[1:],
+        [[neck_r, neck_top - 0.004], [neck_r * 1.15, neck_top - 0.002], [neck_r, neck_top]],
+    ])
+    profile[:, 1] = np.maximum.accumulate(profile[:, 1])
+    body = revolve(profile, sections=40)
+    cap = revolve([[neck_r * 1.2, neck_top - 0.006], [neck_r * 1.2, height - 0.002], [neck_r * 1.1, height]], sections=24)
+    parts = [(body, _tex(rng, rng.choice(["metal", "fabric"])), "cylinder"), (cap, _tex(rng, "metal", small=True), "cylinder")]
+    if rng.random() < 0.85:
+        z0 = body_h * rng.uniform(0.1, 0.35)
+        z1 = body_h * rng.uniform(0.7, 0.98)
+        band = revolve([[radius * 1.002, z0], [radius * 1.01, z0], [radius * 1.01, z1], [radius * 1.002, z1]], sections=40)
+        parts.append((band, _tex(rng, "label"), "cylinder"))
+    if rng.random() < 0.3:  # oval bottle (shampoo, sauce)
+        squash = np.diag([1.0, rng.uniform(0.55, 0.85), 1.0, 1.0])
+        for mesh, _, _ in parts:
+            mesh.apply_transform(squash)
+    return parts
+
+
+def _chair(rng: np.random.Generator):
+    """A chair: seat facing +x, back at -x, legs on z = 0. Varies seat size and height, leg
+    shape, back style (panel / vertical slats / horizontal rails) and tilt, arms,
+    stretchers and a cushion."""
+    w, d = rng.uniform(0.4, 0.5), rng.uniform(0.38, 0.48)
+    seat_h, seat_t = rng.uniform(0.42, 0.48), rng.uniform(0.02, 0.05)
+    back_h = rng.uniform(0.3, 0.5)
+    inset = rng.uniform(0.01, 0.03)
+    round_legs = rng.random() < 0.5
+    leg_r = rng.uniform(0.012, 0.022)
+    frame = []
+    corners = [(sx * (d / 2 - inset - leg_r), sy * (w / 2 - inset - leg_r)) for sx in (1, -1) for sy in (1, -1)]
+    leg_top = seat_h - seat_t
+    for x, y in corners:
+        if round_legs:
+            frame.append(tube([[x, y, 0.0], [x, y, leg_top / 2], [x, y, leg_top + 0.002]], [leg_r * rng.uniform(0.6, 1), leg_r, leg_r], sides=12))
+        else:
+            frame.append(box([2 * leg_r, 2 * leg_r, leg_top + 0.002], (x, y, leg_top / 2)))
+    if rng.random() < 0.4:  # stretchers between front and back legs
+        z = rng.uniform(0.1, 0.2)
+        for sy in (1, -1):
+            y = sy * (w / 2 - inset - leg_r)
+            frame.append(cylinder(0.4 * leg_r, d - 2 * inset - 2 * leg_r, centre=(0, y, z), axis="x", sections=10))
+    back = []
+    post = 0.8 * leg_r
+    for sy in (1, -1):
+        back.append(box([2 * post, 2 * post, back_h], (-d / 2 + inset + leg_r, sy * (w / 2 - inset - leg_r), seat_h + back_h / 2)))
+    style = rng.choice(["panel", "slats", "rails"])
+    x_back = -d / 2 + inset + leg_r
+    inner_w = w - 2 * (inset + leg_r + post)
+    if style == "panel":
+        ph = back_h * rng.uniform(0.35, 0.9)
+        back.append(box([rng.uniform(0.015, 0.03), inner_w + 0.004, ph], (x_back, 0, seat_h + back_h - ph / 2)))
+    else:
+        rail = rng.uniform(0.04, 0.08)
+        back.append(box([0.02, inner_w + 0.004, rail], (x_back, 0, seat_h + back_h - rail / 2)))
+        n = int(rng.integers(2, 6))
+        if style == "slats":
+            for y in np.linspace(-inner_w / 2, inner_w / 2, n + 2)[1:-1]:
+                back.append(box([0.012, rng.uniform(0.02, 0.05), back_h - rail + 0.002], (x_back, y, seat_h + (back_h - rail) / 2)))
+        else:
+            for z in np.linspace(seat_h, seat_h + back_h - rail, n + 1)[1:-1]:
+                back.append(box([0.015, inner_w + 0.004, 0.025], (x_back, 0, z)))
+    tilt = np.radians(rng.uniform(0, 14))
+    pivot = np.array([x_back, 0, seat_h])
+    rotation = trimesh.transformations.rotation_matrix(-tilt, [0, 1, 0], pivot)
+    for m in back:
+        m.apply_transform(rotation)
+    frame += back
+    if rng.random() < 0.3:  # arms
+        arm_z = seat_h + rng.uniform(0.15, 0.22)  # below the back's top
+        for sy in (1, -1):
+            y = sy * (w / 2 - inset - leg_r)
+            frame.append(box([d - inset, 0.05, 0.025], (0.0, y, arm_z)))
+            frame.append(box([2 * post, 2 * post, arm_z - seat_h], (d / 2 - inset - leg_r - 0.02, y, (arm_z + seat_h) / 2)))
+    seat = rounded_box([d, w, seat_t], rng.uniform(0.003, 0.03), centre=(0, 0, seat_h - seat_t / 2))
+    frame_style = rng.choice(["wood", "metal"])
+    parts = [(merge(frame), _tex(rng, frame_style), "box"), (seat, _tex(rng, rng.choice(["wood", "fabric"])), "box")]
+    if rng.random() < 0.4:
+        cushion_t = rng.uniform(0.02, 0.05)
+        cushion = rounded_box([d * 0.92, w * 0.92, cushion_t], cushion_t / 2, centre=(0.01, 0, seat_h + cushion_t / 2 - 0.002))
+        parts.append((cushion, _tex(rng, "fabric", small=True), "box"))
+    return parts
+
+
+def _book(rng: np.random.Generator):
+    """A book lying flat: front cover up (+z), spine at -y, lower edge of the cover at +x.
+    Varies size, thickness, hardcover (overhang, thick boards) or paperback."""
+    length, width = rng.uniform(0.15, 0.26), rng.uniform(0.10, 0.19)
+    thick = rng.uniform(0.01, 0.06)
+    hard = rng.random() < 0.6
+    board = rng.uniform(0.002, 0.004) if hard else rng.uniform(0.0008, 0.0015)
+    over = rng.uniform(0.003, 0.006) if hard else 0.0
+    covers = [
+        box([length, width, board], (0, 0, thick - board / 2)),
+        box([length, width, board], (0, 0, board / 2)),
+        box([length, board, thick], (0, -width / 2 + board / 2, thick / 2)),
+    ]
+    pages = box([length - 2 * over, width - over - board, thick - 2 * board + 0.0004], (0, (board - over) / 2, thick / 2))
+    cover_image = _tex(rng, "print")
+    paste_in_tile(cover_image, make_texture(rng, 200, 260, "label"), axis=2, negative=False, inset=0.05)
+    return [(merge(covers), cover_image, "box"), (pages, _tex(rng, "pages", small=True), "box")]
+
+
+def _cereal_box(rng: np.random.Generator):
+    """A cereal box standing on z = 0, wide printed front facing +x. Varies the three sides
+    and optional open top flaps."""
+    depth, width, height = rng.uniform(0.05, 0.09), rng.uniform(0.18, 0.28), rng.uniform(0.25, 0.34)
+    shell = [box([depth, width, height], (0, 0, height / 2))]
+    if rng.random() < 0.3:  # open top flaps, tilted outwards about the long top edges
+        flap_h = rng.uniform(0.4, 0.5) * depth * 2
+        for sx in (1, -1):
+            flap = box([0.0015, width, flap_h], (sx * depth / 2, 0, height + flap_h / 2))
+            pivot = [sx * depth / 2, 0, height]
+            flap.apply_transform(trimesh.transformations.rotation_matrix(sx * np.radians(rng.uniform(15, 60)), [0, 1, 0], pivot))
+            shell.append(flap)
+    image = _tex(rng, "print")
+    paste_in_tile(image, make_texture(rng, 240, 320, "print"), axis=0, negative=False)
+    paste_in_tile(image, make_texture(rng, 240, 320, "label"), axis=0, negative=True, inset=0.05)
+    return [(merge(shell), image, "box")]
+
+
+def _laptop(rng: np.random.Generator):
+    """An open laptop: user side +x, hinge at -x, base on z = 0. Varies width, depth, base and
+    lid thickness, opening angle, a keyboard deck and a photo on the screen."""
+    width, depth = rng.uniform(0.28, 0.36), rng.uniform(0.19, 0.25)
+    base_t, lid_t = rng.uniform(0.012, 0.022), rng.uniform(0.005, 0.01)
+    base = rounded_box([depth, width, base_t], rng.uniform(0.004, 0.012), centre=(0, 0, base_t / 2))
+    lid_h = 0.98 * depth
+    lid = rounded_box([lid_t, width, lid_h], 0.004, centre=(-depth / 2 + lid_t / 2, 0, base_t + lid_h / 2))
+    screen = box([0.001, 0.92 * width, 0.86 * lid_h], (-depth / 2 + lid_t + 0.0004, 0, base_t + 0.5 * lid_h))
+    pivot = [-depth / 2, 0, base_t]
+    tilt = trimesh.transformations.rotation_matrix(-np.radians(rng.uniform(5, 38)), [0, 1, 0], pivot)
+    lid.apply_transform(tilt)
+    screen.apply_transform(tilt)
+    base_image = _tex(rng, "metal")
+    deck = keyboard_texture(rng, 320, 240).rotate(90, expand=True)  # key rows along y
+    paste_in_tile(base_image, deck, axis=2, negative=False)
+    screen_image = _tex(rng, "screen", small=True)
+    paste_in_tile(screen_image, make_texture(rng, 200, 140, "screen"), axis=0, negative=False)
+    return [(base, base_image, "box"), (lid, _tex(rng, "metal"), "box"), (screen, screen_image, "box")]
+
+
+SEEN_CATEGORIES = ("shoe", "camera", "mug", "bottle")  # training classes; shoe, camera evaluated
+UNSEEN_CATEGORIES = ("chair", "book", "cereal_box", "laptop")  # stand-ins for Objectron's unseen
+_BUILDERS = {
+    "shoe": _shoe, "camera": _camera, "mug": _mug, "bottle": _bottle,
+    "chair": _chair, "book": _book, "cereal_box": _cereal_box, "laptop": _laptop,
+}
 
 
 def object_seed(category: str, instance: int, seed: int = 0) -> int:
@@ -268,11 +514,78 @@ def make_object(category: str, instance: int, seed: int = 0) -> ObjectMesh:
     rng = np.random.default_rng(object_seed(category, instance, seed))
     raw = _BUILDERS[category](rng)
     meshes, world_from_nocs = normalize_parts([m for m, _, _ in raw])
-    parts = []
-    for mesh, (_, style, mapping) in zip(meshes, raw):
-        image = make_texture(rng, *TEXTURE_SIZE, style=style)
-        parts.append(textured(mesh, image, mapping))
+    parts = [textured(mesh, image, mapping) for mesh, (_, image, mapping) in zip(meshes, raw)]
     return ObjectMesh(parts, world_from_nocs, category, int(instance), f"{category}_{instance:04d}_s{seed}")
 
 
-CATEGORIES = tuple(_BUILDERS)
+CATEGORIES = SEEN_CATEGORIES + UNSEEN_CATEGORIES
+
+
+# ---------------------------------------------------------------- real meshes (GSO layout)
+
+
+def _as_textured(part: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Give a part without an image texture (plain material or colours) a 2x2 image of its
+    mean colour and zero UVs, so every part carries TextureVisuals with an image."""
+    visual = part.visual
+    if isinstance(visual, trimesh.visual.TextureVisuals) and getattr(visual.material, "image", None) is not None \
+            and visual.uv is not None and len(visual.uv) == len(part.vertices):
+        return part
+    if isinstance(visual, trimesh.visual.TextureVisuals):
+        colour = np.asarray(visual.material.main_color)[:3]
+    else:
+        colour = np.asarray(visual.main_color)[:3]
+    image = Image.fromarray(np.full((2, 2, 3), colour, np.uint8), "RGB")
+    out = part.copy()
+    material = trimesh.visual.material.SimpleMaterial(image=image, diffuse=[255, 255, 255, 255])
+    out.visual = trimesh.visual.TextureVisuals(uv=np.zeros((len(out.vertices), 2)), image=image, material=material)
+    return out
+
+
+def load_gso_model(model_dir: str | Path, category: str = "unknown", instance: int = 0,
+                   canonical_from_model: np.ndarray | None = None) -> ObjectMesh:
+    """A Google Scanned Objects model folder (`<model>/meshes/model.obj` with its .mtl and
+    texture, GSO keeps it in `<model>/materials/textures/texture.png`), loaded with its
+    texture and normalized like the procedural objects. canonical_from_model (3,3): optional
+    rotation into the category's canonical frame (x front, y left, z up); GSO models are
+    z-up already. Raises FileNotFoundError / ValueError naming the file when it is missing,
+    unreadable or has no triangles."""
+    model_dir = Path(model_dir)
+    path = model_dir / "meshes" / "model.obj"
+    if not path.is_file():
+        raise FileNotFoundError(f"no mesh file {path} (expected the GSO layout <model>/meshes/model.obj)")
+    if path.stat().st_size == 0:
+        raise ValueError(f"mesh file {path} is empty")
+    try:
+        # the model folder is the user's own: let the .mtl point outside meshes/ (../materials)
+        resolver = trimesh.resolvers.FilePathResolver(path, allow_anywhere=True)
+        scene = trimesh.load(path, force="scene", process=False, resolver=resolver)
+        parts = [g for g in scene.dump() if isinstance(g, trimesh.Trimesh) and len(g.faces) > 0]
+    except Exception as e:  # trimesh raises many kinds of errors on bad files
+        raise ValueError(f"cannot read mesh file {path}: {e}") from e
+    if not parts:
+        raise ValueError(f"mesh file {path} has no triangles")
+    gso_texture = model_dir / "materials" / "textures" / "texture.png"
+    for p in parts:  # GSO's .mtl names texture.png, which lives in materials/textures/
+        visual = p.visual
+        if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None \
+                and getattr(visual.material, "image", None) is None and gso_texture.is_file():
+            visual.material.image = Image.open(gso_texture).convert("RGB")
+    if canonical_from_model is not None:
+        transform = np.eye(4)
+        transform[:3, :3] = canonical_from_model
+        for p in parts:
+            p.apply_transform(transform)
+    parts = [_as_textured(p) for p in parts]
+    parts, world_from_nocs = normalize_parts(parts)
+    return ObjectMesh(parts, world_from_nocs, category, int(instance), model_dir.name)
+
+
+def load_mesh_folder(root: str | Path, category: str = "unknown") -> list[ObjectMesh]:
+    """Every GSO-layout model under `root` (sub-folders with meshes/model.obj), in sorted
+    order, instance = index. Raises FileNotFoundError when there is none."""
+    root = Path(root)
+    models = sorted(p.parent.parent for p in root.glob("*/meshes/model.obj"))
+    if not models:
+        raise FileNotFoundError(f"no models (<name>/meshes/model.obj) under {root}")
+    return [load_gso_model(m, category, i) for i, m in enumerate(models)]

@@ -148,16 +148,16 @@ def _draw_marks(rng: np.random.Generator, img: Image.Image, n_shapes: int, n_wor
         draw.text((rng.uniform(-10, w - 10), rng.uniform(-5, h - 10)), word, fill=colour, font=font)
 
 
-# style -> (noise amount, photo probability, stripe probability, shapes, words)
+# style -> (noise amount, photo probability, photo opacity range, stripe probability, shapes, words)
 _STYLES = {
-    "fabric": (0.5, 0.5, 0.6, 10, 3),
-    "print": (0.3, 1.0, 0.2, 12, 8),
-    "label": (0.2, 0.8, 0.1, 8, 14),
-    "rubber": (0.8, 0.6, 0.3, 4, 1),
-    "metal": (0.6, 0.5, 0.2, 6, 4),
-    "wood": (0.4, 0.3, 1.0, 3, 1),
-    "pages": (0.3, 0.2, 0.0, 2, 30),
-    "screen": (0.1, 1.0, 0.0, 6, 6),
+    "fabric": (0.5, 0.5, (0.35, 0.9), 0.6, 10, 3),
+    "print": (0.3, 1.0, (0.35, 0.9), 0.2, 12, 8),
+    "label": (0.2, 0.8, (0.35, 0.9), 0.1, 8, 14),
+    "rubber": (0.8, 0.6, (0.1, 0.35), 0.3, 4, 1),
+    "metal": (0.6, 0.5, (0.2, 0.6), 0.2, 6, 4),
+    "wood": (0.4, 0.3, (0.2, 0.6), 1.0, 3, 1),
+    "pages": (0.3, 0.2, (0.1, 0.3), 0.0, 2, 30),
+    "screen": (0.1, 1.0, (1.0, 1.0), 0.0, 6, 6),
 }
 TEXTURE_STYLES = tuple(_STYLES)
 
@@ -168,7 +168,7 @@ def make_texture(rng: np.random.Generator, width: int, height: int, style: str =
     stripes, then random shapes and words on top. Deterministic in the rng state."""
     if style not in _STYLES:
         raise ValueError(f"unknown texture style {style!r}; choose from {TEXTURE_STYLES}")
-    noise_amount, p_photo, p_stripes, n_shapes, n_words = _STYLES[style]
+    noise_amount, p_photo, photo_alpha, p_stripes, n_shapes, n_words = _STYLES[style]
     h, w = height, width
     base = np.asarray(colour, np.float32) if colour is not None else _random_colour(rng)
     grey = {"rubber": (0.05, 0.35), "metal": (0.2, 0.85), "pages": (0.8, 0.97)}.get(style)
@@ -177,7 +177,7 @@ def make_texture(rng: np.random.Generator, width: int, height: int, style: str =
     noise = _noise(rng, h, w, 3)
     img = base * (1 - noise_amount + 2 * noise_amount * noise)
     if rng.random() < p_photo:
-        alpha = rng.uniform(0.35, 0.9) if style != "screen" else 1.0
+        alpha = rng.uniform(*photo_alpha)
         tint = 0.6 + 0.4 * _random_colour(rng) if rng.random() < 0.5 else np.ones(3, np.float32)
         img = (1 - alpha) * img + alpha * _photo_crop(rng, h, w) * tint
     if rng.random() < p_stripes:
@@ -209,6 +209,8 @@ def keyboard_texture(rng: np.random.Generator, width: int, height: int) -> Image
         while x < 0.95 * width:
             kw = row_h * rng.choice([0.9, 1.0, 1.0, 1.0, 1.5, 2.0])
             kw = min(kw, 0.95 * width - x)
+            if kw < 4:
+                break
             top = y0 + r * row_h
             draw.rectangle([x + 1, top + 1, x + kw - 2, top + row_h - 2], fill=key)
             draw.text((x + 3, top + 2), str(rng.choice(list(_LETTERS))), fill=ink, font=font)
@@ -306,3 +308,24 @@ def textured(mesh: trimesh.Trimesh, image: Image.Image, mapping: str = "box") ->
     material = trimesh.visual.material.SimpleMaterial(image=image, diffuse=[255, 255, 255, 255])
     out.visual = trimesh.visual.TextureVisuals(uv=uv, image=image, material=material)
     return out
+
+
+def atlas_tile(width: int, height: int, axis: int, negative: bool, margin: float = 0.03) -> tuple[int, int, int, int]:
+    """Pixel box (left, top, right, bottom) of the `box_uv` atlas tile of the face direction
+    (axis 0/1/2 = x/y/z, negative = facing -axis) in a width x height image. Inside the tile,
+    image right runs along the first other axis and image up along the second (for +x: right
+    = +y, up = +z, i.e. the face seen from outside, unmirrored)."""
+    row = int(negative)
+    u0, u1 = (axis + margin) / 3, (axis + 1 - margin) / 3
+    v0, v1 = (row + margin) / 2, (row + 1 - margin) / 2
+    return round(u0 * width), round((1 - v1) * height), round(u1 * width), round((1 - v0) * height)
+
+
+def paste_in_tile(image: Image.Image, picture: Image.Image, axis: int, negative: bool, inset: float = 0.0) -> Image.Image:
+    """Paste `picture` (resized) into the atlas tile of one face direction, leaving an
+    `inset` fraction of the tile free on each side. Modifies and returns `image`."""
+    left, top, right, bottom = atlas_tile(image.width, image.height, axis, negative)
+    dx, dy = round(inset * (right - left)), round(inset * (bottom - top))
+    box = (left + dx, top + dy, right - dx, bottom - dy)
+    image.paste(picture.resize((box[2] - box[0], box[3] - box[1]), Image.LANCZOS), box[:2])
+    return image
