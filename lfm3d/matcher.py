@@ -76,11 +76,13 @@ def matcher_config_from_scale(scale, **overrides) -> MatcherConfig:
     """The matcher of a `lfm3d.scales` preset (its `matcher` and `features` sections)."""
     from .scales import get_scale
 
+    from .features import DESCRIPTOR_DIMS
+
     s = get_scale(scale)
     m = s.matcher
     if m.backbone == "lightglue":
-        return lightglue_config(layers=m.layers, sinkhorn_iterations=m.sinkhorn_iterations, **overrides)
-    base = dict(backbone="superglue", descriptor_dim=m.descriptor_dim, dim=m.dim, layers=m.layers,
+        return lightglue_config(layers=m.layers, **overrides)
+    base = dict(backbone="superglue", descriptor_dim=DESCRIPTOR_DIMS[s.features.extractor], dim=m.dim, layers=m.layers,
                 heads=m.heads, sinkhorn_iterations=m.sinkhorn_iterations,
                 keypoint_encoder=tuple(m.keypoint_encoder))
     return MatcherConfig(**{**base, **overrides})
@@ -196,9 +198,17 @@ def log_optimal_transport(scores: torch.Tensor, bin_score: torch.Tensor, iterati
                         torch.where(empty, 0.0, m.log() - log_total)[:, None]], 1)   # (B, N+1)
     u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
     for _ in range(iterations):
-        u = log_mu - torch.logsumexp(couplings + v[:, None, :], dim=2)
-        v = log_nu - torch.logsumexp(couplings + u[:, :, None], dim=1)
+        u = log_mu - _logsumexp(couplings + v[:, None, :], dim=2)
+        v = log_nu - _logsumexp(couplings + u[:, :, None], dim=1)
     return couplings + u[:, :, None] + v[:, None, :] + log_total[:, None, None]
+
+
+def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """logsumexp for inputs whose maximum along `dim` is finite (always so inside the Sinkhorn
+    iterations: every row and column keeps a finite dustbin or real entry); skips the inf
+    handling of `torch.logsumexp`, a third of the Sinkhorn time."""
+    top = x.amax(dim, keepdim=True).detach()
+    return (x - top).exp().sum(dim).log() + top.squeeze(dim)
 
 
 def mutual_matches(log_assignment: torch.Tensor, threshold: float, valid0: torch.Tensor,

@@ -37,18 +37,26 @@ class FeatureScale:
 
 @dataclass(frozen=True)
 class MatcherScale:
-    dim: int = 128
-    layers: int = 4                  # self/cross pairs
+    # `small` is smaller than the paper (D=256, 9 pairs) so that ~8 variants train in minutes
+    # each on 2 CPU cores (see the README); the descriptor size follows `features.extractor`.
+    backbone: str = "superglue"      # "superglue" (the paper's) | "lightglue" (pretrained ALIKED)
+    dim: int = 64
+    layers: int = 3                  # self/cross pairs
     heads: int = 4
+    keypoint_encoder: tuple[int, ...] = (32, 64)   # MLP_2D hidden widths (paper: 32, 64, 128, 256)
+    sinkhorn_iterations: int = 20    # paper (SuperGlue): 100
 
 
 @dataclass(frozen=True)
 class TrainScale:
-    homography_steps: int = 1000
-    stage1_steps: int = 1000
-    stage2_steps: int = 1000
+    homography_steps: int = 300
+    stage1_steps: int = 300
+    stage2_steps: int = 300
     batch_size: int = 8
-    lr: float = 1e-4
+    lr: float = 1e-3                 # paper: 8e-5 at batch 56 for 750k steps; few steps here
+    stage2_trainable: str = "all"    # "all" | "3d_top" (3D branch + top layers only)
+    top_layers: int = 1              # layer pairs trained with "3d_top"
+    val_every: int = 100
 
 
 @dataclass(frozen=True)
@@ -85,8 +93,8 @@ SCALES: dict[str, Scale] = {
                        test_pairs=4, pairs_per_shard=4, homography_pairs=8),
         features=FeatureScale(max_keypoints=128, extractor="sift", real_max_keypoints=256,
                               real_image_scale=0.5, real_pairs_per_band=2),
-        matcher=MatcherScale(dim=32, layers=1, heads=2),
-        train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2),
+        matcher=MatcherScale(dim=32, layers=1, heads=2, keypoint_encoder=(16, 32), sinkhorn_iterations=10),
+        train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2, val_every=3),
         signals=SignalScale(nocs_width=4, depth_width=4, train_views=8, steps=3, batch_size=2,
                             image_size=32, eval_views=4),
     ),
@@ -97,9 +105,10 @@ SCALES: dict[str, Scale] = {
                        train_pairs=100_000, test_pairs=1000, pairs_per_shard=256,
                        homography_pairs=100_000),
         features=FeatureScale(max_keypoints=1024, extractor="superpoint"),
-        matcher=MatcherScale(dim=256, layers=9, heads=4),
+        matcher=MatcherScale(dim=256, layers=9, heads=4, keypoint_encoder=(32, 64, 128, 256),
+                             sinkhorn_iterations=100),
         train=TrainScale(homography_steps=900_000, stage1_steps=900_000, stage2_steps=750_000,
-                         batch_size=56, lr=8e-5),
+                         batch_size=56, lr=8e-5, val_every=5000),
         signals=SignalScale(nocs_width=104, depth_width=64, train_views=163_500, steps=300_000,
                             batch_size=96, image_size=256, mults=(1, 2, 3, 4), blocks=2, heads=4,
                             lr=3e-4, eval_views=1000),  # NOCS U-Net: 28.4M parameters

@@ -1,0 +1,436 @@
+"""Training of the LFM-3D matcher (paper Sec. 3.2 "Multi-stage training" and Sec. 4.2):
+the NLL of the ground-truth partial assignment, Adam with the paper's schedule shape, a loop over
+cached feature pairs with exact resume, and the glue that turns rendered pairs into them.
+
+A feature pair (what the loop reads; numpy arrays or tensors):
+    keypoints0 (N0, 2) float32 pixels, scores0 (N0,), descriptors0 (N0, C), signal0 (N0, V)
+    (3D variants), image_size0 (2,) (width, height), gt_matches0 (N0,) int64 (index of the match
+    in view 1, -1 unmatched, -2 ignored), and the same with 1.
+
+Multi-GPU: `torchrun --nproc_per_node=K -m lfm3d.train --pairs pairs.npz --out DIR ...`
+(DDP; each rank takes its share of every batch; gloo on CPU, NCCL on CUDA).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import io
+from .matcher import Matcher, MaskedBatchNorm1d, MatcherConfig, config_from_dict, load_matcher_state
+
+PAIR_FIELDS = ("keypoints", "scores", "descriptors", "signal", "image_size", "gt_matches")
+TRAINABLE = ("all", "3d_top")
+CHECKPOINT = "checkpoint.pt"
+HISTORY = "history.json"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 1000
+    batch_size: int = 8
+    lr: float = 1e-4
+    # The paper (Sec. 4.2): constant 8e-5 for 65k of 750k iterations, then x0.999995 per
+    # iteration. Scaled: constant for the same fraction, then decay to the same final factor.
+    constant_fraction: float = 65_000 / 750_000
+    final_lr_factor: float = 0.999995 ** (750_000 - 65_000)
+    trainable: str = "all"          # "all" | "3d_top": the 3D branch + the top layers only
+    top_layers: int = 1             # layer pairs trained with "3d_top" (plus the assignment head)
+    val_every: int = 100
+    checkpoint_every: int = 100
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.trainable not in TRAINABLE:
+            raise ValueError(f"trainable must be one of {TRAINABLE}, got {self.trainable!r}")
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError("steps and batch_size must be >= 1")
+
+
+def train_config_from_scale(scale, stage: str, **overrides) -> TrainConfig:
+    """TrainConfig of a `lfm3d.scales` preset for `stage` in {"homography", "stage1", "stage2"}."""
+    from .scales import get_scale
+
+    t = get_scale(scale).train
+    steps = {"homography": t.homography_steps, "stage1": t.stage1_steps, "stage2": t.stage2_steps}
+    if stage not in steps:
+        raise ValueError(f"stage must be one of {sorted(steps)}, got {stage!r}")
+    base = dict(steps=steps[stage], batch_size=t.batch_size, lr=t.lr,
+                trainable=t.stage2_trainable if stage == "stage2" else "all", top_layers=t.top_layers,
+                val_every=t.val_every, checkpoint_every=t.val_every, seed=get_scale(scale).seed)
+    return TrainConfig(**{**base, **overrides})
+
+
+# ---------------------------------------------------------------------------------------------
+# Loss, schedule, metrics
+
+
+def assignment_nll(log_assignment: torch.Tensor, gt_matches0: torch.Tensor,
+                   gt_matches1: torch.Tensor) -> torch.Tensor:
+    """Negative log-likelihood of the ground-truth partial assignment (SuperGlue Eq. 10): the
+    log-assignment of every true match (i, j), of the dustbin for every unmatched keypoint of
+    either image; ignored (-2) keypoints are skipped. The matched and the unmatched terms are
+    averaged separately and weighted equally (as glue-factory does).
+
+    log_assignment: (B, M+1, N+1); gt_matches0 (B, M), gt_matches1 (B, N) int -> (B,)."""
+    m, n = gt_matches0.shape[1], gt_matches1.shape[1]
+    matched = gt_matches0 >= 0
+    unmatched0, unmatched1 = gt_matches0 == -1, gt_matches1 == -1
+    log_true = log_assignment[:, :m, :n].gather(2, gt_matches0.clamp(min=0)[..., None]).squeeze(-1)
+    zero = log_assignment.new_zeros(())
+    nll_matched = -torch.where(matched, log_true, zero).sum(-1) / matched.sum(-1).clamp(min=1)
+    nll_unmatched = -(torch.where(unmatched0, log_assignment[:, :m, n], zero).sum(-1)
+                      + torch.where(unmatched1, log_assignment[:, m, :n], zero).sum(-1))
+    nll_unmatched = nll_unmatched / (unmatched0.sum(-1) + unmatched1.sum(-1)).clamp(min=1)
+    return 0.5 * nll_matched + 0.5 * nll_unmatched
+
+
+def lr_factor(step: int, config: TrainConfig) -> float:
+    """The paper's schedule shape (Sec. 4.2), scaled to `config.steps`: 1 for the first
+    `constant_fraction` of the steps, then an exponential decay reaching `final_lr_factor`."""
+    start = int(round(config.constant_fraction * config.steps))
+    if step < start:
+        return 1.0
+    rate = math.log(config.final_lr_factor) / max(config.steps - start, 1)
+    return math.exp(rate * (step - start))
+
+
+def match_counts(matches0: torch.Tensor, gt_matches0: torch.Tensor) -> dict[str, int]:
+    """Counts behind precision / recall: predicted matches on labelled keypoints, correct ones,
+    true matches. matches0, gt_matches0: (B, M) int."""
+    predicted = (matches0 >= 0) & (gt_matches0 != -2)
+    correct = predicted & (matches0 == gt_matches0)
+    return {"predicted": int(predicted.sum()), "correct": int(correct.sum()),
+            "true": int((gt_matches0 >= 0).sum())}
+
+
+def precision_recall(counts: dict[str, int]) -> tuple[float, float]:
+    return counts["correct"] / max(counts["predicted"], 1), counts["correct"] / max(counts["true"], 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Data
+
+
+def collate_pairs(pairs: list[dict], device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    """Stack feature pairs into a batch, padding each side to its longest pair; padded entries
+    are zeros (gt -2) and `keypoint_mask0/1` (B, N) marks the real keypoints."""
+    batch: dict[str, torch.Tensor] = {}
+    for side in "01":
+        counts = [len(p["keypoints" + side]) for p in pairs]
+        longest = max(counts)
+        batch["keypoint_mask" + side] = torch.tensor(
+            [[i < c for i in range(longest)] for c in counts], dtype=torch.bool).reshape(len(pairs), longest)
+        for field in PAIR_FIELDS:
+            key = field + side
+            if key not in pairs[0]:
+                continue
+            values = [torch.as_tensor(np.asarray(p[key])) for p in pairs]
+            if field == "image_size":
+                batch[key] = torch.stack(values).float()
+                continue
+            fill = -2 if field == "gt_matches" else 0
+            dtype = torch.long if field == "gt_matches" else torch.float32
+            out = torch.full((len(pairs), longest, *values[0].shape[1:]), fill, dtype=dtype)
+            for b, value in enumerate(values):   # copying into the padded batch, not per-pair compute
+                out[b, : len(value)] = value.to(dtype)
+            batch[key] = out
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def save_feature_pairs(path: str | Path, pairs: list[dict]) -> Path:
+    """All pairs in one deterministic npz (`io.save_npz`), keys `<index>/<field><side>`."""
+    arrays = {"count": np.array(len(pairs))}
+    for i, pair in enumerate(pairs):
+        for key, value in pair.items():
+            arrays[f"{i:06d}/{key}"] = np.asarray(value)
+    return io.save_npz(path, arrays)
+
+
+def load_feature_pairs(path: str | Path) -> list[dict]:
+    arrays = io.load_npz(path)
+    pairs: list[dict] = [{} for _ in range(int(arrays.pop("count")))]
+    for key, value in arrays.items():
+        index, name = key.split("/", 1)
+        pairs[int(index)][name] = value
+    return pairs
+
+
+def synthetic_pairs(count: int, keypoints: int = 64, descriptor_dim: int = 32, signal_dim: int = 3,
+                    matched_fraction: float = 0.6, noise: float = 0.3, seed: int = 0,
+                    image_size: tuple[int, int] = (256, 192)) -> list[dict]:
+    """Random feature pairs with a planted answer: view 1 holds a random similarity transform of
+    a subset of view 0's points (in a random order), descriptors equal to view 0's plus noise
+    and the same 3D signal; the other points of both views are random. Keypoint counts vary
+    per pair (up to -25%). For tests, training smoke runs and benchmarks."""
+    rng = np.random.default_rng(seed)
+    size = np.array(image_size, dtype=np.float32)
+    pairs = []
+    for _ in range(count):
+        n0, n1 = (keypoints - int(rng.integers(0, keypoints // 4 + 1)) for _ in range(2))
+        k = int(matched_fraction * min(n0, n1))
+        kp0 = rng.uniform(0, 1, (n0, 2)) * size
+        angle, scale = rng.uniform(-0.5, 0.5), rng.uniform(0.8, 1.2)
+        rot = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+        moved = (kp0[:k] - size / 2) @ rot.T + size / 2 + rng.uniform(-10, 10, 2)
+        kp1 = np.concatenate([np.clip(moved, 0, size - 1), rng.uniform(0, 1, (n1 - k, 2)) * size])
+        desc0 = rng.normal(size=(n0, descriptor_dim))
+        desc1 = np.concatenate([desc0[:k] + noise * rng.normal(size=(k, descriptor_dim)),
+                                rng.normal(size=(n1 - k, descriptor_dim))])
+        sig0 = rng.uniform(0, 1, (n0, signal_dim))
+        sig1 = np.concatenate([sig0[:k], rng.uniform(0, 1, (n1 - k, signal_dim))])
+        order = rng.permutation(n1)             # view-1 index j holds point order[j]
+        gt0 = np.full(n0, -1, np.int64)
+        gt0[order[order < k]] = np.nonzero(order < k)[0]
+        gt1 = np.where(order < k, order, -1).astype(np.int64)
+        unit = lambda d: (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+        pairs.append({
+            "keypoints0": kp0.astype(np.float32), "keypoints1": kp1[order].astype(np.float32),
+            "scores0": rng.uniform(0.2, 1, n0).astype(np.float32),
+            "scores1": rng.uniform(0.2, 1, n1).astype(np.float32),
+            "descriptors0": unit(desc0), "descriptors1": unit(desc1)[order],
+            "signal0": sig0.astype(np.float32), "signal1": sig1[order].astype(np.float32),
+            "image_size0": size.copy(), "image_size1": size.copy(),
+            "gt_matches0": gt0, "gt_matches1": gt1})
+    return pairs
+
+
+# ---------------------------------------------------------------------------------------------
+# Which parameters train
+
+
+def top_modules(model: Matcher, top_layers: int) -> list[torch.nn.Module]:
+    """The 3D branch and the layers nearest the output: the last `top_layers` self/cross pairs
+    and the assignment head."""
+    if model.config.backbone == "superglue":
+        modules = list(model.gnn.layers[-2 * top_layers:]) + [model.final_proj]
+    else:
+        modules = list(model.transformers[-top_layers:]) + [model.assignment]
+    if model.config.uses_signal:
+        modules.append(model.signal_encoder)
+    return modules
+
+
+def set_trainable(model: Matcher, config: TrainConfig) -> list[torch.nn.Parameter]:
+    """Freeze what `config.trainable` leaves out; returns the parameters that train."""
+    if config.trainable == "all":
+        for p in model.parameters():
+            p.requires_grad_(True)
+        return list(model.parameters())
+    for p in model.parameters():
+        p.requires_grad_(False)
+    chosen = [p for module in top_modules(model, config.top_layers) for p in module.parameters()]
+    if model.config.backbone == "superglue":
+        chosen.append(model.bin_score)
+    for p in chosen:
+        p.requires_grad_(True)
+    return chosen
+
+
+def train_mode(model: Matcher) -> None:
+    """Training mode, except frozen BatchNorms: their running statistics stay fixed."""
+    model.train()
+    for module in model.modules():
+        if isinstance(module, MaskedBatchNorm1d) and not any(p.requires_grad for p in module.parameters()):
+            module.eval()
+
+
+# ---------------------------------------------------------------------------------------------
+# Loop
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def batch_indices(step: int, count: int, batch_size: int, seed: int) -> np.ndarray:
+    """The pair indices of `step`: consecutive slices of a per-epoch permutation seeded by
+    (seed, epoch), so the data order depends on the step alone (exact resume for free)."""
+    per_epoch = max(count // batch_size, 1)
+    epoch, k = divmod(step, per_epoch)
+    order = np.random.default_rng([seed, epoch]).permutation(count)
+    picked = order[k * batch_size:(k + 1) * batch_size]
+    return picked if len(picked) == batch_size else order[:batch_size]
+
+
+@torch.no_grad()
+def evaluate(model: Matcher, pairs: list[dict], batch_size: int = 8,
+             device: str | torch.device | None = None) -> dict[str, float]:
+    """Mean loss, match precision and recall (pooled over `pairs`)."""
+    device = device or next(model.parameters()).device
+    was_training = model.training
+    model.eval()
+    losses, counts = [], {"predicted": 0, "correct": 0, "true": 0}
+    for start in range(0, len(pairs), batch_size):
+        batch = collate_pairs(pairs[start:start + batch_size], device)
+        out = model(batch)
+        losses.append(assignment_nll(out["log_assignment"], batch["gt_matches0"], batch["gt_matches1"]))
+        for key, value in match_counts(out["matches0"], batch["gt_matches0"]).items():
+            counts[key] += value
+    model.train(was_training)
+    precision, recall = precision_recall(counts)
+    return {"loss": float(torch.cat(losses).mean()), "precision": precision, "recall": recall, **counts}
+
+
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "python": random.getstate()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate(_as_tuple(state["python"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _as_tuple(value):
+    return tuple(_as_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value
+
+
+def _distributed() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, config: TrainConfig,
+                  val_pairs: list[dict] | None = None, device: str | torch.device | None = None,
+                  resume: bool = True, stop_at: int | None = None, progress: bool = True) -> dict:
+    """Train `model` on cached feature pairs, writing `out_dir/checkpoint.pt` (everything to
+    resume exactly: model, optimizer, scheduler, step, RNG states, history) every
+    `checkpoint_every` steps and at the end, `out_dir/history.json` (train loss and lr per step,
+    validation loss / precision / recall every `val_every` steps) for plotting. An existing
+    checkpoint is resumed. `stop_at` ends the run early at that step (an interruption).
+    Returns the history."""
+    from tqdm.auto import tqdm
+
+    out_dir = Path(out_dir)
+    device = torch.device(device) if device is not None else default_device()
+    rank, world = _distributed()
+    if config.batch_size % world:
+        raise ValueError(f"batch_size {config.batch_size} is not divisible by the world size {world}")
+    if len(train_pairs) == 0:
+        raise ValueError("no training pairs")
+    torch.manual_seed(config.seed)
+    random.seed(config.seed)
+    model.to(device)
+    params = set_trainable(model, config)
+    optimizer = torch.optim.Adam(params, lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
+    history: dict = {"train": [], "val": []}
+    step = 0
+    checkpoint_path = out_dir / CHECKPOINT
+    if resume and checkpoint_path.exists():
+        state = io.load_checkpoint(checkpoint_path)
+        load_matcher_state(model, state["model"], source=str(checkpoint_path), source_config=state["matcher_config"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        step, history = int(state["step"]), state["history"]
+        _set_rng_state(state["rng"])
+    net = model
+    if world > 1 or (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+    def save():
+        if rank != 0:
+            return
+        io.save_checkpoint(checkpoint_path, {
+            "matcher_config": asdict(model.config), "train_config": asdict(config),
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(), "step": step, "rng": _rng_state(), "history": history})
+        io.write_json(out_dir / HISTORY, history)
+
+    end = config.steps if stop_at is None else min(stop_at, config.steps)
+    bar = tqdm(total=config.steps, initial=step, disable=not progress or rank != 0, desc="train", leave=False)
+    train_mode(model)
+    while step < end:
+        picked = batch_indices(step, len(train_pairs), config.batch_size, config.seed)[rank::world]
+        batch = collate_pairs([train_pairs[i] for i in picked], device)
+        out = net(batch)
+        loss = assignment_nll(out["log_assignment"], batch["gt_matches0"], batch["gt_matches1"]).mean()
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"non-finite loss {float(loss)} at step {step} (pairs {picked.tolist()})")
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        history["train"].append({"step": step, "loss": float(loss.detach()), "lr": optimizer.param_groups[0]["lr"]})
+        scheduler.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
+        if val_pairs and rank == 0 and (step % config.val_every == 0 or step == config.steps):
+            history["val"].append({"step": step, **evaluate(model, val_pairs, config.batch_size, device)})
+            train_mode(model)
+        if step % config.checkpoint_every == 0 or step == end:
+            save()
+    bar.close()
+    if step == end:
+        save()
+    return history
+
+
+def load_trained(path: str | Path, allow_2d_into_3d: bool = False, config: MatcherConfig | None = None) -> Matcher:
+    """A matcher from a checkpoint written by `train_matcher` (its own config unless `config`
+    names another variant to load it into)."""
+    state = io.load_checkpoint(path)
+    saved = config_from_dict(state["matcher_config"])
+    model = Matcher(config or saved, pretrained=False)
+    load_matcher_state(model, state["model"], allow_2d_into_3d=allow_2d_into_3d, source=str(path),
+                       source_config=state["matcher_config"])
+    return model.eval()
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line (torchrun)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Train the LFM-3D matcher on cached feature pairs.")
+    parser.add_argument("--pairs", required=True, help="npz written by save_feature_pairs")
+    parser.add_argument("--val-pairs", default=None)
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--matcher", default="{}", help="MatcherConfig fields as JSON")
+    parser.add_argument("--train", default="{}", help="TrainConfig fields as JSON")
+    parser.add_argument("--init", default=None, help="checkpoint to start from (a 2D one into a 3D model is allowed)")
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1 or "LOCAL_RANK" in os.environ
+    device = torch.device(args.device) if args.device else default_device()
+    if distributed:
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        torch.distributed.init_process_group(backend)
+        if device.type == "cuda":
+            device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+            torch.cuda.set_device(device)
+    try:
+        matcher_config = config_from_dict(json.loads(args.matcher))
+        train_config = replace(TrainConfig(), **json.loads(args.train))
+        torch.manual_seed(train_config.seed)        # the same initial weights on every rank
+        model = Matcher(matcher_config)
+        if args.init:
+            state = io.load_checkpoint(args.init)
+            load_matcher_state(model, state["model"], allow_2d_into_3d=True, source=args.init,
+                               source_config=state.get("matcher_config"))
+        val = load_feature_pairs(args.val_pairs) if args.val_pairs else None
+        train_matcher(model, load_feature_pairs(args.pairs), args.out, train_config, val, device=device,
+                      progress=not distributed)
+    finally:
+        if distributed:
+            torch.distributed.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lfm3d import io
+from lfm3d.matcher import Matcher, MatcherConfig
+from lfm3d.train import (CHECKPOINT, HISTORY, TrainConfig, assignment_nll, collate_pairs, evaluate,
+                         load_feature_pairs, load_trained, lr_factor, match_counts, precision_recall,
+                         save_feature_pairs, set_trainable, synthetic_pairs, train_matcher)
+
+torch.set_num_threads(1)
+REPO = Path(__file__).resolve().parent.parent
+TINY = dict(descriptor_dim=32, dim=32, layers=2, heads=2, keypoint_encoder=(16, 32), sinkhorn_iterations=20)
+
+
+def tiny(seed=0, **kw) -> Matcher:
+    torch.manual_seed(seed)
+    return Matcher(MatcherConfig(**{**TINY, **kw}))
+
+
+def test_nll_is_the_hand_computed_balanced_sum():
+    # 2 x 3 keypoints plus dustbins: view-0 point 0 <-> view-1 point 2, view-0 point 1 unmatched,
+    # view-1 point 0 unmatched, view-1 point 1 ignored
+    logp = torch.log(torch.tensor([[[0.1, 0.2, 0.3, 0.4],
+                                    [0.5, 0.6, 0.7, 0.8],
+                                    [0.9, 0.15, 0.25, 0.35]]]))
+    gt0, gt1 = torch.tensor([[2, -1]]), torch.tensor([[-1, -2, 0]])
+    matched = -math.log(0.3)
+    unmatched = -(math.log(0.8) + math.log(0.9)) / 2
+    assert torch.allclose(assignment_nll(logp, gt0, gt1), torch.tensor([0.5 * matched + 0.5 * unmatched]))
+    # padded entries (-inf in the assignment, -2 labels) change nothing
+    padded = torch.full((1, 4, 5), -math.inf)
+    padded[:, :2, :3], padded[:, :2, 4], padded[:, 3, :3] = logp[:, :2, :3], logp[:, :2, 3], logp[:, 2, :3]
+    loss = assignment_nll(padded, torch.tensor([[2, -1, -2]]), torch.tensor([[-1, -2, 0, -2]]))
+    assert torch.allclose(loss, assignment_nll(logp, gt0, gt1)) and torch.isfinite(loss).all()
+
+
+def test_lr_schedule_is_constant_then_exponential_to_the_paper_factor():
+    cfg = TrainConfig(steps=750)
+    assert lr_factor(0, cfg) == 1.0 and lr_factor(64, cfg) == 1.0      # 65 / 750 of the steps
+    assert math.isclose(lr_factor(750, cfg), 0.999995 ** 685_000, rel_tol=1e-9)
+    ratios = [lr_factor(s + 1, cfg) / lr_factor(s, cfg) for s in (100, 300, 700)]
+    assert np.allclose(ratios, ratios[0]) and ratios[0] < 1
+
+
+def test_collate_pads_with_masks_and_ignored_labels():
+    pairs = synthetic_pairs(3, 40, 32, seed=1)
+    b = collate_pairs(pairs)
+    for i, p in enumerate(pairs):
+        n = len(p["keypoints1"])
+        assert b["keypoint_mask1"][i].sum() == n and b["keypoint_mask1"][i, :n].all()
+        assert torch.equal(b["gt_matches1"][i, :n], torch.as_tensor(p["gt_matches1"]))
+        assert (b["gt_matches1"][i, n:] == -2).all()
+        assert torch.equal(b["descriptors1"][i, :n], torch.as_tensor(p["descriptors1"]))
+
+
+def test_synthetic_pairs_plant_a_consistent_answer():
+    for p in synthetic_pairs(3, 50, 16, seed=2, noise=0.0):
+        gt0, gt1 = p["gt_matches0"], p["gt_matches1"]
+        i = np.nonzero(gt0 >= 0)[0]
+        assert len(i) > 10 and np.array_equal(gt1[gt0[i]], i) and (gt1 >= -1).all()
+        assert np.allclose(p["descriptors0"][i], p["descriptors1"][gt0[i]], atol=1e-6)
+        assert np.array_equal(p["signal0"][i], p["signal1"][gt0[i]])
+
+
+def test_feature_pairs_round_trip(tmp_path):
+    pairs = synthetic_pairs(2, 20, 8)
+    back = load_feature_pairs(save_feature_pairs(tmp_path / "p.npz", pairs))
+    assert len(back) == 2 and all(np.array_equal(back[i][k], pairs[i][k]) for i in range(2) for k in pairs[i])
+
+
+def test_precision_recall_counts():
+    m = torch.tensor([[1, -1, 0, 2, 3]])
+    gt = torch.tensor([[1, 2, 1, -2, -1]])
+    counts = match_counts(m, gt)   # predictions on labelled points: 1 (right), 0 (wrong), 3 (wrong)
+    assert counts == {"predicted": 3, "correct": 1, "true": 3}
+    assert precision_recall(counts) == (1 / 3, 1 / 3)
+
+
+def test_tiny_model_overfits_a_handful_of_pairs(tmp_path):
+    pairs = synthetic_pairs(4, 32, 32, seed=0, noise=0.8)
+    model = tiny(signal_encoding="pe")
+    assert evaluate(model, pairs)["recall"] < 0.5
+    history = train_matcher(model, pairs, tmp_path, TrainConfig(steps=200, batch_size=4, lr=3e-3, val_every=200,
+                                                                 checkpoint_every=200), device="cpu",
+                            progress=False)
+    final = evaluate(model, pairs)
+    assert final["precision"] >= 0.95 and final["recall"] >= 0.95, final
+    assert history["train"][-1]["loss"] < 0.2 * history["train"][0]["loss"]
+    saved = json.loads((tmp_path / HISTORY).read_text())
+    assert len(saved["train"]) == 200
+
+
+def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
+    pairs, val = synthetic_pairs(6, 24, 32, seed=3), synthetic_pairs(2, 24, 32, seed=4)
+    cfg = TrainConfig(steps=6, batch_size=2, lr=1e-3, val_every=2, checkpoint_every=2)
+    whole = tiny(signal_encoding="raw")
+    h_whole = train_matcher(whole, pairs, tmp_path / "a", cfg, val, device="cpu", progress=False)
+    first = tiny(signal_encoding="raw")
+    train_matcher(first, pairs, tmp_path / "b", cfg, val, device="cpu", progress=False, stop_at=3)
+    assert io.load_checkpoint(tmp_path / "b" / CHECKPOINT)["step"] == 3
+    torch.manual_seed(123)   # a fresh process: other RNG state, other initial weights
+    resumed = tiny(seed=99, signal_encoding="raw")
+    h_resumed = train_matcher(resumed, pairs, tmp_path / "b", cfg, val, device="cpu", progress=False)
+    for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert h_whole == h_resumed
+    loaded = load_trained(tmp_path / "b" / CHECKPOINT)
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), whole.state_dict().values()))
+
+
+def test_3d_top_trains_only_the_3d_branch_and_top_layers(tmp_path):
+    model = tiny(signal_encoding="pe")
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    cfg = TrainConfig(steps=3, batch_size=2, lr=1e-2, trainable="3d_top", top_layers=1, checkpoint_every=3)
+    train_matcher(model, synthetic_pairs(4, 24, 32), tmp_path, cfg, device="cpu", progress=False)
+    after = model.state_dict()
+    changed = {k for k in after if not torch.equal(before[k], after[k])}
+    trainable_prefixes = ("signal_encoder.", "gnn.layers.2.", "gnn.layers.3.", "final_proj.", "bin_score")
+    assert changed and all(k.startswith(trainable_prefixes) for k in changed), changed
+    assert any(k.startswith("signal_encoder.mlp.12") for k in changed)    # the zero-initialized last layer
+    assert not any(k.startswith(("kenc.", "gnn.layers.0.", "gnn.layers.1.")) for k in changed)
+
+
+def test_torchrun_ddp_world_size_one_matches_a_plain_run(tmp_path):
+    pairs = synthetic_pairs(4, 24, 32, seed=6)
+    save_feature_pairs(tmp_path / "pairs.npz", pairs)
+    matcher = {**TINY, "signal_encoding": "pe", "keypoint_encoder": [16, 32]}
+    train = {"steps": 2, "batch_size": 2, "lr": 1e-3, "checkpoint_every": 2, "seed": 5}
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=1", "-m", "lfm3d.train",
+           "--pairs", str(tmp_path / "pairs.npz"), "--out", str(tmp_path / "ddp"), "--matcher", json.dumps(matcher),
+           "--train", json.dumps(train), "--device", "cpu", "--threads", "1"]
+    result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-3000:]
+    ddp = io.load_checkpoint(tmp_path / "ddp" / CHECKPOINT)
+    assert ddp["step"] == 2
+    torch.manual_seed(5)
+    plain = Matcher(MatcherConfig(**{**TINY, "signal_encoding": "pe"}))
+    train_matcher(plain, pairs, tmp_path / "plain", TrainConfig(**train), device="cpu", progress=False)
+    for name, value in plain.state_dict().items():
+        assert torch.allclose(value.float(), ddp["model"][name].float(), atol=1e-6), name
