@@ -289,7 +289,10 @@ def background_photos() -> tuple[np.ndarray, ...]:
     """The photos and textures used as backgrounds, as (H,W,3) uint8 arrays."""
     from lfm3d import shapes
 
-    return tuple(np.asarray(p)[..., :3].astype(np.uint8) for p in shapes.photo_images())
+    photo_images = getattr(shapes, "photo_images", None)
+    if photo_images is None:  # kept beside the textures
+        from lfm3d.textures import photo_images
+    return tuple(np.asarray(p)[..., :3].astype(np.uint8) for p in photo_images())
 
 
 def write_pairs(root: str | Path, config: PairSetConfig, shard: tuple[int, int] | None = None,

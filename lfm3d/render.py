@@ -182,6 +182,21 @@ def _gl_pose_from_cv(cam_from_world: np.ndarray) -> np.ndarray:
     return geometry.invert(cam_from_world) @ geometry.GL_FROM_CV
 
 
+def _pyrender_mesh(pyrender, part):
+    """pyrender mesh of a trimesh part. pyrender's PBR materials default to fully metallic,
+    which renders dark without an environment map: parts whose material does not say
+    otherwise (plain / textured trimesh materials) are made dielectric."""
+    import trimesh
+
+    mesh = pyrender.Mesh.from_trimesh(part, smooth=False)
+    material = getattr(part.visual, "material", None)
+    explicit = isinstance(material, trimesh.visual.material.PBRMaterial) and material.metallicFactor is not None
+    if not explicit:
+        for primitive in mesh.primitives:
+            primitive.material.metallicFactor = 0.0
+    return mesh
+
+
 class Renderer:
     """A reusable offscreen renderer (pyrender on EGL). Keeps one OpenGL context and scene; the
     object's meshes are uploaded once and reused while the same object is rendered; the
@@ -266,7 +281,7 @@ class Renderer:
             return
         for node in self._mesh_nodes:
             self._scene.remove_node(node)
-        self._mesh_nodes = [self._scene.add(self._pyrender.Mesh.from_trimesh(p, smooth=False)) for p in obj.parts]
+        self._mesh_nodes = [self._scene.add(_pyrender_mesh(self._pyrender, p)) for p in obj.parts]
         self._object = obj
         self._sphere = bounding_sphere(obj)
 

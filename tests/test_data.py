@@ -266,3 +266,36 @@ def test_homography_dataset_roundtrip(tmp_path):
     assert shard_bytes(tmp_path / "h") == shard_bytes(tmp_path / "h2")
     ds = D.ShardDataset(tmp_path / "h")
     assert len(ds) == 3 and ds[2]["image1"].shape == (32, 32, 3) and ds[2]["H"].shape == (3, 3)
+
+
+def test_cli_render_pair_and_categories(tmp_path, boxes, monkeypatch, capsys):
+    from lfm3d import shapes
+    from lfm3d.__main__ import main
+
+    monkeypatch.setattr(shapes, "CATEGORIES", ("box", "crate"))
+    assert main(["categories"]) == 0
+    assert capsys.readouterr().out.split() == ["box", "crate"]
+    out = tmp_path / "pair.npz"
+    args = ["render-pair", "--category", "box", "--seed", "4", "--out", str(out), "--min-angle", "40",
+            "--max-angle", "50", "--image-size", "64"]
+    assert main(args) == 0
+    pair = io.load_npz(out)
+    for key in ("rgb", "depth", "mask", "nocs", "K", "cam_from_world"):
+        assert f"{key}0" in pair and f"{key}1" in pair
+    assert pair["world_from_nocs"].shape == (4, 4)
+    assert 40 <= g.optical_axis_angle(pair["cam_from_world0"], pair["cam_from_world1"]) <= 50
+    first = out.read_bytes()
+    assert main(args) == 0 and out.read_bytes() == first  # the seed fixes the pair
+    assert main(["render-pair", "--category", "nope", "--out", str(tmp_path / "x.npz")]) == 2
+    assert "unknown category" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["write-pairs", "--shard", "3/2"])
+
+
+def test_cli_write_pairs_shards(tmp_path, boxes, monkeypatch):
+    from lfm3d.__main__ import main
+
+    monkeypatch.setenv("LFM3D_RUNS", str(tmp_path))
+    assert main(["write-pairs", "--scale", "smoke", "--split", "test", "--categories", "box", "--shard", "0/2"]) == 0
+    root = next((tmp_path / "smoke" / "pairs").iterdir())
+    assert sorted(p.name for p in root.glob("*.npz")) == ["shard-00000.npz"]
