@@ -203,6 +203,128 @@ def synthetic_pairs(count: int, keypoints: int = 64, descriptor_dim: int = 32, s
 
 
 # ---------------------------------------------------------------------------------------------
+# Cached feature pairs from rendered and homography pairs
+
+
+def keypoint_signal(signal_map: np.ndarray, valid: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    """The 3D signal at keypoints (paper Sec. 3.2: bilinear look-up of the dense map), (N, V)
+    float32. A keypoint whose bilinear neighbourhood leaves the valid region takes its nearest
+    pixel's value (0 outside the region, as the sources write), so the result is always finite.
+    A one-channel signal (inverse depth, known up to scale and shift) is min-max normalized to
+    [0, 1] over the valid pixels of its view, the range the positional encoding expects."""
+    signal_map = np.asarray(signal_map, np.float32)
+    if signal_map.ndim == 2:
+        signal_map = signal_map[..., None]
+    valid = np.asarray(valid, bool) & np.isfinite(signal_map).all(-1)
+    if signal_map.shape[-1] == 1 and valid.any():
+        lo, hi = float(signal_map[valid].min()), float(signal_map[valid].max())
+        signal_map = np.where(valid[..., None], (signal_map - lo) / max(hi - lo, 1e-12), 0.0).astype(np.float32)
+    from .features import sample_map
+
+    values, ok = sample_map(np.where(valid[..., None], signal_map, 0.0), keypoints, valid)
+    h, w = valid.shape
+    ix = np.clip(np.rint(keypoints[:, 0]).astype(int), 0, w - 1)
+    iy = np.clip(np.rint(keypoints[:, 1]).astype(int), 0, h - 1)
+    nearest = np.where(valid[iy, ix, None], signal_map[iy, ix], 0.0)
+    return np.where(ok[:, None], values, nearest).astype(np.float32)
+
+
+def _signal_sources(signal_fn) -> dict[str, object]:
+    if signal_fn is None:
+        return {}
+    return dict(signal_fn) if isinstance(signal_fn, dict) else {"": signal_fn}
+
+
+def feature_pair_from_rendered(pair: dict, extractor: str, max_keypoints: int, signal_fn=None, **options) -> dict:
+    """One cached feature pair from a rendered pair dict: features inside each view's mask
+    (`features.extract`), ground-truth labels (`groundtruth.match_labels`), and the 3D signal of
+    each source at the keypoints. `signal_fn` is a source (`view -> (map, valid)`, lfm3d.signals),
+    stored as `signal0/1`, or a dict name -> source, stored as `signal_<name>0/1`."""
+    from .features import extract
+    from .groundtruth import match_labels
+    from .signals import pair_views
+
+    views = pair_views(pair)
+    out: dict = {}
+    for side, view in zip("01", views):
+        feats = extract(view["rgb"], view.get("mask"), extractor, max_keypoints, **options)
+        h, w = view["rgb"].shape[:2]
+        out.update({f"{k}{side}": v for k, v in feats.items()})
+        out[f"image_size{side}"] = np.array([w, h], np.float32)
+        for name, source in _signal_sources(signal_fn).items():
+            values, valid = source(view)
+            out[f"signal{'_' + name if name else ''}{side}"] = keypoint_signal(values, valid, feats["keypoints"])
+    out["gt_matches0"], out["gt_matches1"] = match_labels(out["keypoints0"], out["keypoints1"], pair)
+    for key in ("category", "instance", "angle"):
+        if key in pair:
+            out[key] = np.asarray(pair[key])
+    return out
+
+
+def feature_pair_from_homography(item: dict, extractor: str, max_keypoints: int, **options) -> dict:
+    """One cached feature pair from a homography pair (image0, image1, H): whole-image features
+    and `groundtruth.homography_labels` (2D only: no signal)."""
+    from .features import extract
+    from .groundtruth import homography_labels
+
+    out: dict = {}
+    for side in "01":
+        image = item[f"image{side}"]
+        feats = extract(image, None, extractor, max_keypoints, **options)
+        out.update({f"{k}{side}": v for k, v in feats.items()})
+        out[f"image_size{side}"] = np.array([image.shape[1], image.shape[0]], np.float32)
+    sizes = [tuple(int(v) for v in out[f"image_size{s}"]) for s in "01"]
+    out["gt_matches0"], out["gt_matches1"] = homography_labels(out["keypoints0"], out["keypoints1"], item["H"],
+                                                               sizes[1], sizes[0])
+    return out
+
+
+def build_feature_pairs(pair_dataset, extractor: str, signal_fn=None, max_keypoints: int = 512,
+                        progress: bool = True, **options) -> list[dict]:
+    """Cached-feature pairs with ground truth for every rendered pair of `pair_dataset` (any
+    sequence of pair dicts, e.g. `data.PairDataset`); see `feature_pair_from_rendered`."""
+    from tqdm.auto import tqdm
+
+    return [feature_pair_from_rendered(pair_dataset[i], extractor, max_keypoints, signal_fn, **options)
+            for i in tqdm(range(len(pair_dataset)), desc="features", disable=not progress, leave=False)]
+
+
+def build_homography_feature_pairs(dataset, extractor: str, max_keypoints: int = 512, progress: bool = True,
+                                   **options) -> list[dict]:
+    """The same for homography pairs (`data.ensure_homography_pairs`)."""
+    from tqdm.auto import tqdm
+
+    return [feature_pair_from_homography(dataset[i], extractor, max_keypoints, **options)
+            for i in tqdm(range(len(dataset)), desc="features", disable=not progress, leave=False)]
+
+
+def with_signal(pairs: list[dict], name: str | None) -> list[dict]:
+    """Views of `pairs` whose `signal0/1` is the stored `signal_<name>0/1` (None: no signal)."""
+    out = []
+    for pair in pairs:
+        view = {k: v for k, v in pair.items() if not k.startswith("signal")}
+        if name is not None:
+            for side in "01":
+                key = f"signal_{name}{side}"
+                if key not in pair:
+                    raise KeyError(f"feature pairs have no {key!r}; stored: "
+                                   f"{sorted(k for k in pair if k.startswith('signal'))}")
+                view["signal" + side] = pair[key]
+        out.append(view)
+    return out
+
+
+def cached_feature_pairs(path: str | Path, build) -> list[dict]:
+    """`load_feature_pairs(path)` if it exists, else `build()` saved there first."""
+    path = Path(path)
+    if path.exists():
+        return load_feature_pairs(path)
+    pairs = build()
+    save_feature_pairs(path, pairs)
+    return pairs
+
+
+# ---------------------------------------------------------------------------------------------
 # Which parameters train
 
 

@@ -147,3 +147,52 @@ def test_torchrun_ddp_world_size_one_matches_a_plain_run(tmp_path):
     train_matcher(plain, pairs, tmp_path / "plain", TrainConfig(**train), device="cpu", progress=False)
     for name, value in plain.state_dict().items():
         assert torch.allclose(value.float(), ddp["model"][name].float(), atol=1e-6), name
+
+
+# --- cached feature pairs ------------------------------------------------------------------
+
+def test_keypoint_signal_is_bilinear_inside_and_nearest_at_the_border():
+    from lfm3d.train import keypoint_signal
+
+    nocs = np.zeros((4, 5, 3), np.float32)
+    nocs[..., 0] = np.arange(5)[None] / 10.0          # x / 10
+    nocs[..., 1] = np.arange(4)[:, None] / 10.0       # y / 10
+    valid = np.zeros((4, 5), bool)
+    valid[:, :3] = True
+    kp = np.array([[1.5, 2.25], [2.5, 1.0], [4.0, 0.0]], np.float32)
+    values = keypoint_signal(nocs, valid, kp)
+    assert np.allclose(values[0], [0.15, 0.225, 0.0])   # bilinear inside the valid region
+    assert np.allclose(values[1], [0.2, 0.1, 0.0])      # straddles the border: nearest valid pixel (2, 1)
+    assert np.allclose(values[2], 0.0)                  # outside: 0, as the sources write
+    inverse_depth = np.array([[2.0, 4.0], [6.0, 0.0]], np.float32)
+    out = keypoint_signal(inverse_depth, inverse_depth > 0, np.array([[0, 0], [1, 0], [0, 1]], np.float32))
+    assert np.allclose(out[:, 0], [0.0, 0.5, 1.0])      # min-max normalized over the valid pixels
+
+
+def test_build_feature_pairs_from_a_rendered_and_a_homography_pair():
+    from lfm3d import data, shapes
+    from lfm3d.groundtruth import homography_labels, warp_homography
+    from lfm3d.signals import Oracle
+    from lfm3d.train import build_feature_pairs, build_homography_feature_pairs, with_signal
+
+    obj = data.cached_object(shapes.SEEN_CATEGORIES[0], 0)
+    pair = data.sample_pair(obj, np.random.default_rng(1), (10, 30), image_size=128)
+    fp = build_feature_pairs([pair], "sift", {"nocs": Oracle("nocs"), "depth": Oracle("inverse_depth")}, 64,
+                             progress=False)[0]
+    gt0 = fp["gt_matches0"]
+    i = np.flatnonzero(gt0 >= 0)
+    assert len(i) >= 1 and len(fp["keypoints0"]) <= 64
+    # a true match is the same surface point: its oracle NOCS agrees across the views
+    assert np.abs(fp["signal_nocs0"][i] - fp["signal_nocs1"][gt0[i]]).max() < 0.05
+    assert fp["signal_depth0"].shape == (len(fp["keypoints0"]), 1)
+    assert all(np.isfinite(fp[k]).all() for k in fp if k.startswith("signal"))
+    nocs_view = with_signal([fp], "nocs")[0]
+    assert nocs_view["signal1"] is fp["signal_nocs1"] and "signal_depth0" not in nocs_view
+    item = data.homography_pair(data.background_photos()[0], np.random.default_rng(0), (128, 128))
+    hp = build_homography_feature_pairs([item], "sift", 128, progress=False)[0]
+    j = np.flatnonzero(hp["gt_matches0"] >= 0)
+    assert len(j) > 10
+    warped = warp_homography(item["H"], hp["keypoints0"][j])
+    assert np.linalg.norm(warped - hp["keypoints1"][hp["gt_matches0"][j]], axis=1).max() < 3.0
+    expected = homography_labels(hp["keypoints0"], hp["keypoints1"], item["H"], (128, 128), (128, 128))
+    assert np.array_equal(expected[0], hp["gt_matches0"]) and np.array_equal(expected[1], hp["gt_matches1"])
