@@ -354,17 +354,15 @@ def nocs_from_depth(obj: ObjectMesh, K: np.ndarray, cam_from_world: np.ndarray, 
 def _composite(rgba: np.ndarray, background, width: int, height: int) -> np.ndarray:
     """rgb (H,W,3) uint8: the rendered colour where it covers the pixel (alpha > 0; rendering
     is single-sample, so coverage is the mask), the background elsewhere."""
-    rgb = np.array(rgba[..., :3])  # a writable copy
     if background is None:
-        return rgb
-    empty = rgba[..., 3] == 0
-    bg = np.asarray(background)
+        return np.array(rgba[..., :3])
+    bg = np.asarray(background, dtype=np.uint8)
     if bg.ndim == 1:
-        rgb[empty] = bg.astype(np.uint8)[:3]
-        return rgb
-    if bg.shape[:2] != (height, width):
+        bg = bg[:3]
+    elif bg.shape[:2] != (height, width):
         import cv2
 
         bg = cv2.resize(np.ascontiguousarray(bg[..., :3]), (width, height), interpolation=cv2.INTER_AREA)
-    rgb[empty] = bg[..., :3][empty]
-    return rgb
+    else:
+        bg = bg[..., :3]
+    return np.where(rgba[..., 3:4] == 0, bg, rgba[..., :3])

@@ -1,0 +1,60 @@
+"""Rendered views per second (colour + depth + mask + float NOCS) of a textured procedural
+object, on one core (llvmpipe limited to one thread), at 256x256 and 640x480; and wide-baseline
+pairs per second (two views, co-visibility check, re-draws included).
+
+    .venv/bin/python benchmarks/bench_render.py
+"""
+import os
+
+os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa llvmpipe: one rasterizer thread (before GL loads)
+
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from lfm3d import data, render  # noqa: E402
+
+
+def views_per_second(obj, width: int, height: int, n: int, photos) -> float:
+    rng = np.random.default_rng(0)
+    centre, radius = render.bounding_sphere(obj)
+    aspect = width / height
+    dist = render.CameraDistribution(aspect=(aspect, aspect))
+    cams = [render.sample_camera(rng, max(width, height), radius, centre, dist) for _ in range(n)]
+    assert all((c.width, c.height) == (width, height) for c in cams)
+    backgrounds = [render.random_background(rng, width, height, photos) for _ in range(8)]
+    with render.Renderer() as r:
+        for cam in cams[:5]:  # warm-up: context, shaders, texture upload
+            r.render(obj, cam)
+        start = time.perf_counter()
+        for i, cam in enumerate(cams):
+            r.render(obj, cam, background=backgrounds[i % 8], light=render.random_light(rng))
+        return n / (time.perf_counter() - start)
+
+
+def pairs_per_second(obj, image_size: int, n: int, photos) -> float:
+    rng = np.random.default_rng(0)
+    with render.Renderer() as r:
+        data.sample_pair(obj, rng, renderer=r, image_size=image_size, photos=photos)
+        start = time.perf_counter()
+        for _ in range(n):
+            data.sample_pair(obj, rng, (90.0, 120.0), r, image_size, photos=photos)
+        return n / (time.perf_counter() - start)
+
+
+def main() -> None:
+    obj = data.cached_object("shoe", 0)
+    photos = list(data.background_photos())
+    faces = sum(len(p.faces) for p in obj.parts)
+    print(f"object: {obj.name} ({faces} triangles, textured); LP_NUM_THREADS={os.environ['LP_NUM_THREADS']}")
+    print("| what | size | per second | ms each |")
+    print("| --- | --- | --- | --- |")
+    for w, h, n in [(256, 256, 300), (640, 480, 100)]:
+        v = views_per_second(obj, w, h, n, photos)
+        print(f"| view (rgb+depth+mask+NOCS) | {w}x{h} | {v:.0f} | {1000 / v:.1f} |")
+    p = pairs_per_second(obj, 256, 30, photos)
+    print(f"| pair 90-120 deg (co-visibility checked) | 256 | {p:.1f} | {1000 / p:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
