@@ -237,6 +237,20 @@ class ShardDataset:
             self._cached = (k, io.load_npz(path))
         return self._cached[1]
 
+    def column(self, key: str) -> np.ndarray:
+        """One scalar field of every item (e.g. "angle"), read without decompressing images."""
+        values = []
+        for name in self.manifest["shards"]:
+            path = self.root / name
+            if not path.exists():
+                raise FileNotFoundError(f"missing shard {path}: rerun the writer to complete the dataset")
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    values += [z[f"{i:04d}_{key}"].item() for i in range(int(z["count"]))]
+            except Exception as e:  # zip, header or missing-key errors of a damaged shard
+                raise io.CorruptFileError(f"corrupt or truncated file {path}: {e}") from e
+        return np.array(values)
+
     def __getitem__(self, index: int) -> dict:
         if not -len(self) <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} items in {self.root}")
@@ -354,6 +368,25 @@ def ensure_pairs(scale, split: str, categories=None, shard: tuple[int, int] | No
         categories = SEEN_CATEGORIES
     config = pair_config(scale, split, categories)
     return PairDataset(write_pairs(pairs_dir(scale, config), config, shard, progress))
+
+
+def gallery_views(categories, instances, image_size: int = 128, object_seed: int = 0,
+                  direction=(1.0, 0.7, 0.5)) -> dict[str, list[np.ndarray]]:
+    """One upright rgb (S,S,3) uint8 per (category, instance), all seen from the same canonical
+    direction (front-left-above in the category frame) on white: for galleries."""
+    dist = CameraDistribution(distance=(0.8, 0.8), fill=(0.9, 0.9), aspect=(1.0, 1.0), principal_shift=0.0,
+                              roll_deg=0.0)
+    rng = np.random.default_rng(0)  # unused by a fully fixed distribution, but required
+    out: dict[str, list[np.ndarray]] = {}
+    with Renderer() as renderer:
+        for category in categories:
+            out[category] = []
+            for instance in instances:
+                obj = cached_object(category, int(instance), object_seed)
+                centre, radius = bounding_sphere(obj)
+                cam = sample_camera(rng, image_size, radius, centre, dist, direction=np.asarray(direction))
+                out[category].append(renderer.render(obj, cam, background=(255, 255, 255)).rgb)
+    return out
 
 
 # --------------------------------------------------------------------------- homographies

@@ -61,3 +61,67 @@ def signal_examples_figure(examples: list[dict], rows: list[tuple[str, str]], er
     if err_img is not None:
         fig.colorbar(err_img, ax=axes.ravel().tolist(), shrink=0.9 / n_rows, label=error_label)
     return fig
+
+
+def gallery_figure(images: dict[str, list]):
+    """Rows = categories, columns = instances; images (S,S,3) uint8 (`data.gallery_views`)."""
+    cats = list(images)
+    n_cols = max(len(v) for v in images.values())
+    fig, axes = plt.subplots(len(cats), n_cols, figsize=(1.3 * n_cols + 0.6, 1.3 * len(cats)), squeeze=False)
+    for r, cat in enumerate(cats):
+        for c in range(n_cols):
+            ax = axes[r, c]
+            ax.set_xticks([]), ax.set_yticks([])
+            for side in ax.spines.values():
+                side.set_visible(False)
+            if c < len(images[cat]):
+                ax.imshow(images[cat][c])
+            if c == 0:
+                ax.set_ylabel(cat, fontsize=8)
+            if r == 0:
+                ax.set_title(f"#{c}", fontsize=8)
+    return fig
+
+
+def pair_figure(pair: dict):
+    """The two views of a pair (rows): rgb, depth (m), mask, NOCS as RGB (white = background)."""
+    import numpy as np
+
+    fig, axes = plt.subplots(2, 4, figsize=(9.5, 5.0), squeeze=False)
+    depths = [pair[f"depth{i}"][pair[f"mask{i}"]] for i in (0, 1)]
+    lo = min(float(d.min()) for d in depths if d.size)
+    hi = max(float(d.max()) for d in depths if d.size)
+    for i in (0, 1):
+        depth = np.where(pair[f"mask{i}"], pair[f"depth{i}"], np.nan)
+        nocs = np.where(np.isnan(pair[f"nocs{i}"]), 1.0, pair[f"nocs{i}"])
+        panels = [(pair[f"rgb{i}"], {}, "rgb"), (np.ma.masked_invalid(depth), dict(cmap="turbo", vmin=lo, vmax=hi), "depth"),
+                  (pair[f"mask{i}"], dict(cmap="gray", vmin=0, vmax=1), "mask"), (nocs, {}, "NOCS (xyz as rgb)")]
+        for c, (img, kw, title) in enumerate(panels):
+            ax = axes[i, c]
+            im = ax.imshow(img, **kw)
+            ax.set_xticks([]), ax.set_yticks([])
+            ax.set_title(f"view {i}: {title}", fontsize=8)
+            if title == "depth" and i == 1:
+                fig.colorbar(im, ax=axes[:, 1].tolist(), shrink=0.6, label="depth (m)")
+    fig.suptitle(f"{pair['category']} #{pair['instance']}: optical axes {pair['angle']:.1f} deg apart", fontsize=9)
+    return fig
+
+
+def angle_histogram(angles: dict[str, "np.ndarray"], bands: dict[str, tuple[float, float]] | None = None):
+    """Histogram (degrees) of the optical-axis angle of each labelled set of pairs; dashed lines
+    mark each set's requested band."""
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(5.0, 3.0))
+    bins = np.arange(0, 181, 5)
+    for label, a in angles.items():
+        ax.hist(np.asarray(a), bins=bins, alpha=0.6, label=f"{label} (n={len(a)})")
+    for k, (label, (lo, hi)) in enumerate((bands or {}).items()):
+        colour = f"C{k}"
+        ax.axvline(lo, color=colour, ls="--", lw=1)
+        ax.axvline(hi, color=colour, ls="--", lw=1)
+    ax.set_xlabel("angle between optical axes (deg)")
+    ax.set_ylabel("pairs")
+    ax.set_xlim(0, 180)
+    ax.legend(fontsize=8)
+    return fig
