@@ -101,8 +101,8 @@ def pair_figure(pair: dict):
             im = ax.imshow(img, **kw)
             ax.set_xticks([]), ax.set_yticks([])
             ax.set_title(f"view {i}: {title}", fontsize=8)
-            if title == "depth" and i == 1:
-                fig.colorbar(im, ax=axes[:, 1].tolist(), shrink=0.6, label="depth (m)")
+            if title == "depth":
+                fig.colorbar(im, ax=ax, fraction=0.046, pad=0.02, label="m")
     fig.suptitle(f"{pair['category']} #{pair['instance']}: optical axes {pair['angle']:.1f} deg apart", fontsize=9)
     return fig
 
