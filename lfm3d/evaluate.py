@@ -353,3 +353,17 @@ def first_results_table(scale, out_dir: str | Path, seed: int = 0, n_boot: int =
     out["temple"] = write_results(temple, out_dir, "table1_temple", "Table 1 baselines on the temple photographs",
                                   n_boot=n_boot, seed=seed, notes=notes)
     return out
+
+
+def report_records(summaries: dict[str, list[dict]], table: str, scale: str, seed: int = 0) -> list:
+    """`lfm3d.report.Record`s (Acc@5/10/15 with intervals, metric names as in lfm3d.paper) of
+    `summaries` (split -> rows from `summarize`), for figures/results.json."""
+    from .report import Record
+
+    out = []
+    for split, rows in summaries.items():
+        for r in rows:
+            for col in ACC_COLUMNS:
+                out.append(Record(table, r["method"], split, col.lower(), float(r[col]), float(r[f"{col}_lo"]),
+                                  float(r[f"{col}_hi"]), scale, seed))
+    return out

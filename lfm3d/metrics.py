@@ -158,7 +158,9 @@ def bootstrap_ci(values: np.ndarray, statistic: Callable[[np.ndarray], float], n
         return est, float("nan"), float("nan")
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, len(values), size=(n_boot, len(values)))
-    stats = np.array([statistic(values[i]) for i in idx])
+    stats = np.array([statistic(values[i]) for i in idx], float)
+    if np.isnan(stats).all():
+        return float(est), float("nan"), float("nan")
     a = (1 - level) / 2
     return float(est), float(np.nanquantile(stats, a)), float(np.nanquantile(stats, 1 - a))
 
@@ -175,7 +177,9 @@ def paired_bootstrap_diff(values_a: np.ndarray, values_b: np.ndarray, statistic:
         return est, float("nan"), float("nan")
     rng = np.random.default_rng(seed)
     idx = rng.integers(0, len(a), size=(n_boot, len(a)))
-    diffs = np.array([statistic(a[i]) - statistic(b[i]) for i in idx])
+    diffs = np.array([statistic(a[i]) - statistic(b[i]) for i in idx], float)
+    if np.isnan(diffs).all():
+        return float(est), float("nan"), float("nan")
     q = (1 - level) / 2
     return float(est), float(np.nanquantile(diffs, q)), float(np.nanquantile(diffs, 1 - q))
 
