@@ -299,3 +299,42 @@ def test_cli_write_pairs_shards(tmp_path, boxes, monkeypatch):
     assert main(["write-pairs", "--scale", "smoke", "--split", "test", "--categories", "box", "--shard", "0/2"]) == 0
     root = next((tmp_path / "smoke" / "pairs").iterdir())
     assert sorted(p.name for p in root.glob("*.npz")) == ["shard-00000.npz"]
+
+
+WRITER = """
+import sys
+sys.path.insert(0, {tests!r})
+from lfm3d import data as D
+from test_render import textured_box
+D.cached_object = lambda category, instance, seed=0: textured_box(seed=instance, category=category, instance=instance)
+D.write_pairs({root!r}, D.PairSetConfig(**{config!r}), progress=False)
+"""
+
+
+def test_killed_writer_leaves_no_truncated_shard_and_rerun_completes(tmp_path, boxes):
+    import dataclasses
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    cfg = small_config(n_pairs=8, pairs_per_shard=1, image_size=64)
+    root = tmp_path / "killed"
+    script = WRITER.format(tests=str(Path(__file__).parent), root=str(root),
+                           config={k: v for k, v in dataclasses.asdict(cfg).items() if k != "cameras"})
+    child = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).parent.parent)
+    try:
+        deadline = time.time() + 60
+        while not (root / "shard-00002.npz").exists() and child.poll() is None and time.time() < deadline:
+            time.sleep(0.01)
+        child.send_signal(signal.SIGKILL)
+    finally:
+        child.wait()
+    written = sorted(root.glob("shard-*.npz"))
+    assert 3 <= len(written) < 8  # killed mid-way
+    for path in written:  # whatever exists is whole
+        io.load_npz(path)
+    D.write_pairs(tmp_path / "ref", cfg, progress=False)
+    D.write_pairs(root, cfg, progress=False)
+    assert shard_bytes(root) == shard_bytes(tmp_path / "ref")
