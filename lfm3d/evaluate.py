@@ -9,7 +9,7 @@ trained matcher plugs in. `nocs_filter=d` filters a method's matches by NOCS dis
 NOCS of the pair (an oracle, until a NOCS network is used).
 
 Per-pair records: method, pair index, name, category, angle, rot_err, t_err (degrees, 180 for
-failures), n_matches, and where ground truth exists (rendered depth) the match counts
+failures), n_matches, seconds (matching + pose, not features), and where ground truth exists (rendered depth) the match counts
 predicted / correct / gt with precision and recall.
 """
 from __future__ import annotations
@@ -41,6 +41,9 @@ ALIKED_RATIO = Method("ALIKED + NN/Ratio", "aliked", "ratio")
 ALIKED_LIGHTGLUE = Method("ALIKED + LightGlue (pretrained)", "aliked", "lightglue")
 SPARSE_PNP = Method("NOCS (oracle) + Sparse-PnP", "aliked", "sparse_pnp")
 DENSE_PNP = Method("NOCS (oracle) + Dense-PnP", None, "dense_pnp")
+# appendix Table 2: the pretrained matcher's matches filtered by NOCS distance d
+NOCS_FILTER_METHODS = tuple(Method(f"ALIKED + LightGlue w/ NOCS filtering (d = {d:g})", "aliked", "lightglue", d)
+                            for d in baselines.NOCS_FILTER_DISTANCES)
 TABLE1_METHODS = (SIFT_MNN, SIFT_RATIO, ALIKED_MNN, ALIKED_RATIO, ALIKED_LIGHTGLUE, SPARSE_PNP, DENSE_PNP)
 NOCS_METHODS = ("sparse_pnp", "dense_pnp")
 # the paper's row each of ours stands in for (lfm3d.paper.TABLE1 names)
@@ -79,10 +82,11 @@ def _nocs_at(pair: dict, i: int, kp: np.ndarray, nocs_maps: Callable) -> np.ndar
 
 
 def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, labels=None,
-                  nocs_maps: Callable = oracle_nocs, pose_cfg: metrics.PoseConfig = metrics.PoseConfig()
-                  ) -> dict:
+                  nocs_maps: Callable = oracle_nocs, pose_cfg: metrics.PoseConfig = metrics.PoseConfig(),
+                  matches: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """One record (module docstring) of `method` on `pair`, given the features of both views
-    and, when known, the ground-truth labels (gt0, gt1) of those features."""
+    and, when known, the ground-truth labels (gt0, gt1) of those features; `matches`
+    (matches0, scores0) skips the matcher (shared by methods that only filter its output)."""
     T_gt = geometry.relative_pose(pair["cam_from_world0"], pair["cam_from_world1"])
     rec = {"method": method.name, "name": str(pair.get("name", "")), "category": str(pair.get("category", "")),
            "angle": float(pair.get("angle", geometry.optical_axis_angle(pair["cam_from_world0"],
@@ -103,7 +107,7 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
         R, t = (T[:3, :3], T[:3, 3]) if T is not None else (None, None)
     else:
         f0, f1 = feats
-        matches0, scores0 = _match(method, pair, f0, f1)
+        matches0, scores0 = matches if matches is not None else _match(method, pair, f0, f1)
         if method.nocs_filter is not None:
             matches0, scores0 = baselines.nocs_filter(
                 matches0, scores0, _nocs_at(pair, 0, f0["keypoints"], nocs_maps),
@@ -141,7 +145,7 @@ def evaluate(pairs: Iterable[dict], methods: Iterable[Method], max_keypoints: in
 
     for k, pair in enumerate(pairs):
         has_nocs = "nocs0" in pair or nocs_maps is not oracle_nocs
-        labels = {}
+        labels, matched, match_seconds = {}, {}, {}
         for method in methods:
             if (method.matcher in NOCS_METHODS or method.nocs_filter is not None) and not has_nocs:
                 continue
@@ -151,7 +155,14 @@ def evaluate(pairs: Iterable[dict], methods: Iterable[Method], max_keypoints: in
                 if "depth0" in pair and method.extractor not in labels:
                     labels[method.extractor] = groundtruth.match_labels(feats[0]["keypoints"],
                                                                         feats[1]["keypoints"], pair)
-            rec = evaluate_pair(pair, method, feats, labels.get(method.extractor), nocs_maps, pose_cfg)
+            key = (method.extractor, method.matcher)
+            if method.matcher in ("mnn", "ratio", "lightglue") and key not in matched:
+                start = time.perf_counter()
+                matched[key] = _match(method, pair, *feats)
+                match_seconds[key] = time.perf_counter() - start
+            rec = evaluate_pair(pair, method, feats, labels.get(method.extractor), nocs_maps, pose_cfg,
+                                matched.get(key))
+            rec["seconds"] += match_seconds.get(key, 0.0)
             rec["pair"] = k
             records.append(rec)
         if not any(isinstance(key[0], str) for key in cache):      # per-pair views: free them
