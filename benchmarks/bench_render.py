@@ -44,7 +44,7 @@ def pairs_per_second(obj, image_size: int, n: int, photos) -> float:
 
 def main() -> None:
     obj = data.cached_object("shoe", 0)
-    photos = list(data.background_photos())
+    photos = list(data.background_images())
     faces = sum(len(p.faces) for p in obj.parts)
     print(f"object: {obj.name} ({faces} triangles, textured); LP_NUM_THREADS={os.environ['LP_NUM_THREADS']}")
     print("| what | size | per second | ms each |")

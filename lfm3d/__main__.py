@@ -55,7 +55,7 @@ def _render_pair(args) -> int:
     obj = data.cached_object(args.category, args.instance, args.object_seed)
     rng = np.random.default_rng(args.seed)
     pair = data.sample_pair(obj, rng, (args.min_angle, args.max_angle), image_size=args.image_size,
-                            photos=list(data.background_photos()))
+                            photos=list(data.background_images()))
     io.save_npz(args.out, pair)
     print(f"wrote {args.out}: {args.category} #{args.instance}, optical axes {pair['angle']:.1f} deg apart")
     return 0

@@ -283,7 +283,7 @@ class PairSetConfig:
     pairs_per_shard: int = 32
     object_seed: int = 0
     min_covisible: float = 0.1
-    photo_backgrounds: bool = True
+    backgrounds: str = "images"  # "images": half plain colours, half photos/textures; "plain"
     cameras: CameraDistribution = field(default_factory=CameraDistribution)
 
     def params(self) -> dict:
@@ -300,7 +300,7 @@ def cached_object(category: str, instance: int, seed: int = 0) -> ObjectMesh:
 
 @functools.lru_cache(maxsize=1)
 def background_photos() -> tuple[np.ndarray, ...]:
-    """The photos and textures used as backgrounds, as (H,W,3) uint8 arrays."""
+    """The shipped photos (scikit-image's CC0 data), as (H,W,3) uint8 arrays."""
     from lfm3d import shapes
 
     photo_images = getattr(shapes, "photo_images", None)
@@ -309,12 +309,26 @@ def background_photos() -> tuple[np.ndarray, ...]:
     return tuple(np.asarray(p)[..., :3].astype(np.uint8) for p in photo_images())
 
 
+@functools.lru_cache(maxsize=1)
+def background_images() -> tuple[np.ndarray, ...]:
+    """Backgrounds and homography sources: the photos plus two procedural textures of each
+    `textures.TEXTURE_STYLES` (320x240, fixed seed), as (H,W,3) uint8 arrays."""
+    from lfm3d import textures
+
+    rng = np.random.default_rng(0)
+    procedural = [np.asarray(textures.make_texture(rng, 320, 240, style))[..., :3].astype(np.uint8)
+                  for style in textures.TEXTURE_STYLES for _ in range(2)]
+    return background_photos() + tuple(procedural)
+
+
 def write_pairs(root: str | Path, config: PairSetConfig, shard: tuple[int, int] | None = None,
                 progress: bool = True) -> Path:
     """Render the pair dataset `config` into `root` (shards + manifest; resumable, see module)."""
     if not config.categories or not config.instances:
         raise ValueError("a pair dataset needs at least one category and one instance")
-    photos = list(background_photos()) if config.photo_backgrounds else None
+    if config.backgrounds not in ("images", "plain"):
+        raise ValueError(f"backgrounds must be 'images' or 'plain', got {config.backgrounds!r}")
+    photos = list(background_images()) if config.backgrounds == "images" else None
 
     def make_items(rng: np.random.Generator, indices: range) -> list[dict]:
         C, I = len(config.categories), len(config.instances)
@@ -454,6 +468,7 @@ class HomographySetConfig:
     image_size: int = 256
     seed: int = 0
     pairs_per_shard: int = 64
+    sources: str = "photos+textures"  # `background_images()`
 
     def params(self) -> dict:
         return dataclasses.asdict(self)
@@ -461,9 +476,9 @@ class HomographySetConfig:
 
 def write_homography_pairs(root: str | Path, config: HomographySetConfig, photos: list[np.ndarray] | None = None,
                            shard: tuple[int, int] | None = None, progress: bool = True) -> Path:
-    """Homography pairs (square images of `image_size`) from `photos` (default: the background
-    photos and textures), cycling through the photos."""
-    photos = list(background_photos()) if photos is None else list(photos)
+    """Homography pairs (square images of `image_size`) from `photos` (default:
+    `background_images()`, photos and procedural textures), cycling through them."""
+    photos = list(background_images()) if photos is None else list(photos)
     if not photos:
         raise ValueError("homography pairs need at least one photo")
     size = (config.image_size, config.image_size)

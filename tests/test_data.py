@@ -26,7 +26,7 @@ def boxes(monkeypatch):
         seed=instance, category=category, instance=instance))
     rng = np.random.default_rng(5)
     photos = tuple(rng.integers(0, 256, size=(60, 90, 3), dtype=np.uint8) for _ in range(2))
-    monkeypatch.setattr(D, "background_photos", lambda: photos)
+    monkeypatch.setattr(D, "background_images", lambda: photos)
 
 
 def views_of(pair):
@@ -169,7 +169,7 @@ def test_random_homography_is_plausible():
 
 def small_config(**kw):
     base = dict(categories=("box", "crate"), instances=(0, 1), n_pairs=5, angle_range=(60.0, 90.0),
-                image_size=48, seed=3, pairs_per_shard=2, photo_backgrounds=False)
+                image_size=48, seed=3, pairs_per_shard=2, backgrounds="plain")
     base.update(kw)
     return D.PairSetConfig(**base)
 
