@@ -83,10 +83,11 @@ def _nocs_at(pair: dict, i: int, kp: np.ndarray, nocs_maps: Callable) -> np.ndar
 
 def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, labels=None,
                   nocs_maps: Callable = oracle_nocs, pose_cfg: metrics.PoseConfig = metrics.PoseConfig(),
-                  matches: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+                  matches: tuple[np.ndarray, np.ndarray] | None = None, keep_matches: bool = False) -> dict:
     """One record (module docstring) of `method` on `pair`, given the features of both views
     and, when known, the ground-truth labels (gt0, gt1) of those features; `matches`
-    (matches0, scores0) skips the matcher (shared by methods that only filter its output)."""
+    (matches0, scores0) skips the matcher (shared by methods that only filter its output).
+    keep_matches: also store matches0, scores0 and gt0 (for `metrics.pr_curve`)."""
     T_gt = geometry.relative_pose(pair["cam_from_world0"], pair["cam_from_world1"])
     rec = {"method": method.name, "name": str(pair.get("name", "")), "category": str(pair.get("category", "")),
            "angle": float(pair.get("angle", geometry.optical_axis_angle(pair["cam_from_world0"],
@@ -122,6 +123,8 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
             c = metrics.match_counts(matches0, labels[0])
             rec.update(c)
             rec["precision"], rec["recall"] = metrics.precision_recall(matches0, labels[0])
+            if keep_matches:
+                rec.update(matches0=matches0, scores0=scores0, gt0=labels[0])
     rec["rot_err"], rec["t_err"] = metrics.relative_pose_error(T_gt, R, t)
     rec["seconds"] = time.perf_counter() - start
     return rec
@@ -129,8 +132,8 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
 
 def evaluate(pairs: Iterable[dict], methods: Iterable[Method], max_keypoints: int,
              nocs_maps: Callable = oracle_nocs, pose_cfg: metrics.PoseConfig = metrics.PoseConfig(),
-             progress: bool = False) -> list[dict]:
-    """Records of every method on every pair. Features are extracted once per view and
+             progress: bool = False, keep_matches: bool = False) -> list[dict]:
+    """Records of every method on every pair (keep_matches: see `evaluate_pair`). Features are extracted once per view and
     extractor (views shared by pairs, keyed by `view0`/`view1`, are extracted once). Methods
     that need NOCS are skipped on pairs without it (real photographs)."""
     methods = list(methods)
@@ -161,7 +164,7 @@ def evaluate(pairs: Iterable[dict], methods: Iterable[Method], max_keypoints: in
                 matched[key] = _match(method, pair, *feats)
                 match_seconds[key] = time.perf_counter() - start
             rec = evaluate_pair(pair, method, feats, labels.get(method.extractor), nocs_maps, pose_cfg,
-                                matched.get(key))
+                                matched.get(key), keep_matches)
             rec["seconds"] += match_seconds.get(key, 0.0)
             rec["pair"] = k
             records.append(rec)
@@ -298,7 +301,8 @@ def write_results(splits: dict[str, list[dict]], out_dir: str | Path, stem: str,
             md.append("")
         md.append("")
         summary_rows += [{"split": split, **r} for r in rows]
-        pair_rows += [{"split": split, **r} for r in records]
+        pair_rows += [{"split": split, **{k: v for k, v in r.items() if not isinstance(v, np.ndarray)}}
+                      for r in records]
     atomic_write_bytes(out_dir / f"{stem}.md", "\n".join(md).encode())
     atomic_write_bytes(out_dir / f"{stem}.csv", _csv_text(summary_rows).encode())
     atomic_write_bytes(out_dir / f"{stem}_pairs.csv", _csv_text(pair_rows).encode())

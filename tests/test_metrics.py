@@ -111,7 +111,10 @@ def test_evaluate_pipeline_on_planted_matches(tmp_path):
     planted = evaluate.Method("planted", "none", lambda p, f0, f1: (np.argsort(perm), np.ones(len(perm))))
     empty = evaluate.Method("empty", "none", lambda p, f0, f1: (np.full(len(perm), -1), np.zeros(len(perm))))
     labels = (np.argsort(perm), perm)
-    good = evaluate.evaluate_pair(pair, planted, feats, labels)
+    good = evaluate.evaluate_pair(pair, planted, feats, labels, keep_matches=True)
+    curve = metrics.pr_curve([(good["matches0"], good["scores0"], good["gt0"])], [0.5, 1.0])
+    np.testing.assert_allclose(curve["precision"], [1.0, 1.0])
+    good = {k: v for k, v in good.items() if k not in ("matches0", "scores0", "gt0")}
     bad = evaluate.evaluate_pair(pair, empty, feats, labels)
     assert good["rot_err"] < 0.05 and good["precision"] == 1.0 and good["recall"] == 1.0
     assert bad["rot_err"] == 180.0 and bad["n_matches"] == 0 and bad["recall"] == 0.0
