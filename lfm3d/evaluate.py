@@ -57,6 +57,28 @@ def oracle_nocs(pair: dict, i: int) -> np.ndarray:
     return pair[f"nocs{i}"]
 
 
+def source_nocs(source: Callable) -> Callable:
+    """`nocs_maps` from a signal source of `lfm3d.signals` (view dict {rgb, mask} -> (map (H,W,3),
+    valid (H,W))), e.g. `signals.ensure_nocs_net(scale, "shoe")`: NaN where not valid. The maps
+    of the current pair are memoized (methods of one pair share them)."""
+    memo: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def nocs_maps(pair: dict, i: int) -> np.ndarray:
+        rgb = pair[f"rgb{i}"]
+        if i not in memo or memo[i][0] is not rgb:
+            values, valid = source({"rgb": rgb, "mask": pair.get(f"mask{i}")})
+            memo[i] = (rgb, np.where(valid[..., None], values, np.nan).astype(np.float32))
+        return memo[i][1]
+
+    return nocs_maps
+
+
+def nocs_methods(label: str) -> tuple[Method, ...]:
+    """Sparse and dense PnP rows for a NOCS source called `label` (e.g. "network")."""
+    return (Method(f"NOCS ({label}) + Sparse-PnP", "aliked", "sparse_pnp"),
+            Method(f"NOCS ({label}) + Dense-PnP", None, "dense_pnp"))
+
+
 def _image_size(pair: dict, i: int) -> tuple[int, int]:
     h, w = pair[f"rgb{i}"].shape[:2]
     return w, h

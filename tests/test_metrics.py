@@ -131,3 +131,35 @@ def test_evaluate_pipeline_on_planted_matches(tmp_path):
     evaluate.write_results({"planted": records}, tmp_path, "t", "planted", reference="A", n_boot=100)
     md = (tmp_path / "t.md").read_text()
     assert "| A | 4 | 50.0 [" in md and (tmp_path / "t.csv").exists() and (tmp_path / "t_pairs.csv").exists()
+
+
+def test_source_nocs_feeds_pnp_like_the_oracle():
+    """A NOCS source (view -> map, valid) plugs into the PnP rows; with the true NOCS it gives
+    the oracle's pose, and it is called once per view even when several methods use it."""
+    from scipy.spatial.transform import Rotation
+    from test_groundtruth import two_view_sphere
+
+    from lfm3d import evaluate
+
+    pair = two_view_sphere(100.0)
+    S = np.eye(4)
+    S[:3, :3] = 0.4 * Rotation.random(random_state=3).as_matrix()
+    S[:3, 3] = -S[:3, :3] @ np.full(3, 0.5)
+    for i in (0, 1):
+        X = geometry.unproject_depth(pair[f"K{i}"], pair[f"cam_from_world{i}"], pair[f"depth{i}"])
+        pair[f"nocs{i}"] = geometry.transform(np.linalg.inv(S), X.reshape(-1, 3)).reshape(X.shape).astype(np.float32)
+        pair[f"rgb{i}"] = np.zeros((*pair[f"depth{i}"].shape, 3), np.uint8)
+    calls = []
+
+    def source(view):
+        calls.append(1)
+        i = 0 if view["rgb"] is pair["rgb0"] else 1
+        return np.nan_to_num(pair[f"nocs{i}"]), view["mask"]
+
+    maps = evaluate.source_nocs(source)
+    method = evaluate.nocs_methods("test")[1]
+    rec = evaluate.evaluate_pair(pair, method, None, nocs_maps=maps)
+    rec_again = evaluate.evaluate_pair(pair, method, None, nocs_maps=maps)
+    oracle = evaluate.evaluate_pair(pair, evaluate.DENSE_PNP, None)
+    assert rec["rot_err"] == pytest.approx(oracle["rot_err"], abs=1e-6) and rec["rot_err"] < 0.1
+    assert rec_again["rot_err"] == rec["rot_err"] and len(calls) == 2
