@@ -266,8 +266,9 @@ class MultiHeadAttention(nn.Module):
 
     def forward(self, x: torch.Tensor, source: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         b = x.shape[0]
-        q, k, v = (proj(t).unflatten(-1, (-1, self.heads)).permute(0, 3, 1, 2)
-                   for proj, t in zip(self.proj, (x, source, source)))        # (B, H, N, D/H)
+        # contiguous (B, H, N, D/H): CPU picks its flash kernel only for contiguous inputs
+        q, k, v = (proj(t).unflatten(-1, (-1, self.heads)).permute(0, 3, 1, 2).contiguous()
+                   for proj, t in zip(self.proj, (x, source, source)))
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.merge(out.permute(0, 2, 3, 1).reshape(b, x.shape[1], -1))
 
@@ -291,9 +292,13 @@ class AttentionalGNN(nn.Module):
         super().__init__()
         self.layers = nn.ModuleList([AttentionalPropagation(dim, heads) for _ in range(2 * layers)])
 
-    def forward(self, desc0, desc1, valid0, valid1):
-        masks = {"self": (attention_mask(valid0, valid0), attention_mask(valid1, valid1)),
-                 "cross": (attention_mask(valid0, valid1), attention_mask(valid1, valid0))}
+    def forward(self, desc0, desc1, valid0=None, valid1=None):
+        """desc0 (B, M, D), desc1 (B, N, D); valid0/1: (B, M)/(B, N) bool, None when unpadded."""
+        if valid0 is None:
+            masks = {"self": (None, None), "cross": (None, None)}
+        else:
+            masks = {"self": (attention_mask(valid0, valid0), attention_mask(valid1, valid1)),
+                     "cross": (attention_mask(valid0, valid1), attention_mask(valid1, valid0))}
         for i, layer in enumerate(self.layers):
             kind = "self" if i % 2 == 0 else "cross"
             src0, src1 = (desc0, desc1) if kind == "self" else (desc1, desc0)
@@ -372,9 +377,10 @@ class Matcher(nn.Module):
                 raise ValueError(f"signal{side} is not finite (NaN/inf) at batch {b}, side {side}, "
                                  f"keypoint {i}: {sig[b, i].tolist()} ({int(bad.sum())} keypoints in all)")
 
-    def embed(self, data: dict, side: str, valid: torch.Tensor) -> torch.Tensor:
+    def embed(self, data: dict, side: str, valid: torch.Tensor | None) -> torch.Tensor:
         """Eq. 1-3 without MLP_2D for lightglue (it encodes positions by rotary embedding):
-        x = proj(d) [+ MLP_2D(p)] [+ MLP_3D(PE(n))]. -> (B, N, D)."""
+        x = proj(d) [+ MLP_2D(p)] [+ MLP_3D(PE(n))]. valid: (B, N) bool or None (unpadded)
+        -> (B, N, D)."""
         x = self.input_proj(data["descriptors" + side])
         if self.config.backbone == "superglue":
             kp = superglue_normalize_keypoints(data["keypoints" + side], data["image_size" + side])
@@ -391,27 +397,29 @@ class Matcher(nn.Module):
         valid1 = data.get("keypoint_mask1", torch.ones(b, n, dtype=torch.bool, device=kp1.device))
         if m == 0 or n == 0:
             return self._empty(b, m, n, kp0)
-        desc0, desc1 = self.embed(data, "0", valid0), self.embed(data, "1", valid1)
+        # unpadded batches skip the masks (faster attention kernels, no masked BatchNorm)
+        padded = bool((~valid0).any() or (~valid1).any())
+        mask0, mask1 = (valid0, valid1) if padded else (None, None)
+        desc0, desc1 = self.embed(data, "0", mask0), self.embed(data, "1", mask1)
         if self.config.backbone == "superglue":
-            log_assignment = self._superglue_head(desc0, desc1, valid0, valid1)
+            log_assignment = self._superglue_head(desc0, desc1, valid0, valid1, padded)
         else:
-            log_assignment = self._lightglue_head(desc0, desc1, data, valid0, valid1)
+            log_assignment = self._lightglue_head(desc0, desc1, data, valid0, valid1, padded)
         m0, m1, s0, s1 = mutual_matches(log_assignment, self.config.match_threshold, valid0, valid1)
         return {"matches0": m0, "matches1": m1, "matching_scores0": s0, "matching_scores1": s1,
                 "log_assignment": log_assignment}
 
-    def _superglue_head(self, desc0, desc1, valid0, valid1):
-        desc0, desc1 = self.gnn(desc0, desc1, valid0, valid1)
+    def _superglue_head(self, desc0, desc1, valid0, valid1, padded):
+        desc0, desc1 = self.gnn(desc0, desc1, valid0, valid1) if padded else self.gnn(desc0, desc1)
         mdesc0, mdesc1 = self.final_proj(desc0), self.final_proj(desc1)
         scores = torch.einsum("bmd,bnd->bmn", mdesc0, mdesc1) / self.config.dim ** 0.5
         return log_optimal_transport(scores, self.bin_score, self.config.sinkhorn_iterations, valid0, valid1)
 
-    def _lightglue_head(self, desc0, desc1, data, valid0, valid1):
+    def _lightglue_head(self, desc0, desc1, data, valid0, valid1, padded):
         from kornia.feature.lightglue import normalize_keypoints
 
         enc0 = self.posenc(normalize_keypoints(data["keypoints0"], data["image_size0"]).to(desc0))
         enc1 = self.posenc(normalize_keypoints(data["keypoints1"], data["image_size1"]).to(desc1))
-        padded = not (bool(valid0.all()) and bool(valid1.all()))
         mask0 = valid0[:, None, :, None] if padded else None   # (B, 1, N, 1): kornia's masked path
         mask1 = valid1[:, None, :, None] if padded else None
         for layer in self.transformers:

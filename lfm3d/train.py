@@ -165,16 +165,17 @@ def load_feature_pairs(path: str | Path) -> list[dict]:
 
 def synthetic_pairs(count: int, keypoints: int = 64, descriptor_dim: int = 32, signal_dim: int = 3,
                     matched_fraction: float = 0.6, noise: float = 0.3, seed: int = 0,
-                    image_size: tuple[int, int] = (256, 192)) -> list[dict]:
+                    image_size: tuple[int, int] = (256, 192), count_jitter: float = 0.25) -> list[dict]:
     """Random feature pairs with a planted answer: view 1 holds a random similarity transform of
     a subset of view 0's points (in a random order), descriptors equal to view 0's plus noise
     and the same 3D signal; the other points of both views are random. Keypoint counts vary
-    per pair (up to -25%). For tests, training smoke runs and benchmarks."""
+    per pair and side (down by up to `count_jitter`). For tests, training smoke runs and
+    benchmarks."""
     rng = np.random.default_rng(seed)
     size = np.array(image_size, dtype=np.float32)
     pairs = []
     for _ in range(count):
-        n0, n1 = (keypoints - int(rng.integers(0, keypoints // 4 + 1)) for _ in range(2))
+        n0, n1 = (keypoints - int(rng.integers(0, int(count_jitter * keypoints) + 1)) for _ in range(2))
         k = int(matched_fraction * min(n0, n1))
         kp0 = rng.uniform(0, 1, (n0, 2)) * size
         angle, scale = rng.uniform(-0.5, 0.5), rng.uniform(0.8, 1.2)

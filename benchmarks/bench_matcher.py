@@ -1,0 +1,267 @@
+"""Matcher benchmark: forward latency (median ms/pair) and peak memory at 256-2048 keypoints
+for both backbones with and without the 3D branch, next to kornia's LightGlue; the share of
+Sinkhorn in the superglue forward; training throughput (pairs/s) of the `small` variants.
+
+    .venv/bin/python benchmarks/bench_matcher.py [--sizes 256 512 1024 2048] [--repeats 3] [--threads 1]
+
+Latencies are timed round-robin within a backbone (2D, 3D and kornia's LightGlue in turn), so
+that changes of the machine's load hit the compared models alike. Peak memory comes from one
+forward per size, sizes ascending, in each model's own subprocess (CPU: growth of ru_maxrss
+over the model's idle footprint; CUDA: max_memory_allocated). The superglue backbone is the `paper` preset (D=256, 9 layer pairs,
+100 Sinkhorn iterations, 256-d descriptors); lightglue is the pretrained ALIKED LightGlue (9
+layers, 128-d descriptors). Inputs are `lfm3d.train.synthetic_pairs` (random points with a planted
+partial permutation), one pair per forward, no padding. kornia's LightGlue runs with early
+stopping and pruning off, so that all compare the same work.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+MODELS = ["superglue", "superglue+3d", "lightglue", "lightglue+3d", "kornia-lightglue"]
+
+
+def _sync(device):
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def _peak_mb(device, baseline_kb: float) -> float:
+    import torch
+
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated() / 2**20
+    return max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - baseline_kb, 0) / 1024
+
+
+def _build(name: str, device):
+    import torch
+    from lfm3d.matcher import Matcher, lightglue_config, matcher_config_from_scale
+
+    encoding = "pe" if name.endswith("+3d") else "none"
+    if name.startswith("superglue"):
+        model = Matcher(matcher_config_from_scale("paper", signal_encoding=encoding))
+    elif name.startswith("lightglue"):
+        model = Matcher(lightglue_config(layers=9, signal_encoding=encoding))
+    else:
+        from kornia.feature import LightGlue
+        from lfm3d.io import wheel_file
+        from lfm3d.matcher import LIGHTGLUE_WEIGHTS
+
+        model = LightGlue(features=None, input_dim=128, descriptor_dim=256, depth_confidence=-1,
+                          width_confidence=-1, flash=False, filter_threshold=0.1)
+        model.load_state_dict(torch.load(wheel_file(*LIGHTGLUE_WEIGHTS), weights_only=True), strict=False)
+    if encoding == "pe":   # a finetuned 3D branch: non-zero last layer (cost is the same)
+        with torch.no_grad():
+            model.signal_encoder.mlp[-1].weight.normal_(0, 0.01)
+    return model.eval().to(device)
+
+
+def _inputs(name: str, keypoints: int, device):
+    from lfm3d.train import collate_pairs, synthetic_pairs
+
+    dim = 256 if name.startswith("superglue") else 128
+    pair = synthetic_pairs(1, keypoints, dim, seed=keypoints, count_jitter=0.0)[0]
+    batch = collate_pairs([pair], device)
+    batch = {k: v for k, v in batch.items() if not k.startswith("keypoint_mask")}
+    if name == "kornia-lightglue":
+        return {f"image{s}": {"keypoints": batch[f"keypoints{s}"], "descriptors": batch[f"descriptors{s}"],
+                              "image_size": batch[f"image_size{s}"]} for s in "01"}
+    return batch
+
+
+def _time(fn, repeats: int, device) -> float:
+    fn()   # warm-up
+    _sync(device)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times) * 1000
+
+
+def peak_memory(name: str, sizes: list[int], device_name: str) -> list[dict]:
+    """Peak memory of one forward per size, sizes ascending (runs in the model's own subprocess)."""
+    import torch
+
+    device = torch.device(device_name)
+    model = _build(name, device)
+    with torch.no_grad():
+        model(_inputs(name, 32, device))   # idle footprint: weights, allocator, kernels
+    baseline = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rows = []
+    for n in sizes:
+        data = _inputs(name, n, device)
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        with torch.no_grad():
+            model(data)
+        _sync(device)
+        rows.append({"model": name, "keypoints": n, "peak_mb": _peak_mb(device, baseline)})
+    return rows
+
+
+def latencies(names: list[str], sizes: list[int], repeats: int, device_name: str) -> list[dict]:
+    """Median forward latency of the models `names`, timed round-robin (one run of each in
+    turn) so that a change in machine load hits all of them alike; for superglue also the
+    Sinkhorn alone on a score matrix of the same size."""
+    import torch
+    from lfm3d.matcher import log_optimal_transport
+
+    device = torch.device(device_name)
+    models = {name: _build(name, device) for name in names}
+    rows = []
+    for n in sizes:
+        data = {name: _inputs(name, n, device) for name in names}
+        calls = {name: (lambda m=models[name], d=data[name]: m(d)) for name in names}
+        if "superglue" in names:
+            scores, bin_score = torch.randn(1, n, n, device=device), torch.tensor(1.0, device=device)
+            iters = models["superglue"].config.sinkhorn_iterations
+            calls["sinkhorn"] = lambda: log_optimal_transport(scores, bin_score, iters)
+        times: dict[str, list[float]] = {name: [] for name in calls}
+        with torch.no_grad():
+            for fn in calls.values():
+                fn()   # warm-up
+            for _ in range(repeats):
+                for name, fn in calls.items():
+                    _sync(device)
+                    t = time.perf_counter()
+                    fn()
+                    _sync(device)
+                    times[name].append(time.perf_counter() - t)
+        for name in names:
+            row = {"model": name, "keypoints": n, "ms": statistics.median(times[name]) * 1000}
+            if name == "superglue":
+                row["sinkhorn_ms"] = statistics.median(times["sinkhorn"]) * 1000
+            rows.append(row)
+    return rows
+
+
+def training_throughput(device_name: str, repeats: int) -> list[dict]:
+    """Pairs/s of a full training step (forward, backward, Adam) of the `small` variants on
+    batches of 8 pairs with `small`'s max_keypoints."""
+    import torch
+    from lfm3d.matcher import Matcher, lightglue_config, matcher_config_from_scale
+    from lfm3d.scales import get_scale
+    from lfm3d.train import TrainConfig, assignment_nll, collate_pairs, set_trainable, synthetic_pairs, train_mode
+
+    device = torch.device(device_name)
+    small = get_scale("small")
+    keypoints, batch_size = small.features.max_keypoints, small.train.batch_size
+    cases = [("superglue small", matcher_config_from_scale("small"), "all", keypoints),
+             ("superglue small +3d (pe)", matcher_config_from_scale("small", signal_encoding="pe"), "all", keypoints),
+             ("superglue small +3d (pe), 3d_top", matcher_config_from_scale("small", signal_encoding="pe"), "3d_top",
+              keypoints),
+             ("lightglue 9 layers +3d (pe), 3d_top", lightglue_config(signal_encoding="pe"), "3d_top", 256)]
+    rows = []
+    for label, config, trainable, n in cases:
+        torch.manual_seed(0)
+        model = Matcher(config).to(device)
+        params = set_trainable(model, TrainConfig(trainable=trainable, top_layers=small.train.top_layers))
+        train_mode(model)
+        optimizer = torch.optim.Adam(params, 1e-4)
+        batch = collate_pairs(synthetic_pairs(batch_size, n, config.descriptor_dim, count_jitter=0.1), device)
+
+        def step():
+            out = model(batch)
+            loss = assignment_nll(out["log_assignment"], batch["gt_matches0"], batch["gt_matches1"]).mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+        ms = _time(step, repeats, device)
+        rows.append({"case": label, "keypoints": n, "batch": batch_size, "step_s": ms / 1000,
+                     "pairs_per_s": batch_size / (ms / 1000)})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512, 1024, 2048])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--models", nargs="+", default=MODELS)
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--no-train", action="store_true")
+    args = parser.parse_args()
+    import torch
+
+    torch.set_num_threads(args.threads)
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if args.worker:
+        kind, _, names = args.worker.partition(":")
+        if kind == "train":
+            rows = training_throughput(device, args.repeats)
+        elif kind == "memory":
+            rows = peak_memory(names, args.sizes, device)
+        else:
+            rows = latencies(names.split(","), args.sizes, args.repeats, device)
+        print("ROWS " + json.dumps(rows))
+        return
+
+    start = time.time()
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    rows: list[dict] = []
+    groups = [[m for m in args.models if m.startswith("superglue")],
+              [m for m in args.models if not m.startswith("superglue")]]
+    workers = [f"latency:{','.join(g)}" for g in groups if g] + [f"memory:{m}" for m in args.models] \
+        + ([] if args.no_train else ["train"])
+    for worker in workers:
+        cmd = [sys.executable, __file__, "--worker", worker, "--sizes", *map(str, args.sizes),
+               "--repeats", str(args.repeats), "--threads", str(args.threads), "--device", device]
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if out.returncode:
+            raise SystemExit(f"{worker} failed:\n{out.stderr[-3000:]}")
+        rows += json.loads(next(line for line in out.stdout.splitlines() if line.startswith("ROWS "))[5:])
+
+    latency: dict = {}
+    for r in rows:
+        if "model" in r:
+            latency.setdefault((r["model"], r["keypoints"]), {}).update(r)
+    print(f"## Matcher forward, one pair, {device}, {args.threads} thread(s), median of {args.repeats}\n")
+    print("| keypoints (per image) | " + " | ".join(f"{m} ms" for m in args.models) + " | peak MB ("
+          + ", ".join(args.models) + ") |")
+    print("|---" * (len(args.models) + 2) + "|")
+    for n in args.sizes:
+        cells = [f"{latency[(m, n)]['ms']:.1f}" for m in args.models]
+        peaks = ", ".join(f"{latency[(m, n)]['peak_mb']:.0f}" for m in args.models)
+        print(f"| {n} | " + " | ".join(cells) + f" | {peaks} |")
+    print()
+
+    def ratio(a, b, n):
+        if (a, n) in latency and (b, n) in latency:
+            return latency[(a, n)]["ms"] / latency[(b, n)]["ms"]
+        return float("nan")
+
+    ref = 1024 if 1024 in args.sizes else args.sizes[-1]
+    print(f"- 3D branch cost at {ref} keypoints: superglue x{ratio('superglue+3d', 'superglue', ref):.3f}, "
+          f"lightglue x{ratio('lightglue+3d', 'lightglue', ref):.3f} (target <= 1.05)")
+    print(f"- lightglue backbone / kornia LightGlue at {ref}: x{ratio('lightglue', 'kornia-lightglue', ref):.3f} "
+          f"(target <= 1.10); with the 3D branch x{ratio('lightglue+3d', 'kornia-lightglue', ref):.3f}")
+    shares = [f"{n}: {100 * latency[('superglue', n)]['sinkhorn_ms'] / latency[('superglue', n)]['ms']:.0f}%"
+              for n in args.sizes if ("superglue", n) in latency]
+    print(f"- Sinkhorn (100 iterations) share of the superglue forward: {', '.join(shares)}")
+    train_rows = [r for r in rows if "case" in r]
+    if train_rows:
+        print(f"\n## Training step (forward + backward + Adam), {device}, {args.threads} thread(s)\n")
+        print("| case | keypoints | batch | s/step | pairs/s |\n|---|---|---|---|---|")
+        for r in train_rows:
+            print(f"| {r['case']} | {r['keypoints']} | {r['batch']} | {r['step_s']:.2f} | {r['pairs_per_s']:.1f} |")
+    print(f"\n(total {time.time() - start:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
