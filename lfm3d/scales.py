@@ -57,6 +57,7 @@ class TrainScale:
     stage2_trainable: str = "all"    # "all" | "3d_top" (3D branch + top layers only)
     top_layers: int = 1              # layer pairs trained with "3d_top"
     val_every: int = 100
+    max_keypoints: int = 256         # per image in the training feature pairs (paper: 1024)
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,8 @@ SCALES: dict[str, Scale] = {
         features=FeatureScale(max_keypoints=128, extractor="sift", real_max_keypoints=256,
                               real_image_scale=0.5, real_pairs_per_band=2),
         matcher=MatcherScale(dim=32, layers=1, heads=2, keypoint_encoder=(16, 32), sinkhorn_iterations=10),
-        train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2, val_every=3),
+        train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2, val_every=3,
+                         max_keypoints=128),
         signals=SignalScale(nocs_width=4, depth_width=4, train_views=8, steps=3, batch_size=2,
                             image_size=32, eval_views=4),
     ),
@@ -108,7 +110,7 @@ SCALES: dict[str, Scale] = {
         matcher=MatcherScale(dim=256, layers=9, heads=4, keypoint_encoder=(32, 64, 128, 256),
                              sinkhorn_iterations=100),
         train=TrainScale(homography_steps=900_000, stage1_steps=900_000, stage2_steps=750_000,
-                         batch_size=56, lr=8e-5, val_every=5000),
+                         batch_size=56, lr=8e-5, val_every=5000, max_keypoints=1024),
         signals=SignalScale(nocs_width=104, depth_width=64, train_views=163_500, steps=300_000,
                             batch_size=96, image_size=256, mults=(1, 2, 3, 4), blocks=2, heads=4,
                             lr=3e-4, eval_views=1000),  # NOCS U-Net: 28.4M parameters
