@@ -115,3 +115,21 @@ def test_pretrained_lightglue_matches_a_homography_pair():
     assert np.all((s >= 0) & (s <= 1))
     m, s = baselines.lightglue_match(f0, features.empty_features(128), (192, 192), (192, 192))
     assert np.all(m == -1) and m.shape == (len(f0["keypoints"]),)
+
+
+def test_lightglue_agrees_with_homography_labels_of_the_data_engine_pairs():
+    """`data.homography_pair` (H maps image0 to image1) and `homography_labels` share the
+    convention: pretrained LightGlue's matches are mostly labelled correct."""
+    torch.set_num_threads(1)
+    from test_features import blob_image
+
+    from lfm3d import data
+
+    rng = np.random.default_rng(7)
+    hp = data.homography_pair(blob_image(256, seed=5, n=250), rng, (192, 160))
+    f0 = features.extract(hp["image0"], None, "aliked", 200)
+    f1 = features.extract(hp["image1"], None, "aliked", 200)
+    m, _ = baselines.lightglue_match(f0, f1, (192, 160), (192, 160))
+    gt0, gt1 = groundtruth.homography_labels(f0["keypoints"], f1["keypoints"], hp["H"], (192, 160), (192, 160))
+    p, r = metrics.precision_recall(m, gt0)
+    assert (gt0 >= 0).sum() > 20 and p > 0.8 and r > 0.3
