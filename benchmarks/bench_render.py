@@ -1,6 +1,8 @@
 """Rendered views per second (colour + depth + mask + float NOCS) of a textured procedural
 object, on one core (llvmpipe limited to one thread), at 256x256 and 640x480; and wide-baseline
-pairs per second (two views, co-visibility check, re-draws included).
+pairs per second (two views, co-visibility check, re-draws included). Two rates: per second of
+wall-clock time, and per second of this process's CPU time (what an idle core would give; the
+two agree on an unloaded machine, the CPU rate is robust to other jobs sharing the cores).
 
     .venv/bin/python benchmarks/bench_render.py
 """
@@ -15,7 +17,14 @@ import numpy as np  # noqa: E402
 from lfm3d import data, render  # noqa: E402
 
 
-def views_per_second(obj, width: int, height: int, n: int, photos) -> float:
+def timed(fn) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process) of fn()."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def views_per_second(obj, width: int, height: int, n: int, photos) -> tuple[float, float]:
     rng = np.random.default_rng(0)
     centre, radius = render.bounding_sphere(obj)
     aspect = width / height
@@ -26,20 +35,18 @@ def views_per_second(obj, width: int, height: int, n: int, photos) -> float:
     with render.Renderer() as r:
         for cam in cams[:5]:  # warm-up: context, shaders, texture upload
             r.render(obj, cam)
-        start = time.perf_counter()
-        for i, cam in enumerate(cams):
-            r.render(obj, cam, background=backgrounds[i % 8], light=render.random_light(rng))
-        return n / (time.perf_counter() - start)
+        wall, cpu = timed(lambda: [r.render(obj, cam, background=backgrounds[i % 8], light=render.random_light(rng))
+                                   for i, cam in enumerate(cams)])
+        return n / wall, n / cpu
 
 
-def pairs_per_second(obj, image_size: int, n: int, photos) -> float:
+def pairs_per_second(obj, image_size: int, n: int, photos) -> tuple[float, float]:
     rng = np.random.default_rng(0)
     with render.Renderer() as r:
         data.sample_pair(obj, rng, renderer=r, image_size=image_size, photos=photos)
-        start = time.perf_counter()
-        for _ in range(n):
-            data.sample_pair(obj, rng, (90.0, 120.0), r, image_size, photos=photos)
-        return n / (time.perf_counter() - start)
+        wall, cpu = timed(lambda: [data.sample_pair(obj, rng, (90.0, 120.0), r, image_size, photos=photos)
+                                   for _ in range(n)])
+        return n / wall, n / cpu
 
 
 def main() -> None:
@@ -47,13 +54,14 @@ def main() -> None:
     photos = list(data.background_images())
     faces = sum(len(p.faces) for p in obj.parts)
     print(f"object: {obj.name} ({faces} triangles, textured); LP_NUM_THREADS={os.environ['LP_NUM_THREADS']}")
-    print("| what | size | per second | ms each |")
-    print("| --- | --- | --- | --- |")
+    print("| what | size | per wall second | per CPU second | CPU ms each |")
+    print("| --- | --- | --- | --- | --- |")
     for w, h, n in [(256, 256, 300), (640, 480, 100)]:
-        v = views_per_second(obj, w, h, n, photos)
-        print(f"| view (rgb+depth+mask+NOCS) | {w}x{h} | {v:.0f} | {1000 / v:.1f} |")
-    p = pairs_per_second(obj, 256, 30, photos)
-    print(f"| pair 90-120 deg (co-visibility checked) | 256 | {p:.1f} | {1000 / p:.1f} |")
+        wall, cpu = views_per_second(obj, w, h, n, photos)
+        print(f"| view (rgb+depth+mask+NOCS) | {w}x{h} | {wall:.0f} | {cpu:.0f} | {1000 / cpu:.1f} |")
+    wall, cpu = pairs_per_second(obj, 256, 30, photos)
+    print(f"| pair 90-120 deg (co-visibility checked) | 256 | {wall:.1f} | {cpu:.1f} | {1000 / cpu:.1f} |")
+    print(f"load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":
