@@ -10,10 +10,13 @@ import os
 
 os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa llvmpipe: one rasterizer thread (before GL loads)
 
+import sys  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 from lfm3d import data, render  # noqa: E402
 
 
