@@ -14,7 +14,14 @@ Datasets are folders of shards `shard-00000.npz` (written with `lfm3d.io.save_np
 byte-deterministic) plus `manifest.json` holding every parameter. Shard k's content depends
 only on the parameters and k (its random generator is seeded with (seed, k)), so shards can be
 written in any order, by independent processes (`shard=(k, n)`), and a rerun after a crash
-skips the shards that load and redoes the others.
+skips the complete shards and redoes the others (a truncated shard cannot appear: writes are
+atomic; one damaged later is redone when its zip directory is unreadable, and otherwise
+raises `CorruptFileError` naming it when read).
+
+API: `sample_pair(obj, rng, angle_range, renderer)` -> pair; `ensure_pairs(scale, split,
+categories)` -> `PairDataset` (cached under runs/<scale>/pairs/<key>/); `write_pairs(root,
+PairSetConfig, shard=(k, n))`; `ensure_homography_pairs(scale)` -> `ShardDataset` of
+{image0, image1, H}; `covisible(view0, view1)` for the depth-consistency test.
 """
 from __future__ import annotations
 
@@ -159,12 +166,15 @@ def _unpack(arrays: dict[str, np.ndarray], i: int) -> dict:
 
 
 def _shard_ok(path: Path, count: int) -> bool:
-    """True if `path` is a complete shard holding `count` items."""
-    try:
-        arrays = io.load_npz(path)
-    except (FileNotFoundError, io.CorruptFileError):
+    """True if `path` is a complete shard holding `count` items. Cheap: reads the zip directory
+    (at the end of the file, so a truncated file fails) and the item count, not the images."""
+    if not path.exists():
         return False
-    return "count" in arrays and int(arrays["count"]) == count
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return int(z["count"]) == count
+    except Exception:  # not a zip, truncated, or no count: redo it
+        return False
 
 
 def write_shards(root: str | Path, kind: str, params: dict, n_items: int, items_per_shard: int,
