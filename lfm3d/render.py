@@ -230,6 +230,12 @@ class Renderer:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def __del__(self):  # a renderer dropped without close() must not take the others' display down
+        try:
+            self.close()
+        except Exception:
+            pass
+
     def close(self) -> None:
         """Free the OpenGL context. pyrender's `delete` also terminates the EGL display, which
         every context of the process shares, so while other Renderers are open only this

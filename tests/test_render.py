@@ -174,3 +174,22 @@ def test_random_direction_is_uniform_on_the_sphere():
     # uniform on the sphere: z uniform in [-1, 1] (Archimedes), mean direction ~ 0
     assert abs(d[:, 2].mean()) < 0.05 and abs((d[:, 2] > 0.5).mean() - 0.25) < 0.03
     assert np.linalg.norm(d.mean(0)) < 0.05
+
+
+def test_closing_or_dropping_one_renderer_keeps_the_others_working(box):
+    import gc
+
+    cam = frontal_camera()
+    keep = R.Renderer()
+    reference = keep.render(box, cam)
+    with R.Renderer() as other:
+        other.render(box, cam)
+    dropped = R.Renderer()
+    dropped.render(box, cam)
+    del dropped
+    gc.collect()
+    assert np.array_equal(keep.render(box, cam).rgb, reference.rgb)
+    keep.close()
+    keep.close()  # idempotent
+    with R.Renderer() as fresh:  # and a new one starts after all were closed
+        assert np.array_equal(fresh.render(box, cam).depth, reference.depth)
