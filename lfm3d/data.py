@@ -8,7 +8,8 @@ same with `1`, `world_from_nocs (4,4)`, `category` (str), `instance` (int), `ang
 Co-visibility rule (`covisible_fraction`): a view-0 object pixel is co-visible when its
 unprojected surface point projects inside view 1 onto an object pixel whose depth agrees with
 the point's depth in view 1 within `depth_tolerance` (1 cm; the objects are 30 cm). A pair is
-kept when at least `min_covisible` (10 %) of view 0's object pixels are co-visible.
+kept when at least `min_covisible` (10 %) of view 0's object pixels are co-visible in view 1
+and of view 1's in view 0.
 
 Datasets are folders of shards `shard-00000.npz` (written with `lfm3d.io.save_npz`: atomic and
 byte-deterministic) plus `manifest.json` holding every parameter. Shard k's content depends
@@ -108,8 +109,8 @@ def sample_pair(obj: ObjectMesh, rng: np.random.Generator, angle_range: tuple[fl
                 depth_tolerance: float = 0.01, photos: list[np.ndarray] | None = None,
                 max_tries: int = 100) -> dict:
     """Render a pair of views of `obj` whose optical axes differ by an angle drawn uniformly
-    in `angle_range` (degrees), re-drawing until at least `min_covisible` of view 0's object
-    pixels are co-visible in view 1 (`covisible_fraction`). Each view gets its own random
+    in `angle_range` (degrees), re-drawing until at least `min_covisible` of each view's
+    object pixels are co-visible in the other (`covisible_fraction`, both ways). Each view gets its own random
     camera (distance, focal, aspect, crop, roll), light, and background (plain, or a crop of
     one of `photos` (list of (H,W,3) uint8)). Raises RuntimeError after `max_tries` draws."""
     lo, hi = angle_range
@@ -130,7 +131,8 @@ def sample_pair(obj: ObjectMesh, rng: np.random.Generator, angle_range: tuple[fl
             cam1 = sample_camera(rng, image_size, radius, centre, cameras, direction=dir1)
             views = [renderer.render(obj, cam, background=random_background(rng, cam.width, cam.height, photos),
                                      light=random_light(rng)) for cam in (cam0, cam1)]
-            fraction = covisible_fraction(views[0], views[1], depth_tolerance)
+            fraction = min(covisible_fraction(views[0], views[1], depth_tolerance),
+                           covisible_fraction(views[1], views[0], depth_tolerance))
             best = max(best, fraction)
             if fraction >= min_covisible:
                 return pair_from_views(obj, *views)
@@ -295,6 +297,7 @@ class PairSetConfig:
     min_covisible: float = 0.1
     backgrounds: str = "images"  # "images": half plain colours, half photos/textures; "plain"
     cameras: CameraDistribution = field(default_factory=CameraDistribution)
+    engine: int = 2  # bump when the generation procedure changes, so caches are rebuilt
 
     def params(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -479,6 +482,7 @@ class HomographySetConfig:
     seed: int = 0
     pairs_per_shard: int = 64
     sources: str = "photos+textures"  # `background_images()`
+    engine: int = 1  # bump when the generation procedure changes, so caches are rebuilt
 
     def params(self) -> dict:
         return dataclasses.asdict(self)

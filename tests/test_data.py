@@ -85,7 +85,7 @@ def test_view0_depth_reprojects_onto_view1_depth_surface_subpixel(wide_pairs):
     for _, pair in [(None, p) for p in wide_pairs[1]]:
         v0, v1 = views_of(pair)
         uv0, uv1, ok = D.covisible(v0, v1)
-        assert ok.mean() >= 0.1  # the sampler's co-visibility guarantee
+        assert ok.mean() >= 0.1 and D.covisible_fraction(v1, v0) >= 0.1  # the sampler's guarantee
         X0 = g.unproject(v0.K, v0.cam_from_world, uv0[ok].astype(float), v0.depth[uv0[ok, 1], uv0[ok, 0]].astype(float))
         # view 1's surface at the projected location (bilinear in its world points, only where all
         # four neighbours lie on the object and on the same face: depth jumps are skipped)
