@@ -42,7 +42,8 @@ print(S.data)
 # ## Gallery: instances per category (one canonical viewpoint, front-left-above)
 
 # %%
-views = data.gallery_views(shapes.CATEGORIES, range(gallery_instances), image_size=128)
+n_shown = min(gallery_instances, S.data.train_instances + S.data.test_instances)  # instances the datasets use
+views = data.gallery_views(shapes.CATEGORIES, range(n_shown), image_size=128)
 plots.save_figure(plots.gallery_figure(views), out / "01_gallery.png")
 
 # %% [markdown]
