@@ -9,18 +9,17 @@ Cameras are OpenCV (see `lfm3d.geometry`): x right, y down, z forward, `cam_from
   it measures pixels from the image's top-left *corner*; OpenCV measures from the top-left
   pixel's *centre*, so pyrender gets cx + 0.5 and cy + 0.5.
 
-Depth comes from pyrender's float32 depth buffer (linear z in metres, 0 where no object),
-rendered without multisampling so that it is the depth at each pixel's centre; the mask is
-`depth > 0`; NOCS is computed per pixel in float64 from that depth (unproject, then
-`obj.nocs_from_world`), which is exact up to the depth buffer's precision (far below a pixel)
-and cheaper than a second render pass. Rendering is single-sample (see
-`Renderer._single_sample_framebuffer`), so colour, depth, mask and NOCS all describe the pixel
-centre; colour is rendered over a transparent background and composited with the requested
-background (plain colour or an image) through its alpha, which then equals the mask.
+Rendering is single-sample (`Renderer._single_sample_framebuffer`), so colour, depth, mask and
+NOCS all describe the pixel centre. Depth is pyrender's float32 depth buffer (linear z in
+metres, 0 where no object); the mask is `depth > 0`; NOCS is computed per pixel in float64 from
+that depth (unproject, then `obj.nocs_from_world`), exact up to the depth buffer's precision
+(far below a pixel) and cheaper than a second render pass. Colour is rendered over a
+transparent background and composited with the requested background (plain colour or an
+image) through its alpha, which equals the mask.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import lfm3d  # noqa: F401  (selects EGL before OpenGL is imported)
 import numpy as np
@@ -200,8 +199,8 @@ def _pyrender_mesh(pyrender, part):
 class Renderer:
     """A reusable offscreen renderer (pyrender on EGL). Keeps one OpenGL context and scene; the
     object's meshes are uploaded once and reused while the same object is rendered; the
-    framebuffer is reallocated only when a view does not fit in it (see `_set_size`). Use as a context manager or
-    call `close()`.
+    framebuffer is reallocated only when a view does not fit in it (see `_set_size`). Use it
+    as a context manager or call `close()`.
 
         with Renderer() as r:
             view = r.render(obj, camera, background=(255, 255, 255), light=Light())
