@@ -110,9 +110,10 @@ def sample_pair(obj: ObjectMesh, rng: np.random.Generator, angle_range: tuple[fl
                 max_tries: int = 100) -> dict:
     """Render a pair of views of `obj` whose optical axes differ by an angle drawn uniformly
     in `angle_range` (degrees), re-drawing until at least `min_covisible` of each view's
-    object pixels are co-visible in the other (`covisible_fraction`, both ways). Each view gets its own random
-    camera (distance, focal, aspect, crop, roll), light, and background (plain, or a crop of
-    one of `photos` (list of (H,W,3) uint8)). Raises RuntimeError after `max_tries` draws."""
+    object pixels are co-visible in the other (`covisible_fraction`, both ways). Each view gets
+    its own random camera (distance, focal, aspect, crop, roll), light, and background (plain,
+    or a crop of one of `photos`, a list of (H,W,3) uint8). A renderer is created (and closed)
+    when none is given. Raises RuntimeError after `max_tries` draws."""
     lo, hi = angle_range
     if not 0.0 <= lo <= hi <= 180.0:
         raise ValueError(f"angle_range must satisfy 0 <= lo <= hi <= 180, got {angle_range}")
