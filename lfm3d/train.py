@@ -514,6 +514,210 @@ def load_trained(path: str | Path, allow_2d_into_3d: bool = False, config: Match
 
 
 # ---------------------------------------------------------------------------------------------
+# The paper's variants, trained and cached under runs/<scale>/matcher/ (for the notebooks)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One matcher of the paper's comparison (Sec. 4.3): its 3D input and its stage-2 data."""
+
+    name: str
+    signal_encoding: str = "none"        # "none" (SG-Finetuned), "raw" (SG + 3D), "pe" (LFM-3D)
+    signal: str | None = None            # "nocs" | "inverse_depth"
+    category: str | None = None          # class-specific; None: generic (every seen category)
+    source: str | None = None            # lfm3d.signals.make_source spec; None: the estimator
+                                         # ("nocs_net" / "depth_net"), as the paper trains
+
+    @property
+    def source_spec(self) -> str | None:
+        if self.signal is None:
+            return None
+        return self.source or ("nocs_net" if self.signal == "nocs" else "depth_net")
+
+
+def paper_variants(nocs_class: str = "shoe", depth_class: str = "camera") -> tuple[Variant, ...]:
+    """The stage-2 models of Fig. 4 and Table 1: 2D finetuned (class-specific x2, generic), +3D
+    without PE and LFM-3D for a NOCS class and a depth class, generic LFM-3D with depth."""
+    return (Variant(f"SG-Finetuned ({nocs_class})", category=nocs_class),
+            Variant(f"SG-Finetuned ({depth_class})", category=depth_class),
+            Variant("SG-Finetuned (generic)"),
+            Variant(f"SG + NOCS ({nocs_class})", "raw", "nocs", nocs_class),
+            Variant(f"LFM-3D NOCS ({nocs_class})", "pe", "nocs", nocs_class),
+            Variant(f"SG + MDE ({depth_class})", "raw", "inverse_depth", depth_class),
+            Variant(f"LFM-3D MDE ({depth_class})", "pe", "inverse_depth", depth_class),
+            Variant("LFM-3D MDE (generic)", "pe", "inverse_depth", None))
+
+
+def category_features(scale, split: str, category: str, progress: bool = True) -> list[dict]:
+    """Feature pairs with ground truth (no signal) of the data engine's `split` pairs of
+    `category`, `scale.train.max_keypoints` per image for "train" and
+    `scale.features.max_keypoints` for "test"; cached under runs/<scale>/matcher/features/."""
+    from . import data
+    from .scales import get_scale, run_dir
+
+    S = get_scale(scale)
+    config = data.pair_config(S, split, [category])
+    keypoints = S.train.max_keypoints if split == "train" else S.features.max_keypoints
+    key = io.params_key({"pairs": config.params(), "extractor": S.features.extractor, "max_keypoints": keypoints})
+    path = run_dir(S, "matcher", "features") / f"{split}-{category}-{key}.npz"
+    return cached_feature_pairs(path, lambda: build_feature_pairs(
+        data.ensure_pairs(S, split, [category], progress=progress), S.features.extractor, None, keypoints, progress))
+
+
+def category_signals(scale, split: str, category: str, spec: str, progress: bool = True) -> list[dict]:
+    """`signal0/1` at the keypoints of `category_features` from the source `spec`
+    (`signals.make_source`, e.g. "nocs_net", "depth_net", "oracle_nocs"); cached."""
+    from . import data, signals
+    from .scales import get_scale, run_dir
+
+    S = get_scale(scale)
+    pairs = category_features(S, split, category, progress)
+    source = signals.make_source(spec, S, category)
+    config = data.pair_config(S, split, [category])
+    key = io.params_key({"pairs": config.params(), "features": len(pairs), "spec": spec,
+                         "keypoints": S.train.max_keypoints if split == "train" else S.features.max_keypoints,
+                         "source": str(getattr(source, "folder", repr(source)))})
+    path = run_dir(S, "matcher", "signals") / f"{split}-{category}-{spec}-{key}.npz"
+
+    def build():
+        from tqdm.auto import tqdm
+
+        dataset = data.ensure_pairs(S, split, [category], progress=progress)
+        out = []
+        for i in tqdm(range(len(pairs)), desc=f"signals {spec}", disable=not progress, leave=False):
+            views = signals.pair_views(dataset[i])
+            out.append({f"signal{side}": keypoint_signal(*source(view), pairs[i][f"keypoints{side}"])
+                        for side, view in zip("01", views)})
+        return out
+
+    return cached_feature_pairs(path, build)
+
+
+def variant_pairs(scale, variant: Variant, split: str = "train", progress: bool = True) -> list[dict]:
+    """The feature pairs a variant trains (or is evaluated) on, with its signal."""
+    from .shapes import SEEN_CATEGORIES
+
+    out = []
+    for category in [variant.category] if variant.category else list(SEEN_CATEGORIES):
+        pairs = category_features(scale, split, category, progress)
+        if variant.signal is not None:
+            sig = category_signals(scale, split, category, variant.source_spec, progress)
+            pairs = [{**p, **q} for p, q in zip(pairs, sig)]
+        out += pairs
+    return out
+
+
+def holdout(pairs: list[dict], fraction: float = 0.05, seed: int = 0) -> tuple[list[dict], list[dict]]:
+    """(train, validation): a fixed random `fraction` of the training pairs held out for the
+    validation curves (never the test pairs)."""
+    order = np.random.default_rng(seed).permutation(len(pairs))
+    n_val = max(1, int(round(fraction * len(pairs)))) if len(pairs) > 1 else 0
+    return [pairs[i] for i in sorted(order[n_val:])], [pairs[i] for i in sorted(order[:n_val])]
+
+
+def _train_cached(scale, name: str, config: MatcherConfig, train_config: TrainConfig, pairs: list[dict],
+                  params: dict, init: str | Path | None, progress: bool) -> Path:
+    """Train (or resume, or reuse) one model under runs/<scale>/matcher/<name>-<key>/."""
+    from .scales import run_dir
+
+    key = io.params_key({**params, "matcher": asdict(config), "train": asdict(train_config),
+                         "init": str(init) if init else None})
+    folder = run_dir(scale, "matcher", f"{name}-{key}")
+    done = folder / "model.pt"
+    if done.exists():
+        return done
+    torch.manual_seed(train_config.seed)
+    model = Matcher(config)
+    if init is not None:
+        state = io.load_checkpoint(init)
+        load_matcher_state(model, state["model"], allow_2d_into_3d=True, source=str(init),
+                           source_config=state["matcher_config"])
+    train, val = holdout(pairs, seed=train_config.seed)
+    history = train_matcher(model, train, folder, train_config, val, progress=progress)
+    io.save_checkpoint(done, {"matcher_config": asdict(config), "model": model.cpu().state_dict(),
+                              "history": history, "params": params})
+    return done
+
+
+def ensure_stage1(scale, progress: bool = True) -> Path | None:
+    """Stage 1 (Sec. 3.2, "Multi-stage training"): the 2D matcher trained from scratch on
+    homography pairs, then on rendered pairs of every seen category (our stand-in for
+    SG-MegaDepth). The `lightglue` backbone has it for free (its pretrained weights): None.
+    Returns the checkpoint path (cached)."""
+    from . import data
+    from .matcher import matcher_config_from_scale
+    from .scales import get_scale, run_dir
+    from .shapes import SEEN_CATEGORIES
+
+    S = get_scale(scale)
+    config = matcher_config_from_scale(S)
+    if config.backbone == "lightglue":
+        return None
+    homography = data.ensure_homography_pairs(S, progress=progress)
+    h_key = io.params_key({"pairs": homography.params, "extractor": S.features.extractor,
+                           "max_keypoints": S.train.max_keypoints})
+    h_pairs = cached_feature_pairs(run_dir(S, "matcher", "features") / f"homography-{h_key}.npz",
+                                   lambda: build_homography_feature_pairs(homography, S.features.extractor,
+                                                                          S.train.max_keypoints, progress))
+    homography_ckpt = _train_cached(S, "stage1-homography", config, train_config_from_scale(S, "homography"),
+                                    h_pairs, {"pairs": h_key}, None, progress)
+    rendered = [p for c in SEEN_CATEGORIES for p in category_features(S, "train", c, progress)]
+    return _train_cached(S, "stage1-rendered", config, train_config_from_scale(S, "stage1"), rendered,
+                         {"categories": list(SEEN_CATEGORIES)}, homography_ckpt, progress)
+
+
+def ensure_variant(scale, variant: Variant, progress: bool = True) -> Path:
+    """Stage 2: `variant` finetuned from stage 1 on its class (or every seen class), with its
+    3D branch starting at zero. Returns the checkpoint path (cached); `load_trained` reads it."""
+    from .matcher import matcher_config_from_scale
+    from .signals import SIGNAL_DIMS
+
+    S = scale
+    signal_dim = SIGNAL_DIMS[variant.signal] if variant.signal else 3
+    config = matcher_config_from_scale(S, signal_encoding=variant.signal_encoding, signal_dim=signal_dim)
+    init = ensure_stage1(S, progress)
+    pairs = variant_pairs(S, variant, "train", progress)
+    slug = "".join(c if c.isalnum() else "-" for c in variant.name.lower()).strip("-")
+    return _train_cached(S, f"stage2-{slug}", config, train_config_from_scale(S, "stage2"), pairs,
+                         {"variant": asdict(variant)}, init, progress)
+
+
+def stage1_or_pretrained(scale, progress: bool = True) -> Matcher:
+    """The 2D model before finetuning ("SG-MegaDepth" stand-in): stage 1, or the pretrained
+    LightGlue for the lightglue backbone."""
+    from .matcher import matcher_config_from_scale
+
+    path = ensure_stage1(scale, progress)
+    return Matcher(matcher_config_from_scale(scale)).eval() if path is None else load_trained(path)
+
+
+def pair_matcher(model: Matcher, source=None, device: str | torch.device = "cpu"):
+    """The matcher as `evaluate`'s callable `match(pair, feats0, feats1) -> (matches0,
+    matching_scores0)` (numpy); `source` is the 3D signal source of a 3D model
+    (`lfm3d.signals`, view -> (map, valid)), looked up at the keypoints like in training."""
+    from .signals import pair_views
+
+    model = model.eval().to(device)
+    if model.config.uses_signal and source is None:
+        raise ValueError(f"the matcher uses a {model.config.signal_encoding!r} 3D signal: give its source")
+
+    @torch.no_grad()
+    def match(pair: dict, feats0: dict, feats1: dict):
+        item = {}
+        views = pair_views(pair)
+        for side, feats, view in zip("01", (feats0, feats1), views):
+            item.update({f"{k}{side}": v for k, v in feats.items() if k in ("keypoints", "scores", "descriptors")})
+            h, w = view["rgb"].shape[:2]
+            item[f"image_size{side}"] = np.array([w, h], np.float32)
+            if model.config.uses_signal:
+                item[f"signal{side}"] = keypoint_signal(*source(view), feats["keypoints"])
+        out = model(collate_pairs([item], device))
+        return out["matches0"][0].cpu().numpy(), out["matching_scores0"][0].cpu().numpy()
+
+    return match
+
+
+# ---------------------------------------------------------------------------------------------
 # Command line (torchrun)
 
 

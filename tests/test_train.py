@@ -176,12 +176,15 @@ def test_build_feature_pairs_from_a_rendered_and_a_homography_pair():
     from lfm3d.train import build_feature_pairs, build_homography_feature_pairs, with_signal
 
     obj = data.cached_object(shapes.SEEN_CATEGORIES[0], 0)
-    pair = data.sample_pair(obj, np.random.default_rng(1), (10, 30), image_size=128)
-    fp = build_feature_pairs([pair], "sift", {"nocs": Oracle("nocs"), "depth": Oracle("inverse_depth")}, 64,
-                             progress=False)[0]
-    gt0 = fp["gt_matches0"]
-    i = np.flatnonzero(gt0 >= 0)
-    assert len(i) >= 1 and len(fp["keypoints0"]) <= 64
+    sources = {"nocs": Oracle("nocs"), "depth": Oracle("inverse_depth")}
+    for seed in range(5):   # SIFT finds few points on the procedural textures: take a pair with matches
+        pair = data.sample_pair(obj, np.random.default_rng(seed), (10, 30), image_size=256)
+        fp = build_feature_pairs([pair], "sift", sources, 256, progress=False)[0]
+        gt0 = fp["gt_matches0"]
+        i = np.flatnonzero(gt0 >= 0)
+        if len(i) >= 3:
+            break
+    assert len(i) >= 3 and len(fp["keypoints0"]) <= 256
     # a true match is the same surface point: its oracle NOCS agrees across the views
     assert np.abs(fp["signal_nocs0"][i] - fp["signal_nocs1"][gt0[i]]).max() < 0.05
     assert fp["signal_depth0"].shape == (len(fp["keypoints0"]), 1)
@@ -196,3 +199,24 @@ def test_build_feature_pairs_from_a_rendered_and_a_homography_pair():
     assert np.linalg.norm(warped - hp["keypoints1"][hp["gt_matches0"][j]], axis=1).max() < 3.0
     expected = homography_labels(hp["keypoints0"], hp["keypoints1"], item["H"], (128, 128), (128, 128))
     assert np.array_equal(expected[0], hp["gt_matches0"]) and np.array_equal(expected[1], hp["gt_matches1"])
+
+
+def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate():
+    from lfm3d import data, signals
+    from lfm3d.train import ensure_stage1, ensure_variant, pair_matcher, paper_variants
+
+    variant = paper_variants()[4]                                # LFM-3D, NOCS, shoe
+    assert variant.signal_encoding == "pe" and variant.source_spec == "nocs_net"
+    path = ensure_variant("smoke", variant, progress=False)
+    stage2, stage1 = io.load_checkpoint(path), io.load_checkpoint(ensure_stage1("smoke", progress=False))
+    steps, lr = stage2["history"]["train"][-1]["step"] + 1, stage2["history"]["train"][0]["lr"]
+    for name, value in stage1["model"].items():                  # started from stage 1: Adam moves
+        if value.is_floating_point() and "running" not in name:  # a weight by at most ~lr a step
+            assert (stage2["model"][name] - value).abs().max() <= 1.5 * steps * lr, name
+    model = load_trained(path)
+    pair = data.ensure_pairs("smoke", "test", ["shoe"], progress=False)[0]
+    from lfm3d.features import extract
+    feats = [extract(pair[f"rgb{i}"], pair[f"mask{i}"], "sift", 64) for i in (0, 1)]
+    matches0, scores0 = pair_matcher(model, signals.make_source("oracle_nocs"))(pair, *feats)
+    assert matches0.shape == scores0.shape == (len(feats[0]["keypoints"]),)
+    assert ((matches0 >= -1) & (matches0 < len(feats[1]["keypoints"]))).all()
