@@ -65,14 +65,15 @@ class SignalScale:
     nocs_width: int = 16             # U-Net base channels
     depth_width: int = 16
     train_views: int = 1024
-    steps: int = 2000
+    steps: int = 800                 # (small: NOCS + depth nets ~10 min on 2 cores)
     batch_size: int = 16
     image_size: int = 64             # network input (tight square crop around the mask)
-    mults: tuple[int, ...] = (1, 2, 4)  # U-Net channel multiplier per level
+    mults: tuple[int, ...] = (1, 2, 4, 8, 8)  # U-Net channel multiplier per level (4x4 bottleneck)
     blocks: int = 1                  # residual blocks per level
     heads: int = 0                   # bottleneck self-attention heads (0 = none)
     lr: float = 2e-3
     mask_head: bool = False          # NOCS net also predicts the object mask
+    mask_input: bool = True          # grey out the crop's background (the mask is given)
     eval_views: int = 64             # held-out views per evaluation
 
 
@@ -113,7 +114,7 @@ SCALES: dict[str, Scale] = {
                          batch_size=56, lr=8e-5, val_every=5000, max_keypoints=1024),
         signals=SignalScale(nocs_width=104, depth_width=64, train_views=163_500, steps=300_000,
                             batch_size=96, image_size=256, mults=(1, 2, 3, 4), blocks=2, heads=4,
-                            lr=3e-4, eval_views=1000),  # NOCS U-Net: 28.4M parameters
+                            lr=3e-4, eval_views=1000, mask_input=False),  # NOCS U-Net: 28.4M parameters
     ),
 }
 

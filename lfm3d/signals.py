@@ -241,7 +241,8 @@ class UNetConfig:
     """A convolutional U-Net in the spirit of Imagen's (residual blocks, GroupNorm, SiLU, self-
     attention at the coarsest level). width: base channels; mults: channel multiplier per level
     (len(mults)-1 downsamplings); blocks: residual blocks per level; heads: attention heads
-    at the bottleneck (0 = none); out_channels: V (+1 with a mask head)."""
+    at the bottleneck (0 = none); out_channels: V (+1 with a mask head); mask_input: the
+    background of the crop (outside the given mask) is replaced by grey before the network."""
 
     out_channels: int = 3
     width: int = 16
@@ -249,6 +250,7 @@ class UNetConfig:
     blocks: int = 1
     heads: int = 0
     mask_head: bool = False
+    mask_input: bool = False
 
 
 def _norm(c: int) -> nn.GroupNorm:
@@ -405,10 +407,12 @@ class NetworkSource:
         self.dim = SIGNAL_DIMS[signal]
 
     @torch.no_grad()
-    def predict_crops(self, rgb: np.ndarray) -> np.ndarray:
-        """rgb (B,S,S,3) uint8 -> (B,S,S,V[+1]) float32: NOCS clamped to [0,1] or raw inverse
-        depth, then the mask probability when the net has a mask head."""
+    def predict_crops(self, rgb: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """rgb (B,S,S,3) uint8, mask (B,S,S) bool or None -> (B,S,S,V[+1]) float32: NOCS clamped
+        to [0,1] or raw inverse depth, then the mask probability when the net has a mask head."""
         x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(0, 3, 1, 2).float() / 255.0
+        if mask is not None:
+            x = network_input(self.net, x, torch.from_numpy(mask))
         y = self.net.eval()(x)
         sig = y[:, : self.dim].clamp(0, 1) if self.signal == "nocs" else y[:, : self.dim]
         out = torch.cat([sig, torch.sigmoid(y[:, self.dim:])], 1) if self.net.cfg.mask_head else sig
@@ -420,7 +424,8 @@ class NetworkSource:
         if mask is not None and not mask.any():
             return np.zeros((H, W, self.dim), np.float32), np.zeros((H, W), bool)
         box = square_box(mask, (H, W), self.margin)
-        pred = self.predict_crops(crop(np.ascontiguousarray(rgb), box, self.image_size)[None])[0]
+        crop_mask = None if mask is None else crop(mask.astype(np.uint8), box, self.image_size, nearest=True)[None] > 0
+        pred = self.predict_crops(crop(np.ascontiguousarray(rgb), box, self.image_size)[None], crop_mask)[0]
         full = uncrop(np.ascontiguousarray(pred), box, (H, W)).reshape(H, W, -1)
         if mask is not None:
             valid = mask.copy()
@@ -472,11 +477,19 @@ def training_crops(views: Iterable, signal: str, size: int, margin: float = 0.05
     return {k: np.stack([c[k] for c in crops]) for k in ("rgb", "target", "mask")}
 
 
+def network_input(net: UNet, rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """rgb (B,3,S,S) in [0,1], mask (B,S,S) bool -> the net's input: grey (0.5) outside the mask
+    when the net was built with `mask_input`, else rgb unchanged."""
+    if not net.cfg.mask_input:
+        return rgb
+    return torch.where(mask[:, None], rgb, torch.full_like(rgb, 0.5))
+
+
 def signal_loss(net: UNet, signal: str, rgb: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
                 mask_weight: float = 0.2) -> torch.Tensor:
     """Loss of a batch: rgb (B,3,S,S) in [0,1], target (B,V,S,S), mask (B,S,S) bool. NOCS: masked
     L1 (`nocs_loss`); inverse depth: `ssi_loss`; plus BCE of the mask head when there is one."""
-    y = net(rgb)
+    y = net(network_input(net, rgb, mask))
     V = SIGNAL_DIMS[signal]
     loss = nocs_loss(y[:, :V], target, mask) if signal == "nocs" else ssi_loss(y[:, 0], target[:, 0], mask)
     if net.cfg.mask_head:
@@ -580,7 +593,7 @@ def net_config(scale: str | Scale, signal: str) -> UNetConfig:
     return UNetConfig(out_channels=SIGNAL_DIMS[signal],
                       width=sig.nocs_width if signal == "nocs" else sig.depth_width,
                       mults=tuple(sig.mults), blocks=sig.blocks, heads=sig.heads,
-                      mask_head=sig.mask_head and signal == "nocs")
+                      mask_head=sig.mask_head and signal == "nocs", mask_input=sig.mask_input)
 
 
 def train_config(scale: str | Scale) -> TrainConfig:

@@ -163,3 +163,24 @@ def test_training_resumes_from_checkpoint_exactly(tmp_path):
     assert len(losses) == 6
     for p, q in zip(straight.state_dict().values(), resumed.state_dict().values()):
         assert torch.allclose(p, q, atol=1e-6)
+
+
+def test_oracle_reproduces_rendered_view_exactly():
+    import trimesh
+
+    from lfm3d import geometry, render, shapes
+
+    parts, world_from_nocs = shapes.normalize_parts([trimesh.creation.box((0.3, 0.2, 0.1))])
+    obj = shapes.ObjectMesh(parts, world_from_nocs, "box", 0, "box")
+    camera = render.sample_camera(np.random.default_rng(0), 64, render.bounding_sphere(obj)[1])
+    with render.Renderer() as r:
+        view = r.render(obj, camera, background=(0, 0, 0))
+    nocs, valid = sg.Oracle("nocs")(view)
+    assert valid.sum() > 100 and np.array_equal(valid, view.mask)
+    assert np.array_equal(nocs[valid], view.nocs[valid])
+    inv, valid_d = sg.Oracle("inverse_depth")(view)
+    assert np.array_equal(valid_d, view.mask) and np.array_equal(inv[valid_d, 0], 1 / view.depth[view.mask])
+    # independent check: unprojecting 1 / inverse depth lands on the box's NOCS
+    depth = np.where(valid_d, 1 / np.maximum(inv[..., 0], 1e-9), 0)
+    n = geometry.transform(obj.nocs_from_world, geometry.unproject_depth(view.K, view.cam_from_world, depth)[valid_d])
+    assert np.abs(n - nocs[valid]).max() < 0.02
