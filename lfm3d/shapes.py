@@ -126,7 +126,7 @@ def box(size, centre=(0, 0, 0)) -> trimesh.Trimesh:
     return trimesh.creation.box(extents=size, transform=trimesh.transformations.translation_matrix(centre))
 
 
-def cylinder(radius: float, length: float, centre=(0, 0, 0), axis: str = "z", sections: int = 24) -> trimesh.Trimesh:
+def cylinder(radius: float, length: float, centre=(0, 0, 0), axis: str = "z", sections: int = 16) -> trimesh.Trimesh:
     """Capped cylinder along the x, y or z axis."""
     m = trimesh.creation.cylinder(radius=radius, height=length, sections=sections)
     rot = {"z": np.eye(4), "x": trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]),
@@ -136,7 +136,7 @@ def cylinder(radius: float, length: float, centre=(0, 0, 0), axis: str = "z", se
     return m
 
 
-def rounded_rect(half_x: float, half_y: float, corner: float, per_corner: int = 6) -> np.ndarray:
+def rounded_rect(half_x: float, half_y: float, corner: float, per_corner: int = 4) -> np.ndarray:
     """Closed ring (4 * per_corner, 2) of a rectangle with rounded corners, counter-clockwise."""
     corner = float(np.clip(corner, 1e-6, min(half_x, half_y)))
     points = []
@@ -147,7 +147,7 @@ def rounded_rect(half_x: float, half_y: float, corner: float, per_corner: int = 
     return np.concatenate(points)
 
 
-def rounded_box(size, radius: float, centre=(0, 0, 0), bevel_steps: int = 3) -> trimesh.Trimesh:
+def rounded_box(size, radius: float, centre=(0, 0, 0), bevel_steps: int = 2) -> trimesh.Trimesh:
     """A box (extents size) with vertical edges rounded by `radius` and top/bottom edges
     bevelled by a quarter circle of the same radius."""
     hx, hy, hz = np.asarray(size, float) / 2
@@ -206,7 +206,7 @@ def _shoe(rng: np.random.Generator):
     toe_spring = rng.uniform(0.0, 0.02)
     toe_h = rng.uniform(0.045, 0.07)
     collar_h = rng.uniform(0.08, 0.12) if rng.random() < 0.7 else rng.uniform(0.14, 0.2)
-    n = 56
+    n = 40
     u = np.linspace(0, 2 * np.pi, n, endpoint=False)
     cu, su = np.cos(u), np.sin(u)
     x = 0.5 * length * np.sign(cu) * np.abs(cu) ** rng.uniform(0.7, 0.9)
@@ -221,7 +221,7 @@ def _shoe(rng: np.random.Generator):
     height = toe_h + (collar_h - toe_h) * _smoothstep(0.15, 0.8, 1 - xn)
     rings = []
     centre = np.array([-0.15 * length, 0.0])
-    for t in np.linspace(0, 1, 9):
+    for t in np.linspace(0, 1, 7):
         a = t * np.pi / 2
         shrink = 0.92 * (1 - np.cos(a)) ** 1.5
         ring_xy = centre + (np.column_stack([x, y]) - centre) * (1 - shrink)
@@ -231,7 +231,7 @@ def _shoe(rng: np.random.Generator):
     # the foot opening with a rim, near the heel on top of the upper
     open_x = -0.5 * length + rng.uniform(0.17, 0.24) * length
     open_a, open_b = rng.uniform(0.13, 0.17) * length, 0.3 * width
-    theta = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    theta = np.linspace(0, 2 * np.pi, 16, endpoint=False)
     rim_xy = np.column_stack([open_x + open_a * np.cos(theta), open_b * np.sin(theta)])
     rim_z = _surface_height(upper, rim_xy)
     rim_z = np.convolve(np.concatenate([rim_z[-3:], rim_z, rim_z[:3]]), np.ones(7) / 7, "valid") + 0.002
@@ -245,12 +245,12 @@ def _shoe(rng: np.random.Generator):
     if rng.random() < 0.7:
         path = np.column_stack([rim_xy, rim_z])
         path = np.vstack([path, path[:1]])
-        extras.append(tube(path, rng.uniform(0.005, 0.009), sides=8))
+        extras.append(tube(path, rng.uniform(0.005, 0.009), sides=6))
     if rng.random() < 0.75:  # laces across the instep
         for xs in np.linspace(open_x + open_a + 0.01, open_x + open_a + rng.uniform(0.06, 0.1), int(rng.integers(3, 6))):
-            ys = np.linspace(-0.2 * width, 0.2 * width, 5)
-            zs = _surface_height(upper, np.column_stack([np.full(5, xs), ys])) + 0.003
-            extras.append(tube(np.column_stack([np.full(5, xs), ys, zs]), rng.uniform(0.002, 0.004), sides=6))
+            ys = np.linspace(-0.2 * width, 0.2 * width, 3)
+            zs = _surface_height(upper, np.column_stack([np.full(3, xs), ys])) + 0.003
+            extras.append(tube(np.column_stack([np.full(3, xs), ys, zs]), rng.uniform(0.002, 0.004), sides=5))
     if rng.random() < 0.5:  # pull tab at the heel
         zt = float(_surface_height(upper, np.array([[-0.5 * length + 0.01, 0.0]]))[0])
         extras.append(box([0.008, 0.03, 0.035], [-0.5 * length + 0.006, 0, zt - 0.005]))
@@ -272,7 +272,8 @@ def _camera(rng: np.random.Generator):
     lens_z = h / 2 + rng.uniform(-0.05, 0.05) * h
     max_lens_r = min(lens_z, h - lens_z) - 0.03 * h  # the lens never reaches below the body
     lens_r = min(lens_r * h, max_lens_r)
-    lens_len = min(lens_len, 1.5 * d)  # longer lenses would tip the camera over
+    has_grip = kind == "dslr" or (kind == "mirrorless" and rng.random() < 0.85)
+    lens_len = min(lens_len, (1.2 if has_grip else 0.8) * d)  # longer lenses would tip the camera over
     body = [rounded_box([d, w, h], min(0.008, rng.uniform(0.1, 0.2) * min(d, h)), centre=(0, 0, h / 2))]
     lens_y = rng.uniform(-0.05, 0.2) * w if kind == "compact" else rng.uniform(0.0, 0.08) * w
     x0 = d / 2 - 0.002
@@ -281,12 +282,12 @@ def _camera(rng: np.random.Generator):
     lengths = rng.dirichlet(np.ones(segments)) * lens_len
     radius = lens_r
     for seg_len in lengths:
-        barrel.append(cylinder(radius, seg_len + 0.002, centre=(x0 + seg_len / 2, lens_y, lens_z), axis="x", sections=28))
+        barrel.append(cylinder(radius, seg_len + 0.002, centre=(x0 + seg_len / 2, lens_y, lens_z), axis="x", sections=20))
         x0 += seg_len
         radius = min(radius * rng.uniform(0.85, 1.08), max_lens_r)
-    glass = [cylinder(0.8 * min(radius, lens_r), 0.003, centre=(x0, lens_y, lens_z), axis="x", sections=28)]
+    glass = [cylinder(0.8 * min(radius, lens_r), 0.003, centre=(x0, lens_y, lens_z), axis="x", sections=20)]
     glass.append(box([0.003, 0.55 * w, 0.6 * h], (-d / 2 - 0.001, 0.1 * w, 0.5 * h)))  # rear screen
-    if kind != "compact" and rng.random() < 0.85:  # grip, shorter than the lens
+    if has_grip:  # on the front at -y, shorter than the lens, its bottom flush with the body
         grip_d = min(0.6 * lens_len, rng.uniform(0.012, 0.03))
         grip_w = rng.uniform(0.18, 0.26) * w
         barrel.append(rounded_box([grip_d + 0.004, grip_w, 0.92 * h], 0.008, centre=(d / 2 + grip_d / 2 - 0.002, -w / 2 + grip_w / 2 + 0.003, 0.46 * h)))
@@ -302,8 +303,8 @@ def _camera(rng: np.random.Generator):
         body.append(box([0.004, rng.uniform(0.12, 0.2) * w, rng.uniform(0.1, 0.16) * h], (d / 2 + 0.001, rng.choice([-0.3, 0.32]) * w, 0.82 * h)))
     body.append(cylinder(rng.uniform(0.004, 0.007), 0.008, centre=(0.15 * d, -0.33 * w, h + 0.003)))  # shutter
     if rng.random() < 0.7:  # mode dial
-        body.append(cylinder(rng.uniform(0.008, 0.013), 0.008, centre=(-0.1 * d, 0.33 * w, h + 0.003), sections=20))
-    body_style = "metal" if kind == "compact" and rng.random() < 0.6 else "rubber"
+        body.append(cylinder(rng.uniform(0.008, 0.013), 0.008, centre=(-0.1 * d, 0.33 * w, h + 0.003)))
+    body_style = rng.choice(["metal", "fabric"] if kind == "compact" else ["rubber", "metal", "fabric"])
     return [
         (merge(body), _tex(rng, body_style), "box"),
         (merge(barrel), _tex(rng, "rubber"), "box"),
@@ -318,23 +319,23 @@ def _mug(rng: np.random.Generator):
     bottom_r = radius * rng.uniform(0.75, 1.0)
     bulge = rng.uniform(-0.1, 0.15) * radius
     wall, floor = rng.uniform(0.004, 0.007), rng.uniform(0.006, 0.012)
-    z_out = np.linspace(0, height, 10)
+    z_out = np.linspace(0, height, 6)
     r_out = bottom_r + (radius - bottom_r) * z_out / height + bulge * np.sin(np.pi * z_out / height)
-    z_in = np.linspace(height, floor, 10)
+    z_in = np.linspace(height, floor, 6)
     r_in = np.interp(z_in, z_out, r_out) - wall
     profile = np.vstack([np.column_stack([r_out, z_out]), np.column_stack([r_in, z_in])])
-    body = revolve(profile, sections=40)
+    body = revolve(profile, sections=28)
     z_top, z_bot = height * rng.uniform(0.72, 0.88), height * rng.uniform(0.15, 0.35)
     z_mid, half = (z_top + z_bot) / 2, (z_top - z_bot) / 2
     reach = rng.uniform(0.022, 0.042)
     squareness = rng.choice([1.0, rng.uniform(0.3, 0.6)])
     asym = rng.uniform(0.0, 0.35)
-    phi = np.linspace(np.pi / 2, -np.pi / 2, 20)
+    phi = np.linspace(np.pi / 2, -np.pi / 2, 14)
     c, s = np.cos(phi), np.sin(phi)
     attach = np.interp(z_mid, z_out, r_out) - wall / 2
     y = attach + reach * np.abs(c) ** squareness * (1 + asym * s)
     z = z_mid + half * np.sign(s) * np.abs(s) ** squareness
-    handle = tube(np.column_stack([np.zeros_like(y), y, z]), rng.uniform(0.005, 0.009), sides=10, aspect=rng.uniform(0.5, 1.5))
+    handle = tube(np.column_stack([np.zeros_like(y), y, z]), rng.uniform(0.005, 0.009), sides=8, aspect=rng.uniform(0.5, 1.5))
     return [(body, _tex(rng, "print"), "cylinder"), (handle, _tex(rng, "fabric", small=True), "box")]
 
 
@@ -347,7 +348,7 @@ def _bottle(rng: np.random.Generator):
     shoulder_h = height * rng.uniform(0.06, 0.2)
     neck_r = radius * rng.uniform(0.25, 0.45)
     neck_top = height - cap_h
-    t = np.linspace(0, 1, 8)
+    t = np.linspace(0, 1, 6)
     profile = np.vstack([
         [[0.9 * radius, 0.0], [radius, 0.008]],
         np.column_stack([np.full(3, radius), np.linspace(0.02, body_h, 3)]),
@@ -355,13 +356,13 @@ def _bottle(rng: np.random.Generator):
         [[neck_r, neck_top - 0.004], [neck_r * 1.15, neck_top - 0.002], [neck_r, neck_top]],
     ])
     profile[:, 1] = np.maximum.accumulate(profile[:, 1])
-    body = revolve(profile, sections=40)
-    cap = revolve([[neck_r * 1.2, neck_top - 0.006], [neck_r * 1.2, height - 0.002], [neck_r * 1.1, height]], sections=24)
+    body = revolve(profile, sections=28)
+    cap = revolve([[neck_r * 1.2, neck_top - 0.006], [neck_r * 1.2, height - 0.002], [neck_r * 1.1, height]], sections=16)
     parts = [(body, _tex(rng, rng.choice(["metal", "fabric"])), "cylinder"), (cap, _tex(rng, "metal", small=True), "cylinder")]
     if rng.random() < 0.85:
         z0 = body_h * rng.uniform(0.1, 0.35)
         z1 = body_h * rng.uniform(0.7, 0.98)
-        band = revolve([[radius * 1.002, z0], [radius * 1.01, z0], [radius * 1.01, z1], [radius * 1.002, z1]], sections=40)
+        band = revolve([[radius * 1.002, z0], [radius * 1.01, z0], [radius * 1.01, z1], [radius * 1.002, z1]], sections=28)
         parts.append((band, _tex(rng, "label"), "cylinder"))
     if rng.random() < 0.3:  # oval bottle (shampoo, sauce)
         squash = np.diag([1.0, rng.uniform(0.55, 0.85), 1.0, 1.0])
@@ -385,14 +386,14 @@ def _chair(rng: np.random.Generator):
     leg_top = seat_h - seat_t
     for x, y in corners:
         if round_legs:
-            frame.append(tube([[x, y, 0.0], [x, y, leg_top / 2], [x, y, leg_top + 0.002]], [leg_r * rng.uniform(0.6, 1), leg_r, leg_r], sides=12))
+            frame.append(tube([[x, y, 0.0], [x, y, leg_top / 2], [x, y, leg_top + 0.002]], [leg_r * rng.uniform(0.6, 1), leg_r, leg_r], sides=8))
         else:
             frame.append(box([2 * leg_r, 2 * leg_r, leg_top + 0.002], (x, y, leg_top / 2)))
     if rng.random() < 0.4:  # stretchers between front and back legs
         z = rng.uniform(0.1, 0.2)
         for sy in (1, -1):
             y = sy * (w / 2 - inset - leg_r)
-            frame.append(cylinder(0.4 * leg_r, d - 2 * inset - 2 * leg_r, centre=(0, y, z), axis="x", sections=10))
+            frame.append(cylinder(0.4 * leg_r, d - 2 * inset - 2 * leg_r, centre=(0, y, z), axis="x", sections=8))
     back = []
     post = 0.8 * leg_r
     for sy in (1, -1):
@@ -482,7 +483,7 @@ def _laptop(rng: np.random.Generator):
     lid = rounded_box([lid_t, width, lid_h], 0.004, centre=(-depth / 2 + lid_t / 2, 0, base_t + lid_h / 2))
     screen = box([0.001, 0.92 * width, 0.86 * lid_h], (-depth / 2 + lid_t + 0.0004, 0, base_t + 0.5 * lid_h))
     pivot = [-depth / 2, 0, base_t]
-    tilt = trimesh.transformations.rotation_matrix(-np.radians(rng.uniform(5, 38)), [0, 1, 0], pivot)
+    tilt = trimesh.transformations.rotation_matrix(-np.radians(rng.uniform(5, 28)), [0, 1, 0], pivot)
     lid.apply_transform(tilt)
     screen.apply_transform(tilt)
     base_image = _tex(rng, "metal")

@@ -76,14 +76,14 @@ def photo_images() -> list[np.ndarray]:
 # ---------------------------------------------------------------- procedural textures
 
 
-def _noise(rng: np.random.Generator, h: int, w: int, channels: int = 1, octaves=(4, 8, 16, 32, 64)) -> np.ndarray:
+def _noise(rng: np.random.Generator, h: int, w: int, channels: int = 1, octaves=(4, 8, 16, 32, 64, 128)) -> np.ndarray:
     """Multi-octave value noise, (h, w, channels) float32 in about [0, 1]."""
     total = np.zeros((h, w, channels), np.float32)
     weight = 0.0
     for i, cells in enumerate(octaves):
         grid = rng.random((cells, cells, channels)).astype(np.float32)
         layer = cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC).reshape(h, w, channels)
-        amp = 0.6**i
+        amp = 0.75**i
         total += amp * layer
         weight += amp
     return np.clip(total / weight, 0, 1)
@@ -130,7 +130,7 @@ def _draw_marks(rng: np.random.Generator, img: Image.Image, n_shapes: int, n_wor
     for _ in range(n_shapes):
         colour = tuple(int(c * 255) for c in _random_colour(rng, value=(0.05, 1.0)))
         cx, cy = rng.uniform(0, w), rng.uniform(0, h)
-        r = rng.uniform(3, 0.15 * max(w, h))
+        r = max(w, h) * 0.15 * rng.random() ** 2 + 3  # mostly small shapes, a few large
         kind = rng.integers(3)
         if kind == 0:
             draw.ellipse([cx - r, cy - r * rng.uniform(0.3, 1), cx + r, cy + r * rng.uniform(0.3, 1)], fill=colour)
@@ -150,14 +150,14 @@ def _draw_marks(rng: np.random.Generator, img: Image.Image, n_shapes: int, n_wor
 
 # style -> (noise amount, photo probability, photo opacity range, stripe probability, shapes, words)
 _STYLES = {
-    "fabric": (0.5, 0.5, (0.35, 0.9), 0.6, 10, 3),
-    "print": (0.3, 1.0, (0.35, 0.9), 0.2, 12, 8),
-    "label": (0.2, 0.8, (0.35, 0.9), 0.1, 8, 14),
-    "rubber": (0.8, 0.6, (0.1, 0.35), 0.3, 4, 1),
-    "metal": (0.6, 0.5, (0.2, 0.6), 0.2, 6, 4),
-    "wood": (0.4, 0.3, (0.2, 0.6), 1.0, 3, 1),
-    "pages": (0.3, 0.2, (0.1, 0.3), 0.0, 2, 30),
-    "screen": (0.1, 1.0, (1.0, 1.0), 0.0, 6, 6),
+    "fabric": (0.6, 0.5, (0.35, 0.9), 0.6, 16, 8),
+    "print": (0.4, 1.0, (0.35, 0.9), 0.2, 18, 16),
+    "label": (0.3, 0.8, (0.35, 0.9), 0.1, 12, 24),
+    "rubber": (0.8, 0.6, (0.1, 0.35), 0.3, 10, 4),
+    "metal": (0.6, 0.5, (0.2, 0.6), 0.2, 10, 8),
+    "wood": (0.5, 0.3, (0.2, 0.6), 1.0, 6, 3),
+    "pages": (0.3, 0.2, (0.1, 0.3), 0.0, 4, 30),
+    "screen": (0.1, 1.0, (1.0, 1.0), 0.0, 8, 8),
 }
 TEXTURE_STYLES = tuple(_STYLES)
 
@@ -171,7 +171,7 @@ def make_texture(rng: np.random.Generator, width: int, height: int, style: str =
     noise_amount, p_photo, photo_alpha, p_stripes, n_shapes, n_words = _STYLES[style]
     h, w = height, width
     base = np.asarray(colour, np.float32) if colour is not None else _random_colour(rng)
-    grey = {"rubber": (0.05, 0.35), "metal": (0.2, 0.85), "pages": (0.8, 0.97)}.get(style)
+    grey = {"rubber": (0.1, 0.4), "metal": (0.2, 0.85), "pages": (0.8, 0.97)}.get(style)
     if grey is not None and colour is None:
         base = np.full(3, rng.uniform(*grey), np.float32) + rng.normal(0, 0.03, 3).astype(np.float32)
     noise = _noise(rng, h, w, 3)
