@@ -85,17 +85,18 @@ def test_precision_recall_counts():
 
 
 def test_tiny_model_overfits_a_handful_of_pairs(tmp_path):
-    pairs = synthetic_pairs(4, 32, 32, seed=0, noise=0.8)
-    model = tiny(signal_encoding="pe")
+    # descriptor noise 1.2: mutual nearest neighbours of the descriptors alone reach ~80% precision
+    pairs = synthetic_pairs(4, 32, 32, seed=0, noise=1.2)
+    model = tiny()
     assert evaluate(model, pairs)["recall"] < 0.5
-    history = train_matcher(model, pairs, tmp_path, TrainConfig(steps=200, batch_size=4, lr=3e-3, val_every=200,
-                                                                 checkpoint_every=200), device="cpu",
-                            progress=False)
+    history = train_matcher(model, pairs, tmp_path, TrainConfig(steps=80, batch_size=4, lr=3e-3, val_every=80,
+                                                                 checkpoint_every=80), val_pairs=pairs,
+                            device="cpu", progress=False)
     final = evaluate(model, pairs)
     assert final["precision"] >= 0.95 and final["recall"] >= 0.95, final
     assert history["train"][-1]["loss"] < 0.2 * history["train"][0]["loss"]
     saved = json.loads((tmp_path / HISTORY).read_text())
-    assert len(saved["train"]) == 200
+    assert len(saved["train"]) == 80 and saved["val"][-1]["recall"] == final["recall"]
 
 
 def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
