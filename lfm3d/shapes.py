@@ -4,6 +4,21 @@ Canonical frame (shared by every instance of a category, so NOCS is meaningful):
 x = object front, y = object left, z = up, bounding-box centre at the origin, longest side
 `EXTENT` (about 30 cm). NOCS = coordinates in the unit cube of that frame:
 `nocs = (X - centre) / extent + 0.5`, i.e. X_world = world_from_nocs @ [nocs, 1].
+
+Procedural categories (`make_object(category, instance, seed)`, deterministic): the training
+classes `SEEN_CATEGORIES` (shoe, camera, mug, bottle; shoe and camera are the paper's two
+evaluated known classes) and `UNSEEN_CATEGORIES` (chair, book, cereal_box, laptop: stand-ins
+for Objectron's unseen classes). Each is a family of closed triangle meshes built from
+lofts, surfaces of revolution, tubes and (rounded) boxes, with proportions and optional
+parts drawn per instance. Every part has UVs (`textures.box_uv` / `cylinder_uv`) and its own
+RGB texture (480x320 main parts, 240x160 small ones) mixing photos, noise, shapes and words.
+Objects have 2-4 parts and at most about 1.3k faces, all facing outwards (no double-sided
+material needed). Per category, front/up:
+  shoe: toe +x, sole down; camera: lens +x, grip at -y; mug: handle +y; bottle: neck up;
+  chair: seat faces +x, back at -x; book: lying flat, cover up, spine at -y;
+  cereal_box: standing, wide printed front +x; laptop: user side +x, hinge and screen at -x.
+All stand on their bottom (z = min). `load_gso_model` / `load_mesh_folder` read real textured
+meshes in Google Scanned Objects' layout with the same normalization.
 """
 from __future__ import annotations
 
@@ -14,7 +29,12 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from lfm3d.textures import keyboard_texture, make_texture, paste_in_tile, stable_seed, textured
+from lfm3d.textures import keyboard_texture, make_texture, paste_in_tile, photo_images, stable_seed, textured
+
+__all__ = [
+    "CATEGORIES", "EXTENT", "SEEN_CATEGORIES", "UNSEEN_CATEGORIES", "ObjectMesh", "load_gso_model",
+    "load_mesh_folder", "make_object", "normalize_parts", "photo_images",
+]
 
 EXTENT = 0.30  # metres, longest bounding-box side of every object
 
@@ -238,7 +258,7 @@ def _shoe(rng: np.random.Generator):
     lid = [np.column_stack([rim_xy, rim_z - 0.006]), np.column_stack([rim_xy, rim_z])]
     for s in (0.7, 0.4):  # follow the dome inside the rim so the dark opening stays visible
         ring_xy = np.column_stack([open_x + s * open_a * np.cos(theta), s * open_b * np.sin(theta)])
-        lid.append(np.column_stack([ring_xy, _surface_height(upper, ring_xy).max() + 0.003 + 0 * theta]))
+        lid.append(np.column_stack([ring_xy, np.full(len(theta), _surface_height(upper, ring_xy).max() + 0.003)]))
     opening = loft(lid)
     parts.append((opening, _tex(rng, "rubber", small=True), "box"))
     extras = []

@@ -1,6 +1,8 @@
 """Procedural object categories, textures and the GSO-layout mesh loader."""
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -44,8 +46,10 @@ def test_photos_are_the_licensed_colour_images():
 
 def test_stable_seed_does_not_depend_on_the_process():
     code = "from lfm3d.textures import stable_seed; print(stable_seed('shoe', 3, 0))"
-    runs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                           env={"PYTHONHASHSEED": str(s), "PATH": ""}).stdout.strip() for s in (1, 2)}
+    root = Path(__file__).resolve().parents[1]
+    runs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=root,
+                           env={**os.environ, "PYTHONHASHSEED": str(s), "PYTHONPATH": str(root)}).stdout.strip()
+            for s in (1, 2)}
     assert runs == {str(stable_seed("shoe", 3, 0))}
     assert stable_seed("shoe", 3, 0) != stable_seed("shoe", 4, 0) != stable_seed("shoe", 3, 1)
 
@@ -190,6 +194,9 @@ def test_loader_reads_a_gso_folder(tmp_path):
     original = textured(box, image)
     key = lambda pos, uv: {tuple(np.round(np.r_[p, t], 5)) for p, t in zip(pos, uv)}
     assert key(v, part.visual.uv) == key((original.vertices - [1.0, 2.0, 3.0]) * 0.5, original.visual.uv)
+    quarter_turn = np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]])  # about z: x -> y
+    turned = load_gso_model(tmp_path / "b_box", canonical_from_model=quarter_turn)
+    np.testing.assert_allclose(np.ptp(vertices(turned), axis=0), [0.1, 0.3, 0.05], atol=1e-6)
     models = load_mesh_folder(tmp_path)
     assert [m.name for m in models] == ["a_cyl", "b_box"] and [m.instance for m in models] == [0, 1]
     cylinder_image = models[0].parts[0].visual.material.image
