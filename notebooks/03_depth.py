@@ -1,0 +1,83 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 03 · Monocular inverse depth — the class-agnostic 3D signal (paper Sec. 4.2, appendix Fig. 6)
+#
+# The paper uses the off-the-shelf DPT model (inverse depth, known only up to scale and shift).
+# DPT weights cannot be downloaded here, so `lfm3d.signals` trains a small class-agnostic
+# encoder–decoder on renders of every *seen* category with a scale-and-shift-invariant loss
+# (MiDaS style); `signals.ExternalDepth(fn)` plugs in DPT/MiDaS when a user has the weights on
+# disk. Metrics after per-image least-squares scale-and-shift alignment of inverse depth:
+# AbsRel and δ<1.25, on unseen instances of seen categories and on unseen categories, beside a
+# constant inverse depth (which the alignment turns into the mean). Objects of 30 cm seen from
+# 0.5–1.2 m span a narrow depth range, so the constant already scores well on δ<1.25; AbsRel
+# separates the sources better.
+
+# %% tags=["parameters"]
+scale = "small"
+seed = 0
+output_dir = "figures"   # relative paths are taken from the repository root
+
+# %%
+from lfm3d.nbrun import notebook_setup
+S, out = notebook_setup(scale, output_dir, seed)
+assert S.name == scale
+
+# %%
+import json
+
+from lfm3d import plots, realdata, report, signals
+
+source = signals.ensure_depth_net(S)
+print("network:", source.net.cfg, f"{signals.count_parameters(source.net) / 1e6:.2f}M parameters")
+print("training:", json.loads((source.folder / "train.json").read_text()) if (source.folder / "train.json").exists() else "reused")
+
+# %% [markdown]
+# ## AbsRel and δ<1.25 after scale-and-shift alignment
+
+# %%
+rows = signals.evaluate_depth(S, source)
+table = signals.metrics_markdown(rows, {"absrel": "AbsRel", "delta1": "δ<1.25", "views": "views"})
+table += f"\nScale `{S.name}`: procedural renders; the paper used DPT (no depth metrics reported).\n"
+(out / f"03_depth_metrics_{S.name}.md").write_text(table)
+print(table)
+report.update_results(out / "results.json", [
+    report.Record("depth", name, "synthetic", metric, m[metric], None, None, S.name, seed)
+    for name, m in rows.items() for metric in ("absrel", "delta1")])
+
+# %% [markdown]
+# ## Rendered views: input / predicted / rendered inverse depth / error (like Fig. 6)
+# Predicted inverse depth is shown after alignment to the rendered one (same colour scale).
+
+# %%
+from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
+
+views = (signals.split_views(S, "test", list(SEEN_CATEGORIES), 3, seed)
+         + signals.split_views(S, "test", list(UNSEEN_CATEGORIES), 3, seed))
+examples = [signals.example_maps(source, v, "inverse_depth") for v in views]
+fig = plots.signal_examples_figure(
+    examples, [("rgb", "input"), ("pred", "predicted (aligned)"), ("gt", "rendered"), ("error", "error")],
+    error_label="|d - d*| / d*", column_titles=[f"{v['category']}" for v in views])
+plots.save_figure(fig, out / f"03_depth_examples_{S.name}.png")
+
+# %% [markdown]
+# ## Real temple views (qualitative)
+# The Middlebury temple has **no ground-truth depth**, so these are shown, not scored. The mask is
+# `realdata.brightness_mask` (bright plaster on a dark cloth); the prediction is min–max
+# normalized on it.
+
+# %%
+temple = signals.temple_views(4)
+examples = [signals.example_maps(source, v, "inverse_depth") for v in temple]
+fig = plots.signal_examples_figure(examples, [("rgb", "input"), ("mask", "mask"), ("pred", "predicted inverse depth")],
+                                   column_titles=[v["name"] for v in temple])
+plots.save_figure(fig, out / f"03_depth_temple_{S.name}.png")
