@@ -298,10 +298,11 @@ class PairSetConfig:
     min_covisible: float = 0.1
     backgrounds: str = "images"  # "images": half plain colours, half photos/textures; "plain"
     cameras: CameraDistribution = field(default_factory=CameraDistribution)
-    engine: int = 2  # bump when the generation procedure changes, so caches are rebuilt
 
     def params(self) -> dict:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """The parameters plus a fingerprint of the generating code (caches follow code changes)."""
+        code = io.source_fingerprint("shapes", "textures", "render", "data")
+        return json.loads(json.dumps({**dataclasses.asdict(self), "code": code}))
 
 
 @functools.lru_cache(maxsize=32)
@@ -483,10 +484,9 @@ class HomographySetConfig:
     seed: int = 0
     pairs_per_shard: int = 64
     sources: str = "photos+textures"  # `background_images()`
-    engine: int = 1  # bump when the generation procedure changes, so caches are rebuilt
 
     def params(self) -> dict:
-        return dataclasses.asdict(self)
+        return {**dataclasses.asdict(self), "code": io.source_fingerprint("textures", "data")}
 
 
 def write_homography_pairs(root: str | Path, config: HomographySetConfig, photos: list[np.ndarray] | None = None,

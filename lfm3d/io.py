@@ -116,3 +116,14 @@ def wheel_file(distribution: str, relative: str) -> Path:
     if not path.exists():
         raise FileNotFoundError(f"{relative} not found in the installed {distribution!r} at {path}")
     return path
+
+
+def source_fingerprint(*modules: str) -> str:
+    """Hash of the source of `lfm3d.<module>` files: part of a cache key, so artefacts made by
+    code that has since changed are rebuilt rather than silently reused."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for name in modules:
+        h.update(name.encode())
+        h.update((root / f"{name}.py").read_bytes())
+    return h.hexdigest()[:10]
