@@ -188,13 +188,35 @@ ACC_THRESHOLDS = (5.0, 10.0, 15.0)
 AUC_THRESHOLDS = (5.0, 10.0, 20.0)
 
 
-def pose_summary(errors: np.ndarray, n_boot: int = 1000, seed: int = 0) -> dict[str, tuple[float, float, float]]:
-    """Acc@5/10/15 and AUC@5/10/20 of per-pair errors (degrees), each (value, low, high)."""
+def pose_auc_rows(errors: np.ndarray, threshold_deg: float) -> np.ndarray:
+    """`pose_auc` of every row of errors (B,n) at once -> (B,): with the m errors below the
+    threshold sorted, area = sum_k (e_k - e_(k-1)) (2k-1)/(2n) + (t - e_m) m/n."""
+    E = np.sort(np.asarray(errors, float), axis=1)
+    n = E.shape[1]
+    below = E < threshold_deg
+    widths = np.diff(np.concatenate([np.zeros((len(E), 1)), E], 1), axis=1) * below
+    heights = (2 * np.arange(1, n + 1) - 1) / (2 * n)
+    m = below.sum(1)
+    area = widths @ heights + (threshold_deg - widths.sum(1)) * m / n
+    return 100.0 * area / threshold_deg
+
+
+def pose_summary(errors: np.ndarray, n_boot: int = 1000, seed: int = 0, level: float = 0.95
+                 ) -> dict[str, tuple[float, float, float]]:
+    """Acc@5/10/15 and AUC@5/10/20 of per-pair errors (degrees), each (value, low, high), with
+    the percentile bootstrap of `bootstrap_ci` (same resampled pairs, vectorized)."""
+    errors = np.asarray(errors, float)
+    stats = {f"Acc@{t:g}": (lambda e, t=t: 100.0 * np.mean(e < t, axis=-1)) for t in ACC_THRESHOLDS}
+    stats.update({f"AUC@{t:g}": (lambda e, t=t: pose_auc_rows(np.atleast_2d(e), t)) for t in AUC_THRESHOLDS})
+    if len(errors) == 0:
+        return {k: (float("nan"),) * 3 for k in stats}
+    idx = np.random.default_rng(seed).integers(0, len(errors), size=(n_boot, len(errors)))
+    resampled = errors[idx]
+    q = (1 - level) / 2
     out = {}
-    for t in ACC_THRESHOLDS:
-        out[f"Acc@{t:g}"] = bootstrap_ci(errors, lambda e, t=t: accuracy_at(e, t), n_boot, seed)
-    for t in AUC_THRESHOLDS:
-        out[f"AUC@{t:g}"] = bootstrap_ci(errors, lambda e, t=t: pose_auc(e, t), n_boot, seed)
+    for name, fn in stats.items():
+        boot = fn(resampled)
+        out[name] = (float(np.ravel(fn(errors[None]))[0]), float(np.quantile(boot, q)), float(np.quantile(boot, 1 - q)))
     return out
 
 

@@ -17,8 +17,9 @@
 # held-out 90–120° pairs (shoe, camera, unseen categories) and on real photographs (the
 # Middlebury temple, in the 90–120° band and easier bands): SIFT and ALIKED (standing in for
 # SuperPoint) with mutual nearest neighbours and Lowe's ratio test, pretrained LightGlue
-# (standing in for SG-MegaDepth), and NOCS + sparse / dense PnP with the rendered NOCS as an
-# oracle. Pose AUC@5/10/20 (SuperGlue's convention) and 95% bootstrap intervals sit beside.
+# (standing in for SG-MegaDepth), and NOCS + sparse / dense PnP with the rendered NOCS (an
+# oracle upper bound) and, for shoes as in the paper, with the trained NOCS network of 02.
+# Pose AUC@5/10/20 (SuperGlue's convention) and 95% bootstrap intervals sit beside.
 
 # %% tags=["parameters"]
 scale = "small"
@@ -33,7 +34,7 @@ assert S.name == scale
 # %%
 from lfm3d import evaluate, paper, report
 
-summaries = evaluate.first_results_table(S, out, seed=seed)
+summaries = evaluate.first_results_table(S, out, seed=seed, network_nocs=True)
 
 # %% [markdown]
 # ## Rendered 90–120° pairs, beside the paper's Objectron numbers

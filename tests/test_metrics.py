@@ -163,3 +163,17 @@ def test_source_nocs_feeds_pnp_like_the_oracle():
     oracle = evaluate.evaluate_pair(pair, evaluate.DENSE_PNP, None)
     assert rec["rot_err"] == pytest.approx(oracle["rot_err"], abs=1e-6) and rec["rot_err"] < 0.1
     assert rec_again["rot_err"] == rec["rot_err"] and len(calls) == 2
+
+
+def test_vectorized_summary_matches_the_scalar_definitions():
+    rng = np.random.default_rng(6)
+    errors = np.concatenate([rng.uniform(0, 25, 40), [180.0] * 10, [5.0, 10.0]])
+    rows = rng.choice(errors, size=(7, len(errors)))
+    for t in metrics.AUC_THRESHOLDS:
+        np.testing.assert_allclose(metrics.pose_auc_rows(rows, t), [metrics.pose_auc(r, t) for r in rows])
+    summary = metrics.pose_summary(errors, n_boot=300, seed=2)
+    for t in (5.0, 10.0):
+        assert summary[f"Acc@{t:g}"] == pytest.approx(
+            metrics.bootstrap_ci(errors, lambda e: metrics.accuracy_at(e, t), n_boot=300, seed=2))
+        assert summary[f"AUC@{t:g}"] == pytest.approx(
+            metrics.bootstrap_ci(errors, lambda e: metrics.pose_auc(e, t), n_boot=300, seed=2))
