@@ -353,16 +353,20 @@ def temple_evaluation_pairs(scale, band: tuple[float, float]) -> list[dict]:
 
 def rendered_test_splits(scale) -> dict[str, list[dict]]:
     """The paper's Table-1 column groups on rendered 90-120 deg test pairs: shoe, camera (from
-    the seen-category test set) and the unseen categories pooled."""
+    the seen-category test set) and the unseen categories pooled (capped at the scale's
+    `features.eval_pairs_per_split`)."""
     from .data import ensure_pairs
     from .shapes import UNSEEN_CATEGORIES
 
+    from .scales import get_scale
+
+    cap = get_scale(scale).features.eval_pairs_per_split or None
     seen = ensure_pairs(scale, "test", progress=False)
     unseen = ensure_pairs(scale, "test", UNSEEN_CATEGORIES, progress=False)
     seen_pairs = [seen[i] for i in range(len(seen))]
-    return {"shoe": [p for p in seen_pairs if p["category"] == "shoe"],
-            "camera": [p for p in seen_pairs if p["category"] == "camera"],
-            "unseen": [unseen[i] for i in range(len(unseen))]}
+    return {"shoe": [p for p in seen_pairs if p["category"] == "shoe"][:cap],
+            "camera": [p for p in seen_pairs if p["category"] == "camera"][:cap],
+            "unseen": [unseen[i] for i in range(len(unseen))][:cap]}
 
 
 def first_results_table(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000,

@@ -33,6 +33,7 @@ class FeatureScale:
     real_max_keypoints: int = 1024   # real photographs (temple, pairs files)
     real_image_scale: float = 1.0    # resize factor applied to real photographs
     real_pairs_per_band: int = 0     # at most this many temple pairs per angle band (0: all)
+    eval_pairs_per_split: int = 0    # at most this many rendered pairs per evaluation split (0: all)
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,7 @@ SCALES: dict[str, Scale] = {
         data=DataScale(image_size=128, train_instances=2, test_instances=1, train_pairs=8,
                        test_pairs=4, pairs_per_shard=4, homography_pairs=8),
         features=FeatureScale(max_keypoints=128, extractor="sift", real_max_keypoints=256,
-                              real_image_scale=0.5, real_pairs_per_band=1),
+                              real_image_scale=0.5, real_pairs_per_band=1, eval_pairs_per_split=4),
         matcher=MatcherScale(dim=32, layers=1, heads=2, keypoint_encoder=(16, 32), sinkhorn_iterations=10),
         train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2, val_every=3,
                          max_keypoints=128),
