@@ -159,9 +159,10 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
 def evaluate(pairs: Iterable[dict], methods: Iterable[Method], max_keypoints: int,
              nocs_maps: Callable = oracle_nocs, pose_cfg: metrics.PoseConfig = metrics.PoseConfig(),
              progress: bool = False, keep_matches: bool = False) -> list[dict]:
-    """Records of every method on every pair (keep_matches: see `evaluate_pair`). Features are extracted once per view and
-    extractor (views shared by pairs, keyed by `view0`/`view1`, are extracted once). Methods
-    that need NOCS are skipped on pairs without it (real photographs)."""
+    """Records of every method on every pair (keep_matches: see `evaluate_pair`). Features are
+    extracted once per view and extractor (views shared by pairs, keyed by `view0`/`view1`,
+    once in all), matches once per extractor and named matcher. Methods that need NOCS are
+    skipped on pairs without it (real photographs)."""
     methods = list(methods)
     cache: dict = {}
     records = []
