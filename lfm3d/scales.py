@@ -38,11 +38,14 @@ class FeatureScale:
 
 @dataclass(frozen=True)
 class MatcherScale:
-    # `small` is smaller than the paper (D=256, 9 pairs) so that ~8 variants train in minutes
-    # each on 2 CPU cores (see the README); the descriptor size follows `features.extractor`.
-    backbone: str = "superglue"      # "superglue" (the paper's) | "lightglue" (pretrained ALIKED)
+    # `small` finetunes the pretrained ALIKED LightGlue cut at 3 layers (stage 1 for free; a
+    # superglue trained from scratch here stays far below it) so that ~8 variants train in
+    # minutes each on 2 CPU cores; `paper` is the paper's SuperGlue (D=256, 9 pairs). dim, heads,
+    # keypoint_encoder and sinkhorn_iterations apply to superglue (lightglue: D=256, 4 heads).
+    # The descriptor size follows `features.extractor`.
+    backbone: str = "lightglue"      # "superglue" (the paper's) | "lightglue" (pretrained ALIKED)
     dim: int = 64
-    layers: int = 3                  # self/cross pairs
+    layers: int = 3                  # self/cross pairs (lightglue: its first `layers` of 9)
     heads: int = 4
     keypoint_encoder: tuple[int, ...] = (32, 64)   # MLP_2D hidden widths (paper: 32, 64, 128, 256)
     sinkhorn_iterations: int = 20    # paper (SuperGlue): 100
@@ -52,9 +55,11 @@ class MatcherScale:
 class TrainScale:
     homography_steps: int = 300
     stage1_steps: int = 300
-    stage2_steps: int = 300
+    stage2_steps: int = 150
     batch_size: int = 8
-    lr: float = 1e-3                 # paper: 8e-5 at batch 56 for 750k steps; few steps here
+    lr: float = 1e-4                 # stage 2 (finetuning); paper: 8e-5 at batch 56
+    stage1_lr: float = 1e-3          # homography + stage 1, superglue from scratch
+    signal_lr_factor: float = 10.0   # 3D branch lr / lr: it starts at zero and has few steps here
     stage2_trainable: str = "all"    # "all" | "3d_top" (3D branch + top layers only)
     top_layers: int = 1              # layer pairs trained with "3d_top"
     val_every: int = 100
@@ -96,7 +101,8 @@ SCALES: dict[str, Scale] = {
                        test_pairs=4, pairs_per_shard=4, homography_pairs=8),
         features=FeatureScale(max_keypoints=128, extractor="sift", real_max_keypoints=256,
                               real_image_scale=0.5, real_pairs_per_band=1, eval_pairs_per_split=4),
-        matcher=MatcherScale(dim=32, layers=1, heads=2, keypoint_encoder=(16, 32), sinkhorn_iterations=10),
+        matcher=MatcherScale(backbone="lightglue", dim=32, layers=1, heads=2, keypoint_encoder=(16, 32),
+                             sinkhorn_iterations=10),
         train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2, val_every=3,
                          max_keypoints=128),
         signals=SignalScale(nocs_width=4, depth_width=4, train_views=8, steps=3, batch_size=2,
@@ -109,10 +115,11 @@ SCALES: dict[str, Scale] = {
                        train_pairs=100_000, test_pairs=1000, pairs_per_shard=256,
                        homography_pairs=100_000),
         features=FeatureScale(max_keypoints=1024, extractor="superpoint"),
-        matcher=MatcherScale(dim=256, layers=9, heads=4, keypoint_encoder=(32, 64, 128, 256),
-                             sinkhorn_iterations=100),
+        matcher=MatcherScale(backbone="superglue", dim=256, layers=9, heads=4,
+                             keypoint_encoder=(32, 64, 128, 256), sinkhorn_iterations=100),
         train=TrainScale(homography_steps=900_000, stage1_steps=900_000, stage2_steps=750_000,
-                         batch_size=56, lr=8e-5, val_every=5000, max_keypoints=1024),
+                         batch_size=56, lr=8e-5, stage1_lr=1e-4, signal_lr_factor=1.0, val_every=5000,
+                         max_keypoints=1024),
         signals=SignalScale(nocs_width=104, depth_width=64, train_views=163_500, steps=300_000,
                             batch_size=96, image_size=256, mults=(1, 2, 3, 4), blocks=2, heads=4,
                             lr=3e-4, eval_views=1000, mask_input=False),  # NOCS U-Net: 28.4M parameters

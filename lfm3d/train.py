@@ -43,6 +43,7 @@ class TrainConfig:
     final_lr_factor: float = 0.999995 ** (750_000 - 65_000)
     trainable: str = "all"          # "all" | "3d_top": the 3D branch + the top layers only
     top_layers: int = 1             # layer pairs trained with "3d_top" (plus the assignment head)
+    signal_lr_factor: float = 1.0   # the 3D branch's lr relative to `lr` (the paper: 1)
     val_every: int = 100
     checkpoint_every: int = 100
     seed: int = 0
@@ -62,7 +63,8 @@ def train_config_from_scale(scale, stage: str, **overrides) -> TrainConfig:
     steps = {"homography": t.homography_steps, "stage1": t.stage1_steps, "stage2": t.stage2_steps}
     if stage not in steps:
         raise ValueError(f"stage must be one of {sorted(steps)}, got {stage!r}")
-    base = dict(steps=steps[stage], batch_size=t.batch_size, lr=t.lr,
+    base = dict(steps=steps[stage], batch_size=t.batch_size, lr=t.lr if stage == "stage2" else t.stage1_lr,
+                signal_lr_factor=t.signal_lr_factor,
                 trainable=t.stage2_trainable if stage == "stage2" else "all", top_layers=t.top_layers,
                 val_every=t.val_every, checkpoint_every=t.val_every, seed=get_scale(scale).seed)
     return TrainConfig(**{**base, **overrides})
@@ -357,6 +359,14 @@ def set_trainable(model: Matcher, config: TrainConfig) -> list[torch.nn.Paramete
     return chosen
 
 
+def parameter_groups(model: Matcher, params: list[torch.nn.Parameter], config: TrainConfig) -> list[dict]:
+    """Adam groups: the 3D branch at `signal_lr_factor` x lr, the rest at lr."""
+    branch = {id(p) for p in model.signal_encoder.parameters()} if model.config.uses_signal else set()
+    groups = [{"params": [p for p in params if id(p) not in branch], "lr": config.lr},
+              {"params": [p for p in params if id(p) in branch], "lr": config.lr * config.signal_lr_factor}]
+    return [g for g in groups if g["params"]]
+
+
 def train_mode(model: Matcher) -> None:
     """Training mode, except frozen BatchNorms: their running statistics stay fixed."""
     model.train()
@@ -448,7 +458,7 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     random.seed(config.seed)
     model.to(device)
     params = set_trainable(model, config)
-    optimizer = torch.optim.Adam(params, lr=config.lr)
+    optimizer = torch.optim.Adam(parameter_groups(model, params, config))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
     history: dict = {"train": [], "val": []}
     step = 0

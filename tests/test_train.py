@@ -202,21 +202,32 @@ def test_build_feature_pairs_from_a_rendered_and_a_homography_pair():
     assert np.array_equal(expected[0], hp["gt_matches0"]) and np.array_equal(expected[1], hp["gt_matches1"])
 
 
-def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate():
+@pytest.mark.parametrize("backbone", ["lightglue", "superglue"])
+def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate(backbone):
+    from dataclasses import replace
+
     from lfm3d import data, signals
+    from lfm3d.features import extract
+    from lfm3d.matcher import matcher_config_from_scale
+    from lfm3d.scales import get_scale
     from lfm3d.train import ensure_stage1, ensure_variant, pair_matcher, paper_variants
 
+    smoke = get_scale("smoke")
+    scale = replace(smoke, matcher=replace(smoke.matcher, backbone=backbone))
     variant = paper_variants()[4]                                # LFM-3D, NOCS, shoe
     assert variant.signal_encoding == "pe" and variant.source_spec == "nocs_net"
-    path = ensure_variant("smoke", variant, progress=False)
-    stage2, stage1 = io.load_checkpoint(path), io.load_checkpoint(ensure_stage1("smoke", progress=False))
+    path = ensure_variant(scale, variant, progress=False)
+    stage1 = ensure_stage1(scale, progress=False)               # None: lightglue's pretrained weights
+    assert (stage1 is None) == (backbone == "lightglue")
+    start = io.load_checkpoint(stage1)["model"] if stage1 else Matcher(matcher_config_from_scale(scale)).state_dict()
+    stage2 = io.load_checkpoint(path)
     steps, lr = stage2["history"]["train"][-1]["step"] + 1, stage2["history"]["train"][0]["lr"]
-    for name, value in stage1["model"].items():                  # started from stage 1: Adam moves
+    for name, value in start.items():                           # started from stage 1: Adam moves
         if value.is_floating_point() and "running" not in name:  # a weight by at most ~lr a step
             assert (stage2["model"][name] - value).abs().max() <= 1.5 * steps * lr, name
     model = load_trained(path)
+    assert model.config.backbone == backbone and model.config.signal_encoding == "pe"
     pair = data.ensure_pairs("smoke", "test", ["shoe"], progress=False)[0]
-    from lfm3d.features import extract
     feats = [extract(pair[f"rgb{i}"], pair[f"mask{i}"], "sift", 64) for i in (0, 1)]
     matches0, scores0 = pair_matcher(model, signals.make_source("oracle_nocs"))(pair, *feats)
     assert matches0.shape == scores0.shape == (len(feats[0]["keypoints"]),)
