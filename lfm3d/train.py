@@ -485,6 +485,8 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
 
     end = config.steps if stop_at is None else min(stop_at, config.steps)
     bar = tqdm(total=config.steps, initial=step, disable=not progress or rank != 0, desc="train", leave=False)
+    if val_pairs and rank == 0 and step == 0 and not history["val"]:   # the starting point of the curves
+        history["val"].append({"step": 0, **evaluate(model, val_pairs, config.batch_size, device)})
     train_mode(model)
     while step < end:
         picked = batch_indices(step, len(train_pairs), config.batch_size, config.seed)[rank::world]
