@@ -125,3 +125,30 @@ def angle_histogram(angles: dict[str, "np.ndarray"], bands: dict[str, tuple[floa
     ax.set_xlim(0, 180)
     ax.legend(fontsize=8)
     return fig
+
+
+def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
+    """Matcher training curves (`lfm3d.train` history per model name): training loss (moving
+    average over `smooth` steps), validation loss, validation match precision and recall."""
+    import numpy as np
+
+    fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.2))
+    for k, (name, history) in enumerate(histories.items()):
+        colour = f"C{k % 10}"
+        train = history.get("train", [])
+        if train:
+            steps = np.array([r["step"] for r in train])
+            loss = np.array([r["loss"] for r in train])
+            width = max(1, min(smooth, len(loss)))
+            axes[0].plot(steps[width - 1:], np.convolve(loss, np.ones(width) / width, "valid"), color=colour, label=name)
+        val = history.get("val", [])
+        if val:
+            steps = [r["step"] for r in val]
+            axes[1].plot(steps, [r["loss"] for r in val], "o-", ms=3, color=colour, label=name)
+            axes[2].plot(steps, [r["recall"] for r in val], "o-", ms=3, color=colour, label=f"{name} recall")
+            axes[2].plot(steps, [r["precision"] for r in val], "s--", ms=3, color=colour, alpha=0.6)
+    for ax, title in zip(axes, ("training loss", "validation loss", "validation recall (-), precision (--)")):
+        ax.set_xlabel("step")
+        ax.set_title(title, fontsize=9)
+    axes[0].legend(fontsize=7)
+    return fig
