@@ -12,7 +12,8 @@ Sources (`source.signal` is "nocs", V=3, or "inverse_depth", V=1):
   valid value + a fraction of valid pixels replaced by uniform outliers (NOCS: U[0,1]^3; inverse
   depth: U[min, max] of that view's values). Deterministic per view (seeded by seed + image).
 - `NetworkSource`: a U-Net on a tight square crop around the mask, resized to
-  `scale.signals.image_size`, its output pasted back at the input resolution. `nocs_net`
+  `scale.signals.image_size` (with `mask_input`, the background outside the given mask greyed
+  out first), its output pasted back at the input resolution. `nocs_net`
   (class-specific, regression, optional mask head) and `depth_net` (class-agnostic inverse depth
   up to scale and shift, MiDaS-style loss). `ensure_nocs_net(scale, category)` /
   `ensure_depth_net(scale)` train (or reuse from `runs/<scale>/signals/<key>/`) and return them.
@@ -242,7 +243,8 @@ class UNetConfig:
     attention at the coarsest level). width: base channels; mults: channel multiplier per level
     (len(mults)-1 downsamplings); blocks: residual blocks per level; heads: attention heads
     at the bottleneck (0 = none); out_channels: V (+1 with a mask head); mask_input: the
-    background of the crop (outside the given mask) is replaced by grey before the network."""
+    background of the crop (outside the given mask) is replaced by grey before the network
+    (a mask head then only matters for views given without a mask)."""
 
     out_channels: int = 3
     width: int = 16
