@@ -4,12 +4,14 @@ Sinkhorn in the superglue forward; training throughput (pairs/s) of the `small` 
 
     .venv/bin/python benchmarks/bench_matcher.py [--sizes 256 512 1024 2048] [--repeats 3] [--threads 1]
 
-Latencies are timed round-robin within a backbone (2D, 3D and kornia's LightGlue in turn), so
-that changes of the machine's load hit the compared models alike. Peak memory comes from one
-forward per size, sizes ascending, in each model's own subprocess (CPU: growth of ru_maxrss
-over the model's idle footprint; CUDA: max_memory_allocated). The superglue backbone is the `paper` preset (D=256, 9 layer pairs,
-100 Sinkhorn iterations, 256-d descriptors); lightglue is the pretrained ALIKED LightGlue (9
-layers, 128-d descriptors). Inputs are `lfm3d.train.synthetic_pairs` (random points with a planted
+On CPU the latency is the CPU time of the process with one thread (default `--threads 1`):
+the time on an idle core, robust to the other jobs of a shared machine; the wall time is
+printed beside it. Models are timed round-robin within a backbone (2D, 3D and kornia's
+LightGlue in turn), so that changes of load hit the compared models alike. Peak memory comes
+from one forward per size, sizes ascending, in each model's own subprocess (CPU: growth of
+ru_maxrss over the model's idle footprint; CUDA: max_memory_allocated). The superglue backbone
+is the `paper` preset (D=256, 9 layer pairs, 100 Sinkhorn iterations, 256-d descriptors);
+lightglue is the pretrained ALIKED LightGlue (9 layers, 128-d descriptors). Inputs are `lfm3d.train.synthetic_pairs` (random points with a planted
 partial permutation), one pair per forward, no padding. kornia's LightGlue runs with early
 stopping and pruning off, so that all compare the same work.
 """
@@ -80,16 +82,26 @@ def _inputs(name: str, keypoints: int, device):
     return batch
 
 
-def _time(fn, repeats: int, device) -> float:
-    fn()   # warm-up
+def _clock(device) -> tuple[float, float]:
+    """(wall, CPU) seconds now. On CPU the CPU time of the process counts only the time this
+    process computes: with one thread it is the latency on an idle core, whatever the load of
+    the shared machine (wall time is reported beside it)."""
     _sync(device)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+    return time.perf_counter(), time.process_time()
+
+
+def _time(fn, repeats: int, device, warmup: bool = True) -> tuple[float, float]:
+    """Median (wall ms, CPU ms) of `repeats` calls."""
+    if warmup:
         fn()
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times) * 1000
+    walls, cpus = [], []
+    for _ in range(repeats):
+        w0, c0 = _clock(device)
+        fn()
+        w1, c1 = _clock(device)
+        walls.append(w1 - w0)
+        cpus.append(c1 - c0)
+    return statistics.median(walls) * 1000, statistics.median(cpus) * 1000
 
 
 def peak_memory(name: str, sizes: list[int], device_name: str) -> list[dict]:
@@ -130,21 +142,20 @@ def latencies(names: list[str], sizes: list[int], repeats: int, device_name: str
             scores, bin_score = torch.randn(1, n, n, device=device), torch.tensor(1.0, device=device)
             iters = models["superglue"].config.sinkhorn_iterations
             calls["sinkhorn"] = lambda: log_optimal_transport(scores, bin_score, iters)
-        times: dict[str, list[float]] = {name: [] for name in calls}
+        times: dict[str, list[tuple[float, float]]] = {name: [] for name in calls}
         with torch.no_grad():
-            for fn in calls.values():
-                fn()   # warm-up
+            if n == sizes[0]:
+                for fn in calls.values():
+                    fn()   # warm-up (kernels, allocator)
             for _ in range(repeats):
                 for name, fn in calls.items():
-                    _sync(device)
-                    t = time.perf_counter()
-                    fn()
-                    _sync(device)
-                    times[name].append(time.perf_counter() - t)
+                    times[name].append(_time(fn, 1, device, warmup=False))
+        median = {name: (statistics.median(t[0] for t in ts), statistics.median(t[1] for t in ts))
+                  for name, ts in times.items()}
         for name in names:
-            row = {"model": name, "keypoints": n, "ms": statistics.median(times[name]) * 1000}
+            row = {"model": name, "keypoints": n, "wall_ms": median[name][0], "ms": median[name][1]}
             if name == "superglue":
-                row["sinkhorn_ms"] = statistics.median(times["sinkhorn"]) * 1000
+                row["sinkhorn_ms"] = median["sinkhorn"][1]
             rows.append(row)
     return rows
 
@@ -153,26 +164,27 @@ def training_throughput(device_name: str, repeats: int) -> list[dict]:
     """Pairs/s of a full training step (forward, backward, Adam) of the `small` variants on
     batches of 8 pairs with `small`'s max_keypoints."""
     import torch
-    from lfm3d.matcher import Matcher, lightglue_config, matcher_config_from_scale
+    from lfm3d.matcher import Matcher, matcher_config_from_scale
     from lfm3d.scales import get_scale
     from lfm3d.train import TrainConfig, assignment_nll, collate_pairs, set_trainable, synthetic_pairs, train_mode
 
     device = torch.device(device_name)
     small = get_scale("small")
-    keypoints, batch_size = small.features.max_keypoints, small.train.batch_size
-    cases = [("superglue small", matcher_config_from_scale("small"), "all", keypoints),
-             ("superglue small +3d (pe)", matcher_config_from_scale("small", signal_encoding="pe"), "all", keypoints),
-             ("superglue small +3d (pe), 3d_top", matcher_config_from_scale("small", signal_encoding="pe"), "3d_top",
-              keypoints),
-             ("lightglue 9 layers +3d (pe), 3d_top", lightglue_config(signal_encoding="pe"), "3d_top", 256)]
+    keypoints, batch_size = small.train.max_keypoints, small.train.batch_size
+    cases = [(f"small ({small.matcher.backbone}, {small.matcher.layers} layers), 2D",
+              matcher_config_from_scale("small"), "all"),
+             (f"small ({small.matcher.backbone}, {small.matcher.layers} layers), +3D (pe)",
+              matcher_config_from_scale("small", signal_encoding="pe"), "all"),
+             (f"small ({small.matcher.backbone}, {small.matcher.layers} layers), +3D (pe), 3d_top",
+              matcher_config_from_scale("small", signal_encoding="pe"), "3d_top")]
     rows = []
-    for label, config, trainable, n in cases:
+    for label, config, trainable in cases:
         torch.manual_seed(0)
         model = Matcher(config).to(device)
         params = set_trainable(model, TrainConfig(trainable=trainable, top_layers=small.train.top_layers))
         train_mode(model)
         optimizer = torch.optim.Adam(params, 1e-4)
-        batch = collate_pairs(synthetic_pairs(batch_size, n, config.descriptor_dim, count_jitter=0.1), device)
+        batch = collate_pairs(synthetic_pairs(batch_size, keypoints, config.descriptor_dim, count_jitter=0.1), device)
 
         def step():
             out = model(batch)
@@ -181,9 +193,9 @@ def training_throughput(device_name: str, repeats: int) -> list[dict]:
             loss.backward()
             optimizer.step()
 
-        ms = _time(step, repeats, device)
-        rows.append({"case": label, "keypoints": n, "batch": batch_size, "step_s": ms / 1000,
-                     "pairs_per_s": batch_size / (ms / 1000)})
+        wall_ms, ms = _time(step, repeats, device)
+        rows.append({"case": label, "keypoints": keypoints, "batch": batch_size, "step_s": ms / 1000,
+                     "wall_step_s": wall_ms / 1000, "pairs_per_s": batch_size / (ms / 1000)})
     return rows
 
 
@@ -191,7 +203,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512, 1024, 2048])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default=None)
     parser.add_argument("--models", nargs="+", default=MODELS)
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -231,12 +243,14 @@ def main() -> None:
     for r in rows:
         if "model" in r:
             latency.setdefault((r["model"], r["keypoints"]), {}).update(r)
-    print(f"## Matcher forward, one pair, {device}, {args.threads} thread(s), median of {args.repeats}\n")
+    clock = "CPU time" if device == "cpu" else "wall time"
+    print(f"## Matcher forward, one pair, {device}, {args.threads} thread(s): median {clock} of {args.repeats} "
+          f"(wall time in brackets)\n")
     print("| keypoints (per image) | " + " | ".join(f"{m} ms" for m in args.models) + " | peak MB ("
           + ", ".join(args.models) + ") |")
     print("|---" * (len(args.models) + 2) + "|")
     for n in args.sizes:
-        cells = [f"{latency[(m, n)]['ms']:.1f}" for m in args.models]
+        cells = [f"{latency[(m, n)]['ms']:.0f} ({latency[(m, n)]['wall_ms']:.0f})" for m in args.models]
         peaks = ", ".join(f"{latency[(m, n)]['peak_mb']:.0f}" for m in args.models)
         print(f"| {n} | " + " | ".join(cells) + f" | {peaks} |")
     print()
@@ -256,10 +270,11 @@ def main() -> None:
     print(f"- Sinkhorn (100 iterations) share of the superglue forward: {', '.join(shares)}")
     train_rows = [r for r in rows if "case" in r]
     if train_rows:
-        print(f"\n## Training step (forward + backward + Adam), {device}, {args.threads} thread(s)\n")
-        print("| case | keypoints | batch | s/step | pairs/s |\n|---|---|---|---|---|")
+        print(f"\n## Training step (forward + backward + Adam), {device}, {args.threads} thread(s), {clock}\n")
+        print("| case | keypoints | batch | s/step (wall) | pairs/s |\n|---|---|---|---|---|")
         for r in train_rows:
-            print(f"| {r['case']} | {r['keypoints']} | {r['batch']} | {r['step_s']:.2f} | {r['pairs_per_s']:.1f} |")
+            print(f"| {r['case']} | {r['keypoints']} | {r['batch']} | {r['step_s']:.2f} ({r['wall_step_s']:.2f}) "
+                  f"| {r['pairs_per_s']:.1f} |")
     print(f"\n(total {time.time() - start:.0f} s)")
 
 
