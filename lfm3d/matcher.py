@@ -171,10 +171,15 @@ def log_optimal_transport(scores: torch.Tensor, bin_score: torch.Tensor, iterati
                           valid0: torch.Tensor | None = None, valid1: torch.Tensor | None = None) -> torch.Tensor:
     """SuperGlue's optimal matching layer (Sarlin et al. 2020, Sec. 3.2 and Eq. 8-9): the score
     matrix augmented with a dustbin row and column of learnable score `bin_score`, solved for a
-    partial assignment by `iterations` Sinkhorn steps in log space, with marginals
-    mu = [1 ... 1, n] / (m + n) (rows) and nu = [1 ... 1, m] / (m + n) (columns) for m, n real
-    keypoints; padded keypoints get zero marginal. A pair with no keypoint at all keeps only
-    the dustbin corner (mass 1).
+    partial assignment by `iterations` Sinkhorn steps on log-space potentials u, v, with
+    marginals mu = [1 ... 1, n] / (m + n) (rows) and nu = [1 ... 1, m] / (m + n) (columns) for
+    m, n real keypoints; padded keypoints get zero marginal. A pair with no keypoint at all
+    keeps only the dustbin corner (mass 1).
+
+    Each update u_i = log mu_i - logsumexp_j(C_ij + v_j) is computed as a matrix-vector product
+    with the kernel exp(C - rowmax C), exponentiated once (likewise for the columns), in
+    float64: the iterates of the textbook log-domain loop at a fraction of its time and memory
+    (one exp of the matrix instead of two per iteration).
 
     scores: (B, M, N); bin_score: () tensor; valid0 (B, M), valid1 (B, N) bool ->
     (B, M+1, N+1) log assignment scaled by (m + n), so each real row/column sums to 1; -inf at
@@ -184,31 +189,39 @@ def log_optimal_transport(scores: torch.Tensor, bin_score: torch.Tensor, iterati
         valid0 = scores.new_ones(b, m_pad, dtype=torch.bool)
     if valid1 is None:
         valid1 = scores.new_ones(b, n_pad, dtype=torch.bool)
-    m = valid0.sum(-1).to(scores.dtype)
-    n = valid1.sum(-1).to(scores.dtype)
-    alpha = bin_score.to(scores.dtype)
-    couplings = torch.cat([torch.cat([scores, alpha.expand(b, m_pad, 1)], -1),
+    work = torch.float64
+    m = valid0.sum(-1).to(work)
+    n = valid1.sum(-1).to(work)
+    alpha = bin_score.to(work)
+    couplings = torch.cat([torch.cat([scores.to(work), alpha.expand(b, m_pad, 1)], -1),
                            torch.cat([alpha.expand(b, 1, n_pad), alpha.expand(b, 1, 1)], -1)], 1)
     log_total = (m + n).clamp(min=1).log()                                   # (B,)
     empty = (m + n) == 0
-    neg_inf = scores.new_tensor(-math.inf)
+    neg_inf = couplings.new_tensor(-math.inf)
     log_mu = torch.cat([torch.where(valid0, -log_total[:, None], neg_inf),
                         torch.where(empty, 0.0, n.log() - log_total)[:, None]], 1)   # (B, M+1)
     log_nu = torch.cat([torch.where(valid1, -log_total[:, None], neg_inf),
                         torch.where(empty, 0.0, m.log() - log_total)[:, None]], 1)   # (B, N+1)
-    u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
+    row_max, col_max = couplings.amax(2).detach(), couplings.amax(1).detach()
+    kernel_rows = (couplings - row_max[:, :, None]).exp()                    # (B, M+1, N+1)
+    kernel_cols = (couplings - col_max[:, None, :]).exp().transpose(1, 2)    # (B, N+1, M+1)
+    u = torch.zeros_like(log_mu)
+    v = torch.where(torch.isfinite(log_nu), 0.0, neg_inf)   # padded columns out from the first step
     for _ in range(iterations):
-        u = log_mu - _logsumexp(couplings + v[:, None, :], dim=2)
-        v = log_nu - _logsumexp(couplings + u[:, :, None], dim=1)
-    return couplings + u[:, :, None] + v[:, None, :] + log_total[:, None, None]
+        u = log_mu - _log_kernel_product(kernel_rows, v, row_max)
+        v = log_nu - _log_kernel_product(kernel_cols, u, col_max)
+    z = couplings + u[:, :, None] + v[:, None, :] + log_total[:, None, None]
+    return z.to(scores.dtype)
 
 
-def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
-    """logsumexp for inputs whose maximum along `dim` is finite (always so inside the Sinkhorn
-    iterations: every row and column keeps a finite dustbin or real entry); skips the inf
-    handling of `torch.logsumexp`, a third of the Sinkhorn time."""
-    top = x.amax(dim, keepdim=True).detach()
-    return (x - top).exp().sum(dim).log() + top.squeeze(dim)
+def _log_kernel_product(kernel: torch.Tensor, potential: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """logsumexp_j(C_ij + p_j) for kernel = exp(C - shift[:, :, None]): shift_i + max p +
+    log(kernel @ exp(p - max p)). kernel (B, R, S), potential (B, S) (-inf allowed, never all),
+    shift (B, R) -> (B, R). Each kernel row's largest entry is 1, so the sum underflows only
+    for score spreads beyond float64's range (then it is clamped, not -inf)."""
+    top = potential.amax(-1, keepdim=True).detach()
+    weights = (potential - top).exp()[..., None]
+    return torch.bmm(kernel, weights).squeeze(-1).clamp_min(torch.finfo(kernel.dtype).tiny).log() + shift + top
 
 
 def mutual_matches(log_assignment: torch.Tensor, threshold: float, valid0: torch.Tensor,

@@ -55,6 +55,35 @@ def test_sinkhorn_marginals_match_closed_form_with_padding():
     assert torch.isneginf(z[1, 4:7, :]).all() and torch.isneginf(z[2, :, 2:9]).all()
 
 
+def textbook_sinkhorn(scores, alpha, iterations):
+    """SuperGlue's log-domain loop with torch.logsumexp, one unpadded pair at a time."""
+    b, m, n = scores.shape
+    couplings = torch.cat([torch.cat([scores, alpha.expand(b, m, 1)], -1),
+                           torch.cat([alpha.expand(b, 1, n), alpha.expand(b, 1, 1)], -1)], 1)
+    norm = -math.log(m + n)
+    log_mu = scores.new_tensor([norm] * m + [math.log(n) + norm])[None]
+    log_nu = scores.new_tensor([norm] * n + [math.log(m) + norm])[None]
+    u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
+    for _ in range(iterations):
+        u = log_mu - torch.logsumexp(couplings + v[:, None, :], dim=2)
+        v = log_nu - torch.logsumexp(couplings + u[:, :, None], dim=1)
+    return couplings + u[:, :, None] + v[:, None, :] - norm
+
+
+def test_sinkhorn_equals_the_textbook_log_domain_loop_and_has_finite_gradients_with_padding():
+    torch.manual_seed(1)
+    scores = (torch.randn(2, 6, 8) * 8).requires_grad_()
+    valid0 = torch.tensor([[True] * 6, [True] * 3 + [False] * 3])
+    valid1 = torch.tensor([[True] * 8, [True] * 5 + [False] * 3])
+    z = log_optimal_transport(scores, torch.tensor(0.3), 25, valid0, valid1)
+    for b, (m, n) in enumerate([(6, 8), (3, 5)]):
+        ref = textbook_sinkhorn(scores[b:b + 1, :m, :n].detach().double(), torch.tensor(0.3).double(), 25)[0]
+        ours = z[b][torch.cat([torch.arange(m), torch.tensor([6])])][:, torch.cat([torch.arange(n), torch.tensor([8])])]
+        assert torch.allclose(ours.double(), ref, atol=1e-4)
+    grad, = torch.autograd.grad(z[torch.isfinite(z)].sum(), scores)
+    assert torch.isfinite(grad).all() and (grad[1, 3:] == 0).all() and (grad[1, :, 5:] == 0).all()
+
+
 def test_sinkhorn_without_keypoints_on_one_side_puts_everything_in_the_dustbin():
     scores = torch.randn(1, 4, 3)
     z = log_optimal_transport(scores, torch.tensor(1.0), 50, torch.ones(1, 4, dtype=torch.bool),
