@@ -7,6 +7,12 @@ A feature pair (what the loop reads; numpy arrays or tensors):
     (3D variants), image_size0 (2,) (width, height), gt_matches0 (N0,) int64 (index of the match
     in view 1, -1 unmatched, -2 ignored), and the same with 1.
 
+For the notebooks: `paper_variants()` lists the stage-2 models (2D finetuned, +3D without PE,
+LFM-3D; NOCS or inverse depth; class-specific or generic), `ensure_variant(scale, variant)`
+trains one (after `ensure_stage1`, cached under runs/<scale>/matcher/) and returns its
+checkpoint, `load_trained(path)` the model, `pair_matcher(model, source)` the callable that
+`lfm3d.evaluate` takes, and `plots.training_curves_figure` draws the saved histories.
+
 Multi-GPU: `torchrun --nproc_per_node=K -m lfm3d.train --pairs pairs.npz --out DIR ...`
 (DDP; each rank takes its share of every batch; gloo on CPU, NCCL on CUDA).
 """
