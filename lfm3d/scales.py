@@ -71,7 +71,7 @@ class SignalScale:
     nocs_width: int = 16             # U-Net base channels
     depth_width: int = 16
     train_views: int = 1024
-    steps: int = 800                 # (small: NOCS + depth nets ~10 min on 2 cores)
+    steps: int = 800                 # small: NOCS + depth nets ~5 min on 2 idle cores (0.19 s/step)
     batch_size: int = 16
     image_size: int = 64             # network input (tight square crop around the mask)
     mults: tuple[int, ...] = (1, 2, 4, 8, 8)  # U-Net channel multiplier per level (4x4 bottleneck)
