@@ -1,0 +1,128 @@
+"""lfm3d.evaluate's Fig. 4 statistics, paired differences and helpers, on hand-built cases."""
+import numpy as np
+import pytest
+
+from lfm3d import evaluate, metrics
+
+GT0 = np.array([0, 1, 2, -1])        # keypoints 0..2 have ground-truth matches, 3 has none
+
+
+def _record(method, pair, matches0, scores0, gt0=GT0, rot_err=0.0):
+    return {"method": method, "pair": pair, "matches0": np.array(matches0), "scores0": np.array(scores0, float),
+            "gt0": np.array(gt0), "rot_err": rot_err}
+
+
+# reference: one correct match (score 0.8) and one wrong (0.7): max recall 1/3, precision 1 there
+REF = ([0, 3, -1, -1], [0.8, 0.7, 0.0, 0.0])
+# other: two wrong matches scored above two correct ones
+OTHER = ([0, 1, 5, 2], [0.5, 0.3, 0.9, 0.8])
+
+
+def test_pr_counts_pool_to_the_metrics_curve():
+    recs = [_record("a", 0, *OTHER), _record("a", 1, *REF)]
+    t = np.linspace(0, 1, 11)
+    counts = evaluate.pr_counts(recs, t)
+    precision, recall = evaluate._curve(counts)
+    ref = metrics.pr_curve([(r["matches0"], r["scores0"], r["gt0"]) for r in recs], t)
+    np.testing.assert_allclose(precision, ref["precision"])
+    np.testing.assert_allclose(recall, ref["recall"])
+    # by hand, pair 0 at threshold 0.4: only keypoints 0 (correct), 2 and 3 (wrong) are kept
+    assert counts["predicted"][0, 4] == 3 and counts["correct"][0, 4] == 1 and counts["gt"][0] == 3
+
+
+def test_fig4_statistics_on_a_hand_built_case():
+    recs = [_record(m, p, *x) for p in (0, 1) for m, x in (("finetuned", REF), ("lfm3d", OTHER))]
+    out = evaluate.pr_summary(recs, "finetuned", n_boot=50)
+    rows = {r["method"]: r for r in out["rows"]}
+    lfm = rows["lfm3d"]
+    # recall at threshold 0: 2 of 3 vs 1 of 3; the best precision with recall >= 1/3 is 2/4 (threshold
+    # <= 0.3) against 1/3 (0.3 < t <= 0.5); the reference's own precision there is 1
+    assert lfm["max_recall"] == pytest.approx(200 / 3)
+    assert lfm["recall_gain"] == pytest.approx(100 / 3)
+    assert lfm["precision@baseline_max_recall"] == pytest.approx(50.0)
+    assert lfm["precision_gain@baseline_max_recall"] == pytest.approx(-50.0)
+    assert rows["finetuned"]["recall_gain"] == pytest.approx(0.0)
+    # the two pairs are identical: every bootstrap resample pools to the same numbers
+    for stat in evaluate.FIG4_STATS:
+        assert lfm[f"{stat}_lo"] == pytest.approx(lfm[stat]) and lfm[f"{stat}_hi"] == pytest.approx(lfm[stat])
+    assert set(out["curves"]) == {"finetuned", "lfm3d"}
+
+
+def test_bootstrap_interval_over_pairs_brackets_the_pooled_value():
+    rng = np.random.default_rng(0)
+    recs = []
+    for p in range(20):
+        gt = np.arange(30)
+        for m, p_correct in (("ref", 0.3), ("new", 0.6)):
+            correct = rng.random(30) < p_correct
+            matches = np.where(correct, gt, (gt + 1) % 30)
+            recs.append(_record(m, p, matches, rng.random(30), gt))
+    row = {r["method"]: r for r in evaluate.pr_summary(recs, "ref", n_boot=200)["rows"]}["new"]
+    assert row["recall_gain_lo"] < row["recall_gain"] < row["recall_gain_hi"]
+    assert row["recall_gain_lo"] > 0          # 0.6 vs 0.3 correct over 600 matches: clearly positive
+
+
+def test_precision_at_unreachable_recall_is_nan_and_records_skip_it():
+    assert np.isnan(evaluate.precision_at_recall(np.array([1.0, np.nan]), np.array([0.2, 0.0]), 0.5))
+    assert evaluate.precision_at_recall(np.array([0.5, 1.0]), np.array([0.6, 0.2]), 0.5) == 0.5
+    row = {"method": "m", "max_recall": 10.0, "max_recall_lo": 5.0, "max_recall_hi": 15.0}
+    for stat in evaluate.FIG4_STATS[1:]:
+        row.update({stat: np.nan, f"{stat}_lo": np.nan, f"{stat}_hi": np.nan})
+    recs = evaluate.pr_records([row], "fig4", "shoe", "smoke")
+    assert [(r.metric, r.value, r.ci_low, r.ci_high) for r in recs] == [("max_recall", 10.0, 5.0, 15.0)]
+
+
+def test_records_without_matches_are_refused():
+    with pytest.raises(ValueError, match="keep_matches"):
+        evaluate.pr_counts([{"method": "m", "pair": 0}], np.linspace(0, 1, 3))
+    with pytest.raises(ValueError, match="reference"):
+        evaluate.pr_summary([_record("a", 0, *REF)], "missing")
+
+
+def test_lfm3d_differences_pair_each_lfm3d_row_with_its_2d_reference():
+    errs = {"LFM-3D NOCS (shoe)": [1.0, 1.0, 20.0, 20.0], "SG-Finetuned (shoe)": [1.0, 20.0, 20.0, 20.0]}
+    recs = [{"method": m, "pair": p, "rot_err": e} for m, es in errs.items() for p, e in enumerate(es)]
+    diffs = {d["metric"]: d for d in evaluate.lfm3d_differences(recs, n_boot=100)}
+    assert set(diffs) == {"Acc@5", "Acc@10", "Acc@15", "AUC@10"}
+    assert diffs["Acc@5"]["difference"] == pytest.approx(25.0)     # 2 of 4 vs 1 of 4 pairs
+    assert diffs["Acc@5"]["reference"] == "SG-Finetuned (shoe)" and diffs["Acc@5"]["pairs"] == 4
+    records = evaluate.difference_records({"shoe": list(diffs.values())}, "table1", "smoke")
+    assert {r.metric for r in records} == {"acc@5 - SG-Finetuned (shoe)", "acc@10 - SG-Finetuned (shoe)",
+                                           "acc@15 - SG-Finetuned (shoe)", "auc@10 - SG-Finetuned (shoe)"}
+
+
+def test_memoized_matcher_calls_once_per_pair():
+    calls = []
+
+    def match(pair, f0, f1):
+        calls.append(1)
+        return np.array([len(calls)]), np.array([1.0])
+
+    cached = evaluate.memoized_matcher(match)
+    pair, other = {"rgb0": np.zeros(1), "rgb1": np.zeros(1)}, {"rgb0": np.zeros(1), "rgb1": np.zeros(1)}
+    f0, f1 = {}, {}
+    assert cached(pair, f0, f1)[0][0] == 1 and cached(pair, f0, f1)[0][0] == 1
+    assert cached(other, f0, f1)[0][0] == 2 and len(calls) == 2
+
+
+def test_keypoint_counts_keep_the_paper_ratio():
+    from lfm3d.scales import get_scale
+
+    n = get_scale("smoke").features.max_keypoints
+    assert evaluate.keypoint_counts("smoke") == (n, 2 * n, 4 * n)
+    rows = evaluate.table4_paper_rows("smoke")
+    assert rows[f"LFM-3D ({4 * n})"] == "SP (4096) + LFM-3D" and rows[f"SG-Finetuned ({n})"] == "SP (1024) + SG"
+    from lfm3d import paper
+
+    assert set(rows.values()) == set(paper.TABLE4)
+
+
+def test_every_learned_row_names_a_paper_variant_and_a_paper_row():
+    from lfm3d import paper, train
+
+    names = {v.name for v in train.paper_variants()}
+    for table in (evaluate.TABLE1_LEARNED, evaluate.FIG4_SPLITS):
+        assert {n for ns in table.values() for n in ns} <= names
+    assert set(evaluate.LEARNED_PAPER_ROWS.values()) <= set(paper.TABLE1)
+    with pytest.raises(KeyError, match="no paper variant"):
+        evaluate.variant_by_name("nope")
