@@ -152,3 +152,72 @@ def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
         ax.set_title(title, fontsize=9)
     axes[0].legend(fontsize=7)
     return fig
+
+
+def pr_curves_figure(curves_by_split: dict[str, dict[str, dict]]):
+    """Match precision vs recall (paper Fig. 4), one panel per split: curves_by_split[split][method]
+    = {precision (T,), recall (T,)} as from `lfm3d.evaluate.pr_summary`."""
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(curves_by_split), figsize=(5.0 * len(curves_by_split), 4.0), squeeze=False)
+    for ax, (split, curves) in zip(axes[0], curves_by_split.items()):
+        for k, (name, c) in enumerate(curves.items()):
+            ok = np.isfinite(c["precision"]) & np.isfinite(c["recall"])
+            ax.plot(100 * c["recall"][ok], 100 * c["precision"][ok], color=f"C{k % 10}", label=name)
+        ax.set_xlabel("recall (%)"), ax.set_ylabel("precision (%)")
+        ax.set_xlim(0, None), ax.set_ylim(0, 100)
+        ax.set_title(split, fontsize=9)
+        ax.legend(fontsize=7)
+    return fig
+
+
+def matches_figure(pair: dict, panels: list[dict], max_lines: int = 150, seed: int = 0):
+    """Matches drawn on the two views side by side, one row per method (Figs. 1 and 5): panels
+    from `lfm3d.evaluate.qualitative_matches` ({method, keypoints0, keypoints1, matches0, correct,
+    rot_err}). Correct matches green, wrong red; random colours where `correct` is None."""
+    import numpy as np
+
+    h0, w0 = pair["rgb0"].shape[:2]
+    h1, w1 = pair["rgb1"].shape[:2]
+    canvas = np.full((max(h0, h1), w0 + w1, 3), 255, np.uint8)
+    canvas[:h0, :w0], canvas[:h1, w0:] = pair["rgb0"], pair["rgb1"]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7.0, 3.4 * len(panels)), squeeze=False)
+    rng = np.random.default_rng(seed)
+    for ax, p in zip(axes[:, 0], panels):
+        ax.imshow(canvas)
+        idx = np.flatnonzero(p["matches0"] >= 0)
+        if len(idx) > max_lines:
+            idx = np.sort(rng.choice(idx, max_lines, replace=False))
+        for i in idx:
+            (x0, y0), (x1, y1) = p["keypoints0"][i], p["keypoints1"][p["matches0"][i]]
+            colour = rng.random(3) if p["correct"] is None else ("limegreen" if p["correct"][i] else "red")
+            ax.plot([x0, x1 + w0], [y0, y1], "-", color=colour, lw=0.7)
+        n = int((p["matches0"] >= 0).sum())
+        text = f"{p['method']}: {n} matches"
+        if p["correct"] is not None:
+            text += f", {int(p['correct'].sum())} correct"
+        ax.set_title(text + f", rotation error {p['rot_err']:.1f}°", fontsize=8)
+        ax.set_xticks([]), ax.set_yticks([])
+    return fig
+
+
+def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "precision")):
+    """LFM-3D accuracy / match precision against the NOCS error of its signal (cm): noisy-oracle
+    rows (finite `sigma`) as a curve with intervals, the estimated NOCS (NaN sigma) as a star."""
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(columns), figsize=(4.6 * len(columns), 3.6), squeeze=False)
+    curve = sorted((r for r in rows if np.isfinite(r["sigma"])), key=lambda r: r["nocs_cm"])
+    est = [r for r in rows if not np.isfinite(r["sigma"])]
+    for ax, col in zip(axes[0], columns):
+        x = [r["nocs_cm"] for r in curve]
+        y = np.array([r[col] for r in curve])
+        err = np.array([[r[col] - r[f"{col}_lo"], r[f"{col}_hi"] - r[col]] for r in curve]).T
+        ax.errorbar(x, y, yerr=np.nan_to_num(err), fmt="o-", ms=4, capsize=2, label="oracle NOCS + noise")
+        for r in curve:
+            ax.annotate(f"σ={r['sigma']:g}", (r["nocs_cm"], r[col]), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        for r in est:
+            ax.plot([r["nocs_cm"]], [r[col]], "*", ms=12, color="C3", label="NOCS network")
+        ax.set_xlabel("mean NOCS error of the signal (cm)"), ax.set_ylabel(f"{col} (%)")
+        ax.legend(fontsize=7)
+    return fig
