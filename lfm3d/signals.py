@@ -649,15 +649,14 @@ def ensure_network(scale: str | Scale, signal: str, categories: list[str], progr
             views = split_views(S, "train", categories, S.signals.train_views, S.seed)
             data = training_crops(views, signal, S.signals.image_size)
             save_npz(crops_path, data)
+        if signal == "nocs":  # for the mean-NOCS baseline
+            np.save(folder / "mean_target.npy", np.nanmean(data["target"][data["mask"]], axis=0).astype(np.float32))
         write_json(folder / "params.json", params)
         t0 = time.perf_counter()
         losses = train_network(net, signal, data, cfg, ckpt, progress=progress)
         write_json(folder / "train.json", {"seconds": time.perf_counter() - t0, "views": len(data["rgb"]),
                                            "final_loss": float(np.mean(losses[-20:])), "steps": len(losses),
                                            "parameters": count_parameters(net)})
-        mean_target = np.nanmean(data["target"][data["mask"]], axis=0) if signal == "nocs" else None
-        if mean_target is not None:
-            np.save(folder / "mean_target.npy", mean_target.astype(np.float32))
     else:
         net.load_state_dict(load_checkpoint(ckpt)["model"])
     source = NetworkSource(net, signal, S.signals.image_size)
