@@ -53,3 +53,52 @@ print((out / "table1_rendered.md").read_text())
 # %%
 report.update_results(out / "results.json", evaluate.report_records(summaries["temple"], "temple", S.name, seed))
 print((out / "table1_temple.md").read_text())
+
+# %% [markdown]
+# ## The learned rows of Table 1: pretrained 2D matcher, 2D finetuned, LFM-3D
+#
+# The 2D matcher before finetuning, finetuned class-specific and generic, LFM-3D
+# class-specific with NOCS (shoe) or inverse depth (camera), generic with inverse depth, on the
+# same rendered 90–120° test pairs (trained in `04_train_matchers`, or here on first use).
+# Rows the project cannot produce are listed with why.
+
+# %%
+import torch
+
+torch.set_num_threads(1)
+learned = evaluate.learned_tables(S, out, seed=seed)
+records = evaluate.report_records(learned["table1"], "table1", S.name, seed)
+report.update_results(out / "results.json", records + evaluate.difference_records(learned["differences"], "table1",
+                                                                                   S.name, seed))
+print(report.markdown_table(records, paper.ACC, ("shoe", "camera", "unseen"), paper.TABLE1, evaluate.LEARNED_PAPER_ROWS))
+for row, why in evaluate.UNAVAILABLE_ROWS.items():
+    print(f"not produced: {row}: {why}")
+
+# %% [markdown]
+# ### LFM-3D minus the finetuned 2D matcher on the same pairs (paired bootstrap)
+
+# %%
+print((out / "table1_lfm3d_vs_2d.md").read_text())
+
+# %% [markdown]
+# ## Table 2: NOCS filtering of the finetuned 2D matcher's matches (shoe)
+
+# %%
+records = evaluate.report_records(learned["table2"], "table2", S.name, seed)
+report.update_results(out / "results.json", records)
+print((out / "table2.md").read_text())
+
+# %% [markdown]
+# ## Table 3: per unseen category
+
+# %%
+records = evaluate.report_records(learned["table3"], "table3", S.name, seed)
+report.update_results(out / "results.json", records)
+print(report.markdown_table(records, paper.ACC, tuple(learned["table3"]), paper.TABLE3, evaluate.LEARNED_PAPER_ROWS))
+
+# %% [markdown]
+# ## The learned generic models on the temple photographs
+
+# %%
+report.update_results(out / "results.json", evaluate.report_records(learned["temple"], "temple", S.name, seed))
+print((out / "table1_temple_learned.md").read_text())

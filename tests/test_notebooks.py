@@ -4,7 +4,7 @@ import pytest
 from lfm3d import nbrun
 
 # Raise as notebooks land: fewer found than this means discovery broke.
-EXPECTED_AT_LEAST = 1
+EXPECTED_AT_LEAST = 9
 NOTEBOOKS = nbrun.discover()
 
 

@@ -1,0 +1,60 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 04 · Training the matchers — stage 1 and stage 2 of every variant (paper Sec. 3.2, 4.2)
+#
+# Stage 1 is the 2D matcher on homography and rendered pairs of every seen category (with the
+# `lightglue` backbone the pretrained ALIKED LightGlue is stage 1). Stage 2 finetunes it per
+# variant: 2D finetuned (class-specific, generic), +3D without PE and LFM-3D (NOCS for shoes,
+# inverse depth for cameras), generic LFM-3D with depth. Everything is cached under
+# `runs/<scale>/matcher/`; this notebook trains what is missing and draws the curves.
+
+# %% tags=["parameters"]
+scale = "small"
+seed = 0
+output_dir = "figures"   # relative paths are taken from the repository root
+
+# %%
+from lfm3d.nbrun import notebook_setup
+S, out = notebook_setup(scale, output_dir, seed)
+assert S.name == scale
+
+# %%
+import torch
+
+from lfm3d import io, plots, train
+
+torch.set_num_threads(1)
+stage1 = train.ensure_stage1(S)
+print("stage 1:", stage1 or f"pretrained {S.matcher.backbone} weights (no stage-1 training)")
+checkpoints = {v.name: train.ensure_variant(S, v) for v in train.paper_variants()}
+for name, path in checkpoints.items():
+    print(f"{name:28s} {path.relative_to(path.parents[2])}")
+
+# %% [markdown]
+# ## Loss and validation curves (validation: 5% of the training pairs held out)
+
+# %%
+histories = {name: io.load_checkpoint(path)["history"] for name, path in checkpoints.items()}
+if stage1 is not None:
+    histories = {"stage 1": io.load_checkpoint(stage1)["history"], **histories}
+plots.save_figure(plots.training_curves_figure(histories), out / "training_curves.png")
+
+# %%
+rows = ["| model | steps | final val. loss | val. precision | val. recall |", "| --- | --- | --- | --- | --- |"]
+for name, h in histories.items():
+    last = h["val"][-1] if h.get("val") else {}
+    rows.append(f"| {name} | {len(h.get('train', []))} | {last.get('loss', float('nan')):.3f} | "
+                f"{100 * last.get('precision', float('nan')):.1f} | {100 * last.get('recall', float('nan')):.1f} |")
+table = "\n".join(rows) + "\n"
+(out / "training_summary.md").write_text(table)
+print(table)

@@ -1,0 +1,57 @@
+# ---
+# jupyter:
+#   jupytext:
+#     cell_metadata_filter: tags,-all
+#     formats: ipynb,py:percent
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 09 · How good must the 3D signal be? — LFM-3D against NOCS noise (beyond the paper)
+#
+# LFM-3D (NOCS, shoe) evaluated on the rendered 90–120° shoe test pairs with the rendered NOCS
+# plus Gaussian noise of growing std (`signals.NoisyOracle`), without retraining; the x axis is
+# the signal's mean NOCS error in cm on the shoe test views, and the trained NOCS network of
+# `02_nocs` (what the model was trained with) is marked on the same axis. The finetuned 2D
+# matcher (no signal) is the level LFM-3D must beat.
+
+# %% tags=["parameters"]
+scale = "small"
+seed = 0
+output_dir = "figures"   # relative paths are taken from the repository root
+
+# %%
+from lfm3d.nbrun import notebook_setup
+S, out = notebook_setup(scale, output_dir, seed)
+assert S.name == scale
+
+# %%
+import torch
+
+from lfm3d import evaluate, plots, report
+
+torch.set_num_threads(1)
+rows = evaluate.signal_noise_curve(S, seed=seed)
+baseline = evaluate.summarize(evaluate.evaluate(evaluate.rendered_test_splits(S)["shoe"],
+                                                [evaluate.learned_method(S, "SG-Finetuned (shoe)")],
+                                                S.features.max_keypoints), seed=seed)[0]
+fig = plots.noise_curve_figure(rows)
+for ax, col in zip(fig.axes, ("Acc@10", "precision")):
+    ax.axhline(baseline[col], color="grey", ls="--", lw=1, label="SG-Finetuned (shoe), no signal")
+    ax.legend(fontsize=7)
+plots.save_figure(fig, out / "signal_noise.png")
+
+# %%
+lines = ["| signal | σ | NOCS error (cm) | Acc@10 | precision |", "| --- | --- | --- | --- | --- |"]
+for r in rows + [{**baseline, "sigma": float("nan"), "nocs_cm": float("nan")}]:
+    lines.append(f"| {r['method']} | {r['sigma']:g} | {r['nocs_cm']:.2f} | {evaluate.format_cell(r, 'Acc@10')} | "
+                 f"{evaluate.format_cell(r, 'precision')} |")
+table = "\n".join(lines) + "\n"
+(out / "signal_noise.md").write_text(table)
+print(table)
+records = [report.Record("signal_noise", r["method"], "shoe", col.lower(), float(r[col]), float(r[f"{col}_lo"]),
+                         float(r[f"{col}_hi"]), S.name, seed) for r in rows for col in evaluate.ACC_COLUMNS]
+report.update_results(out / "results.json", records)
