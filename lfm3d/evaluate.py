@@ -812,7 +812,7 @@ def qualitative_matches(scale, pair: dict, names: Iterable[str], max_keypoints: 
     for name in names:
         m = learned_method(S, name, progress=progress)
         rec = evaluate_pair(pair, m, (f0, f1), labels, keep_matches=True)
-        matches0 = rec.get("matches0", m.matcher(pair, f0, f1)[0])
+        matches0 = rec["matches0"] if "matches0" in rec else m.matcher(pair, f0, f1)[0]   # memoized
         correct = None if labels is None else (matches0 >= 0) & (matches0 == labels[0])
         out.append({"method": name, "keypoints0": f0["keypoints"], "keypoints1": f1["keypoints"],
                     "matches0": matches0, "correct": correct, "rot_err": rec["rot_err"]})

@@ -10,7 +10,7 @@
 # ---
 
 # %% [markdown]
-# # 06 · Relative pose across wide baselines — the classical rows of Table 1
+# # 06 · Relative pose across wide baselines — paper Table 1, appendix Tables 2 and 3
 #
 # The paper's Table 1 reports rotation accuracy (Acc@5/10/15°) of the relative pose estimated
 # from matches on 90–120° object pairs. Here the classical and pretrained rows run on rendered
@@ -19,7 +19,10 @@
 # SuperPoint) with mutual nearest neighbours and Lowe's ratio test, pretrained LightGlue
 # (standing in for SG-MegaDepth), and NOCS + sparse / dense PnP with the rendered NOCS (an
 # oracle upper bound) and, for shoes as in the paper, with the trained NOCS network of 02.
-# Pose AUC@5/10/20 (SuperGlue's convention) and 95% bootstrap intervals sit beside.
+# Pose AUC@5/10/20 (SuperGlue's convention) and 95% bootstrap intervals sit beside. Then the
+# learned rows (pretrained 2D matcher, 2D finetuned, LFM-3D), LFM-3D minus the finetuned 2D
+# matcher on the same pairs, Table 2 (NOCS filtering), Table 3 (per unseen class) and the
+# learned generic models on the temple photographs.
 
 # %% tags=["parameters"]
 scale = "small"
