@@ -89,6 +89,7 @@ print((out / "table1_lfm3d_vs_2d.md").read_text())
 # %%
 records = evaluate.report_records(learned["table2"], "table2", S.name, seed)
 report.update_results(out / "results.json", records)
+print(report.markdown_table(records, paper.ACC, ("shoe",), paper.TABLE2, evaluate.TABLE2_PAPER_ROWS))
 print((out / "table2.md").read_text())
 
 # %% [markdown]

@@ -126,3 +126,21 @@ def test_every_learned_row_names_a_paper_variant_and_a_paper_row():
     assert set(evaluate.LEARNED_PAPER_ROWS.values()) <= set(paper.TABLE1)
     with pytest.raises(KeyError, match="no paper variant"):
         evaluate.variant_by_name("nope")
+
+
+def test_table2_rows_name_the_papers():
+    from lfm3d import paper
+
+    assert set(evaluate.TABLE2_PAPER_ROWS.values()) <= set(paper.TABLE2)
+    assert len(evaluate.TABLE2_PAPER_ROWS) == 2 + len(evaluate.baselines.NOCS_FILTER_DISTANCES)
+
+
+def test_report_records_carry_accuracy_and_auc_with_intervals():
+    errs = np.array([1.0, 3.0, 8.0, 12.0, 30.0, 180.0])
+    recs = [{"method": "m", "pair": p, "rot_err": e, "n_matches": 10, "predicted": np.nan, "correct": np.nan,
+             "gt": np.nan} for p, e in enumerate(errs)]
+    records = evaluate.report_records({"shoe": evaluate.summarize(recs, n_boot=50)}, "table1", "smoke")
+    by = {r.metric: r for r in records}
+    assert set(by) == {"acc@5", "acc@10", "acc@15", "auc@5", "auc@10", "auc@20"}
+    assert by["acc@10"].value == pytest.approx(100 * 3 / 6)       # 1, 3 and 8 degrees
+    assert by["acc@10"].ci_low <= by["acc@10"].value <= by["acc@10"].ci_high
