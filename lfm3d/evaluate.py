@@ -450,12 +450,13 @@ UNAVAILABLE_ROWS = {"LoFTR": "no LoFTR weights are available offline (only the s
 
 def memoized_matcher(match: Callable) -> Callable:
     """`match` remembering its last result, keyed by the identity of the pair's images and of
-    the features: methods that only filter one matcher's output (NOCS filtering) share it."""
-    last: dict = {}
+    the features: methods that only filter one matcher's output (NOCS filtering) share it. The
+    key objects are held, so their identities cannot be reused by later pairs."""
+    last: dict = {"key": ()}
 
     def cached(pair: dict, feats0: dict, feats1: dict):
-        key = (id(pair["rgb0"]), id(pair["rgb1"]), id(feats0), id(feats1))
-        if last.get("key") != key:
+        key = (pair["rgb0"], pair["rgb1"], feats0, feats1)
+        if len(last["key"]) != 4 or not all(a is b for a, b in zip(key, last["key"])):
             last["key"], last["value"] = key, match(pair, feats0, feats1)
         return last["value"]
 
