@@ -59,7 +59,7 @@ class TrainScale:
     batch_size: int = 8
     lr: float = 1e-4                 # stage 2 (finetuning); paper: 8e-5 at batch 56
     stage1_lr: float = 1e-3          # homography + stage 1, superglue from scratch
-    signal_lr_factor: float = 10.0   # 3D branch lr / lr: it starts at zero and has few steps here
+    signal_lr_factor: float = 1.0    # 3D branch lr / lr (paper: 1; x10 hurt estimated depth on val)
     stage2_trainable: str = "all"    # "all" | "3d_top" (3D branch + top layers only)
     top_layers: int = 1              # layer pairs trained with "3d_top"
     val_every: int = 100
