@@ -2,9 +2,13 @@
 
 Labels per keypoint (the project's convention): the index of its match in the other view,
 -1 unmatched (it has no correspondence: its reprojection is farther than `unmatched_px` from
-every keypoint of the other view, or it leaves the other image), -2 ignored (no depth under
-it, or ambiguous: the reprojection falls between the two thresholds, is not a mutual nearest
-neighbour, or is occluded yet lands near a keypoint of the other view).
+every keypoint of the other view, leaves the other image, or lies clearly behind the other
+view's depth surface — occluded), -2 ignored (no depth under it, or ambiguous: the
+reprojection falls between the two thresholds or is not a mutual nearest neighbour).
+
+Occluded points are unmatched, not ignored: rendered depth is exact, and at 90-120 deg most
+keypoints of one view are hidden in the other, so the dustbin must learn them (ignoring them
+left 65-75% of training keypoints without supervision).
 
 Rendered pairs (paper Sec. 4.1): keypoints are lifted to 3D with their view's depth, projected
 into the other view, checked against the other view's depth (occlusion), then matched by mutual
@@ -30,7 +34,8 @@ class GTConfig:
 def _reproject(kp: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
                depth_other: np.ndarray, K_other: np.ndarray, cam_other: np.ndarray, cfg: GTConfig):
     """Pixels (N,2) of kp in the other view, has_depth (N,), inside (N,) the other image,
-    visible (N,) (inside and consistent with the other view's depth)."""
+    visible (N,) (inside and consistent with the other view's depth), occluded (N,) (inside,
+    and farther than the other view's object surface by more than the tolerance)."""
     h, w = depth.shape
     z, has_depth = sample_map(depth, check_keypoints(kp, h, w), valid_mask=mask & (depth > 0))
     z = z[:, 0]
@@ -42,15 +47,19 @@ def _reproject(kp: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarra
     ix = np.clip(np.rint(np.nan_to_num(uv[:, 0])).astype(int), 0, wo - 1)
     iy = np.clip(np.rint(np.nan_to_num(uv[:, 1])).astype(int), 0, ho - 1)
     d_other = depth_other[iy, ix]
-    visible = inside & (d_other > 0) & (np.abs(z_other - d_other) <= cfg.depth_rel_tol * np.maximum(d_other, 1e-9))
+    tol = cfg.depth_rel_tol * np.maximum(d_other, 1e-9)
+    visible = inside & (d_other > 0) & (np.abs(z_other - d_other) <= tol)
+    occluded = inside & (d_other > 0) & (z_other - d_other > tol)
     uv[~has_depth] = np.nan
-    return uv, has_depth, inside, visible
+    return uv, has_depth, inside, visible, occluded
 
 
-def _labels_from_reprojections(kp0, kp1, uv01, uv10, usable0, usable1, visible0, visible1, cfg: GTConfig):
+def _labels_from_reprojections(kp0, kp1, uv01, uv10, usable0, usable1, visible0, visible1, cfg: GTConfig,
+                               occluded0=None, occluded1=None):
     """Mutual-NN labelling shared by depth and homography pairs (see module docstring).
     uv01 (N0,2): kp0 reprojected into view 1 (NaN where unknown); usable0: has a reprojection;
-    visible0: that reprojection is a true, unoccluded view-1 location."""
+    visible0: that reprojection is a true, unoccluded view-1 location; occluded0: it is hidden
+    (unmatched whatever lies near)."""
     n0, n1 = len(kp0), len(kp1)
     gt0, gt1 = np.full(n0, -2, np.int64), np.full(n1, -2, np.int64)
     if n0 == 0 or n1 == 0:
@@ -70,6 +79,9 @@ def _labels_from_reprojections(kp0, kp1, uv01, uv10, usable0, usable1, visible0,
     far1 = usable1 & (d10.min(0) > cfg.unmatched_px)
     # leaving the other image means no correspondence, whatever lies near the border
     far0 |= usable0 & ~np.isfinite(d01.min(1))
+    if occluded0 is not None:
+        far0 |= occluded0
+        far1 |= occluded1
     gt0[far0] = -1
     gt1[far1] = -1
     gt0[pos0] = nn01[pos0]
@@ -86,13 +98,13 @@ def match_labels(kp0: np.ndarray, kp1: np.ndarray, pair: dict, cfg: GTConfig = G
     kp1 = np.asarray(kp1, np.float64).reshape(-1, 2)
     m0 = pair.get("mask0", pair["depth0"] > 0)
     m1 = pair.get("mask1", pair["depth1"] > 0)
-    uv01, has0, in0, vis0 = _reproject(kp0, pair["depth0"], m0, pair["K0"], pair["cam_from_world0"],
+    uv01, has0, in0, vis0, occ0 = _reproject(kp0, pair["depth0"], m0, pair["K0"], pair["cam_from_world0"],
                                        pair["depth1"], pair["K1"], pair["cam_from_world1"], cfg)
-    uv10, has1, in1, vis1 = _reproject(kp1, pair["depth1"], m1, pair["K1"], pair["cam_from_world1"],
+    uv10, has1, in1, vis1, occ1 = _reproject(kp1, pair["depth1"], m1, pair["K1"], pair["cam_from_world1"],
                                        pair["depth0"], pair["K0"], pair["cam_from_world0"], cfg)
     uv01 = np.where(in0[:, None], uv01, np.nan)    # leaving the image: no location to compare
     uv10 = np.where(in1[:, None], uv10, np.nan)
-    return _labels_from_reprojections(kp0, kp1, uv01, uv10, has0, has1, vis0, vis1, cfg)
+    return _labels_from_reprojections(kp0, kp1, uv01, uv10, has0, has1, vis0, vis1, cfg, occ0, occ1)
 
 
 def warp_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:

@@ -150,3 +150,18 @@ def test_rendered_pair_labels_agree_with_an_independent_check():
     n1 = pair["nocs1"][px1[:, 1], px1[:, 0]]
     assert np.nanmedian(np.linalg.norm(n0 - n1, axis=1)) < 0.03
     np.testing.assert_array_equal(gt1[gt0[i]], i)
+
+
+def test_occluded_point_is_unmatched_even_next_to_a_keypoint():
+    """A view-0 point hidden behind the sphere in view 1 reprojects onto the front surface;
+    a view-1 keypoint planted exactly there is another 3D point, so the hidden one is -1."""
+    pair = two_view_sphere(120.0)
+    rng = np.random.default_rng(2)
+    X = planted_points(rng, 300, 0.03)
+    hidden = X[facing(pair["cam_from_world0"], X) & ~facing(pair["cam_from_world1"], X, -0.3)][:1]
+    kp0, _ = geometry.project(pair["K0"], pair["cam_from_world0"], hidden)
+    kp1, _ = geometry.project(pair["K1"], pair["cam_from_world1"], hidden)   # lands on the front side
+    assert pair["depth1"][int(round(kp1[0, 1])), int(round(kp1[0, 0]))] > 0, "lands on the object"
+    gt0, gt1 = groundtruth.match_labels(kp0, kp1, pair)
+    assert gt0[0] == -1
+    assert gt1[0] == -1, "no view-0 keypoint is its correspondence"
