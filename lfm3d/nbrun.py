@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import random
 import sys
 import time
@@ -55,11 +56,27 @@ def unpaired(notebook_dir: Path = NOTEBOOK_DIR) -> list[str]:
         if not ipynb.exists():
             problems.append(f"{py.name}: no paired {ipynb.name}")
         elif _cells(jupytext.read(py)) != _cells(jupytext.read(ipynb)):
-            problems.append(f"{py.name} and {ipynb.name} differ: run `jupytext --sync {py}`")
+            problems.append(f"{py.name} and {ipynb.name} differ: run `python -m lfm3d.nbrun --pair`")
+        elif any("id" in c or c.get("outputs") for c in json.loads(ipynb.read_text())["cells"]):
+            problems.append(f"{ipynb.name} has cell ids or outputs: run `python -m lfm3d.nbrun --pair`")
     for ipynb in sorted(notebook_dir.glob("[0-9][0-9]_*.ipynb")):
         if not ipynb.with_suffix(".py").exists():
             problems.append(f"{ipynb.name}: no paired .py")
     return problems
+
+
+def write_pair(py: Path) -> Path:
+    """Write the clean `.ipynb` twin of a jupytext `.py` (no outputs, no random cell ids:
+    nbformat 4.4, so re-pairing an unchanged notebook leaves the file byte-identical)."""
+    import jupytext
+
+    nb = jupytext.read(py)
+    nb.nbformat_minor = 4
+    for cell in nb.cells:
+        cell.pop("id", None)
+    target = Path(py).with_suffix(".ipynb")
+    jupytext.write(nb, target, fmt="ipynb")
+    return target
 
 
 def execute(py: Path, scale: str, output_dir: str | Path, seed: int = 0,
@@ -88,9 +105,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--output-dir", default="figures")
     ap.add_argument("--only", default="", help="comma-separated notebook names or NN prefixes")
     ap.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
+    ap.add_argument("--pair", action="store_true", help="only rewrite each .ipynb from its .py")
     args = ap.parse_args(argv)
     get_scale(args.scale)
     notebooks = discover()
+    if args.pair:
+        for py in notebooks:
+            print(write_pair(py))
+        return 0
     if args.only:
         wanted = [w.strip() for w in args.only.split(",") if w.strip()]
         notebooks = [p for p in notebooks if any(p.stem == w or p.stem.startswith(w) for w in wanted)]

@@ -29,11 +29,8 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-import torch
-
 from lfm3d import io, plots, train
 
-torch.set_num_threads(1)
 stage1 = train.ensure_stage1(S)
 print("stage 1:", stage1 or f"pretrained {S.matcher.backbone} weights (no stage-1 training)")
 checkpoints = {v.name: train.ensure_variant(S, v) for v in train.paper_variants()}

@@ -29,11 +29,8 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-import torch
-
 from lfm3d import evaluate, plots, report
 
-torch.set_num_threads(1)
 fig4 = evaluate.fig4_experiment(S, seed=seed)
 plots.save_figure(plots.pr_curves_figure({split: r["curves"] for split, r in fig4.items()}), out / "fig4_pr_curves.png")
 

@@ -66,9 +66,6 @@ print((out / "table1_temple.md").read_text())
 # Rows the project cannot produce are listed with why.
 
 # %%
-import torch
-
-torch.set_num_threads(1)
 learned = evaluate.learned_tables(S, out, seed=seed)
 records = evaluate.report_records(learned["table1"], "table1", S.name, seed)
 report.update_results(out / "results.json", records + evaluate.difference_records(learned["differences"], "table1",

@@ -27,11 +27,8 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-import torch
-
 from lfm3d import evaluate, paper, report
 
-torch.set_num_threads(1)
 print("keypoint counts:", evaluate.keypoint_counts(S))
 summaries = evaluate.keypoint_table(S, out, seed=seed)
 

@@ -28,11 +28,8 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-import torch
-
 from lfm3d import evaluate, plots
 
-torch.set_num_threads(1)
 splits = evaluate.rendered_test_splits(S)
 shoe_models = (evaluate.PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)")
 camera_models = (evaluate.PRETRAINED_2D, "SG-Finetuned (camera)", "LFM-3D MDE (camera)")

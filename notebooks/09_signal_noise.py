@@ -29,11 +29,8 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-import torch
-
 from lfm3d import evaluate, plots, report
 
-torch.set_num_threads(1)
 rows = evaluate.signal_noise_curve(S, seed=seed)
 baseline = evaluate.summarize(evaluate.evaluate(evaluate.rendered_test_splits(S)["shoe"],
                                                 [evaluate.learned_method(S, "SG-Finetuned (shoe)")],
