@@ -24,11 +24,23 @@ from . import geometry
 from .features import check_keypoints, sample_map
 
 
+# The labelling rule's version: bump it whenever the rule changes, so that caches of labelled
+# features (lfm3d.train keys them with `labels_params`) are rebuilt, not reused stale.
+# 2: occluded keypoints are unmatched (-1), no longer ignored.
+VERSION = 2
+
+
 @dataclass(frozen=True)
 class GTConfig:
     match_px: float = 3.0          # mutual nearest neighbours closer than this are matches
     unmatched_px: float = 5.0      # farther than this from every keypoint: unmatched
     depth_rel_tol: float = 0.05    # |z_reprojected - depth_other| / depth_other above this: occluded
+
+
+def labels_params(cfg: GTConfig = GTConfig()) -> dict:
+    """What labelled-feature caches must be keyed by: the rule's version and its thresholds."""
+    return {"version": VERSION, "match_px": cfg.match_px, "unmatched_px": cfg.unmatched_px,
+            "depth_rel_tol": cfg.depth_rel_tol}
 
 
 def _reproject(kp: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,

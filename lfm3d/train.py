@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from . import io
+from .groundtruth import labels_params
 from .matcher import Matcher, MaskedBatchNorm1d, MatcherConfig, config_from_dict, load_matcher_state
 
 PAIR_FIELDS = ("keypoints", "scores", "descriptors", "signal", "image_size", "gt_matches")
@@ -576,7 +577,8 @@ def category_features(scale, split: str, category: str, progress: bool = True) -
     S = get_scale(scale)
     config = data.pair_config(S, split, [category])
     keypoints = S.train.max_keypoints if split == "train" else S.features.max_keypoints
-    key = io.params_key({"pairs": config.params(), "extractor": S.features.extractor, "max_keypoints": keypoints})
+    key = io.params_key({"pairs": config.params(), "extractor": S.features.extractor, "max_keypoints": keypoints,
+                         "labels": labels_params()})
     path = run_dir(S, "matcher", "features") / f"{split}-{category}-{key}.npz"
     return cached_feature_pairs(path, lambda: build_feature_pairs(
         data.ensure_pairs(S, split, [category], progress=progress), S.features.extractor, None, keypoints, progress))
@@ -639,7 +641,7 @@ def _train_cached(scale, name: str, config: MatcherConfig, train_config: TrainCo
     from .scales import run_dir
 
     key = io.params_key({**params, "matcher": asdict(config), "train": asdict(train_config),
-                         "init": str(init) if init else None})
+                         "labels": labels_params(), "init": str(init) if init else None})
     folder = run_dir(scale, "matcher", f"{name}-{key}")
     done = folder / "model.pt"
     if done.exists():
@@ -672,7 +674,7 @@ def ensure_stage1(scale, progress: bool = True) -> Path | None:
     if config.backbone == "lightglue":
         return None
     homography = data.ensure_homography_pairs(S, progress=progress)
-    h_key = io.params_key({"pairs": homography.params, "extractor": S.features.extractor,
+    h_key = io.params_key({"pairs": homography.params, "extractor": S.features.extractor, "labels": labels_params(),
                            "max_keypoints": S.train.max_keypoints})
     h_pairs = cached_feature_pairs(run_dir(S, "matcher", "features") / f"homography-{h_key}.npz",
                                    lambda: build_homography_feature_pairs(homography, S.features.extractor,

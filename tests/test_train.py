@@ -232,3 +232,29 @@ def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate(backbone):
     matches0, scores0 = pair_matcher(model, signals.make_source("oracle_nocs"))(pair, *feats)
     assert matches0.shape == scores0.shape == (len(feats[0]["keypoints"]),)
     assert ((matches0 >= -1) & (matches0 < len(feats[1]["keypoints"]))).all()
+
+
+def test_cached_training_features_follow_the_labelling_rule(monkeypatch):
+    """A changed ground-truth rule (groundtruth.VERSION) rebuilds the cached labelled features
+    instead of reusing labels made by the old rule."""
+    from lfm3d import groundtruth
+    from lfm3d.scales import run_dir
+    from lfm3d.train import category_features
+
+    before = category_features("smoke", "train", "shoe", progress=False)
+    cache = run_dir("smoke", "matcher", "features")
+    existing = set(cache.iterdir())
+    assert any((p["gt_matches0"] != -1).any() for p in before)
+
+    def everything_unmatched(kp0, kp1, pair, cfg=groundtruth.GTConfig()):
+        return np.full(len(kp0), -1, np.int64), np.full(len(kp1), -1, np.int64)
+
+    monkeypatch.setattr(groundtruth, "VERSION", groundtruth.VERSION + 1000)
+    monkeypatch.setattr(groundtruth, "match_labels", everything_unmatched)
+    after = category_features("smoke", "train", "shoe", progress=False)
+    for path in set(cache.iterdir()) - existing:      # the patched rule's cache: not for later runs
+        path.unlink()
+    assert len(after) == len(before)
+    assert all((p["gt_matches0"] == -1).all() and (p["gt_matches1"] == -1).all() for p in after)
+    for p, q in zip(before, after):                   # same features, new labels
+        assert np.array_equal(p["keypoints0"], q["keypoints0"])
