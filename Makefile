@@ -8,6 +8,8 @@ SCALE ?= small
 export PYOPENGL_PLATFORM ?= egl
 # Two threads: the machines this targets have two cores; more threads only contend.
 export OMP_NUM_THREADS ?= 2
+# Headless OpenGL through EGL with Mesa's software rasterizer (llvmpipe).
+GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0
 
 .PHONY: setup test unit notebooks figures bench clean
 setup: $(VENV)/.installed
@@ -18,10 +20,10 @@ setup: $(VENV)/.installed
 # dependencies (torchvision, opencv-python would replace CPU torch and clash with the headless
 # OpenCV) and never imported.
 $(VENV)/.installed: pyproject.toml
-	@if ! ldconfig -p | grep -q 'libEGL_mesa.so.0'; then \
+	@if ! dpkg -s $(GL_PACKAGES) >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = 0 ]; then \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null; \
-	  else echo "warning: EGL (libegl1 libegl-mesa0 libgl1-mesa-dri) missing and not root: rendering will fail" >&2; fi; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(GL_PACKAGES) >/dev/null; \
+	  else echo "warning: headless OpenGL packages ($(GL_PACKAGES)) missing and not root: rendering will fail" >&2; fi; \
 	fi
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --disable-pip-version-check torch==2.13.0
