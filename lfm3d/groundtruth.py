@@ -20,14 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import geometry
+from . import geometry, io
 from .features import check_keypoints, sample_map
-
-
-# The labelling rule's version: bump it whenever the rule changes, so that caches of labelled
-# features (lfm3d.train keys them with `labels_params`) are rebuilt, not reused stale.
-# 2: occluded keypoints are unmatched (-1), no longer ignored.
-VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -38,9 +32,10 @@ class GTConfig:
 
 
 def labels_params(cfg: GTConfig = GTConfig()) -> dict:
-    """What labelled-feature caches must be keyed by: the rule's version and its thresholds."""
-    return {"version": VERSION, "match_px": cfg.match_px, "unmatched_px": cfg.unmatched_px,
-            "depth_rel_tol": cfg.depth_rel_tol}
+    """What labelled-feature caches must be keyed by: a fingerprint of the labelling code (and
+    the keypoint look-ups it uses), and its thresholds."""
+    return {"code": io.source_fingerprint("groundtruth", "features"), "match_px": cfg.match_px,
+            "unmatched_px": cfg.unmatched_px, "depth_rel_tol": cfg.depth_rel_tol}
 
 
 def _reproject(kp: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,

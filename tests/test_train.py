@@ -235,9 +235,9 @@ def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate(backbone):
 
 
 def test_cached_training_features_follow_the_labelling_rule(monkeypatch):
-    """A changed ground-truth rule (groundtruth.VERSION) rebuilds the cached labelled features
+    """A changed ground-truth rule (its code fingerprint, `groundtruth.labels_params`) rebuilds the cached labelled features
     instead of reusing labels made by the old rule."""
-    from lfm3d import groundtruth
+    from lfm3d import groundtruth, train
     from lfm3d.scales import run_dir
     from lfm3d.train import category_features
 
@@ -249,7 +249,8 @@ def test_cached_training_features_follow_the_labelling_rule(monkeypatch):
     def everything_unmatched(kp0, kp1, pair, cfg=groundtruth.GTConfig()):
         return np.full(len(kp0), -1, np.int64), np.full(len(kp1), -1, np.int64)
 
-    monkeypatch.setattr(groundtruth, "VERSION", groundtruth.VERSION + 1000)
+    real = groundtruth.labels_params()
+    monkeypatch.setattr(train, "labels_params", lambda: {**real, "code": "a changed rule"})
     monkeypatch.setattr(groundtruth, "match_labels", everything_unmatched)
     after = category_features("smoke", "train", "shoe", progress=False)
     for path in set(cache.iterdir()) - existing:      # the patched rule's cache: not for later runs
