@@ -56,13 +56,10 @@ def _build(name: str, device):
     elif name.startswith("lightglue"):
         model = Matcher(lightglue_config(layers=9, signal_encoding=encoding))
     else:
-        from kornia.feature import LightGlue
-        from lfm3d.io import wheel_file
-        from lfm3d.matcher import LIGHTGLUE_WEIGHTS
+        from lfm3d.baselines import load_pretrained_lightglue
 
-        model = LightGlue(features=None, input_dim=128, descriptor_dim=256, depth_confidence=-1,
-                          width_confidence=-1, flash=False, filter_threshold=0.1)
-        model.load_state_dict(torch.load(wheel_file(*LIGHTGLUE_WEIGHTS), weights_only=True), strict=False)
+        model = load_pretrained_lightglue(depth_confidence=-1, width_confidence=-1, flash=False,
+                                          filter_threshold=0.1)
     if encoding == "pe":   # a finetuned 3D branch: non-zero last layer (cost is the same)
         with torch.no_grad():
             model.signal_encoder.mlp[-1].weight.normal_(0, 0.01)

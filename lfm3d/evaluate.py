@@ -268,7 +268,25 @@ def paired_differences(records: list[dict], reference: str, column: str = "Acc@1
     return out
 
 
-def _cell(row: dict, col: str) -> str:
+def signal_noise_markdown(rows: list[dict], baseline: dict) -> str:
+    """The `signal_noise_curve` rows (plus the no-signal baseline row) as a Markdown table."""
+    lines = ["| signal | σ | NOCS error (cm) | Acc@10 | precision |", "| --- | --- | --- | --- | --- |"]
+    for r in rows + [{**baseline, "sigma": float("nan"), "nocs_cm": float("nan")}]:
+        lines.append(f"| {r['method']} | {r['sigma']:g} | {r['nocs_cm']:.2f} | {format_cell(r, 'Acc@10')} | "
+                     f"{format_cell(r, 'precision')} |")
+    return "\n".join(lines) + "\n"
+
+
+def signal_noise_records(rows: list[dict], scale: str, seed: int) -> list:
+    """Acc@N records (table "signal_noise") of the `signal_noise_curve` rows."""
+    from .report import Record
+
+    return [Record("signal_noise", r["method"], "shoe", col.lower(), float(r[col]), float(r[f"{col}_lo"]),
+                   float(r[f"{col}_hi"]), scale, seed) for r in rows for col in ACC_COLUMNS]
+
+
+def format_cell(row: dict, col: str) -> str:
+    """`row[col]` as 'v [lo, hi]' (intervals `<col>_lo/_hi` where present), '–' when missing."""
     v = row.get(col, float("nan"))
     if v is None or not np.isfinite(v):
         return "–"
@@ -283,8 +301,8 @@ def markdown_table(rows: list[dict]) -> str:
     head = ["method", "pairs", *cols, "median rot. err", "matches"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
-        cells = [r["method"], str(r["pairs"]), *(_cell(r, c) for c in cols),
-                 _cell({"x": r["median_rot_err"]}, "x"), _cell({"x": r["matches"]}, "x")]
+        cells = [r["method"], str(r["pairs"]), *(format_cell(r, c) for c in cols),
+                 format_cell({"x": r["median_rot_err"]}, "x"), format_cell({"x": r["matches"]}, "x")]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -623,7 +641,7 @@ def pr_markdown(rows_by_split: dict[str, list[dict]], reference: str) -> str:
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for split, rows in rows_by_split.items():
         for r in rows:
-            lines.append(f"| {split} | {r['method']} | {r['pairs']} | " + " | ".join(_cell(r, s) for s in FIG4_STATS) + " |")
+            lines.append(f"| {split} | {r['method']} | {r['pairs']} | " + " | ".join(format_cell(r, s) for s in FIG4_STATS) + " |")
         if split in FIG4:
             p = FIG4[split]
             lines.append(f"| {split} | *paper: LFM-3D vs SG-Finetuned* | | | *+{p['recall_gain_over_finetuned']}* "
@@ -863,7 +881,3 @@ def signal_noise_curve(scale, sigmas: Iterable[float] = NOISE_SIGMAS, n_boot: in
         rows.append(row)
     return rows
 
-
-def format_cell(row: dict, col: str) -> str:
-    """`row[col]` as 'v [lo, hi]' (intervals `<col>_lo/_hi` where present), '–' when missing."""
-    return _cell(row, col)

@@ -42,13 +42,8 @@ for ax, col in zip(fig.axes, ("Acc@10", "precision")):
 plots.save_figure(fig, out / "signal_noise.png")
 
 # %%
-lines = ["| signal | σ | NOCS error (cm) | Acc@10 | precision |", "| --- | --- | --- | --- | --- |"]
-for r in rows + [{**baseline, "sigma": float("nan"), "nocs_cm": float("nan")}]:
-    lines.append(f"| {r['method']} | {r['sigma']:g} | {r['nocs_cm']:.2f} | {evaluate.format_cell(r, 'Acc@10')} | "
-                 f"{evaluate.format_cell(r, 'precision')} |")
-table = "\n".join(lines) + "\n"
+table = evaluate.signal_noise_markdown(rows, baseline)
 (out / "signal_noise.md").write_text(table)
 print(table)
-records = [report.Record("signal_noise", r["method"], "shoe", col.lower(), float(r[col]), float(r[f"{col}_lo"]),
-                         float(r[f"{col}_hi"]), S.name, seed) for r in rows for col in evaluate.ACC_COLUMNS]
+records = evaluate.signal_noise_records(rows, S.name, seed)
 report.update_results(out / "results.json", records)

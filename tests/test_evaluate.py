@@ -144,3 +144,18 @@ def test_report_records_carry_accuracy_and_auc_with_intervals():
     assert set(by) == {"acc@5", "acc@10", "acc@15", "auc@5", "auc@10", "auc@20"}
     assert by["acc@10"].value == pytest.approx(100 * 3 / 6)       # 1, 3 and 8 degrees
     assert by["acc@10"].ci_low <= by["acc@10"].value <= by["acc@10"].ci_high
+
+
+def test_signal_noise_table_and_records_from_hand_built_rows():
+    from lfm3d import evaluate
+
+    row = {"method": "oracle σ=0.05", "sigma": 0.05, "nocs_cm": 1.5}
+    for col in evaluate.ACC_COLUMNS + ("precision",):
+        row.update({col: 20.0, f"{col}_lo": 10.0, f"{col}_hi": 30.0})
+    base = {**row, "method": "2D"}
+    lines = evaluate.signal_noise_markdown([row], base).splitlines()
+    assert lines[2] == "| oracle σ=0.05 | 0.05 | 1.50 | 20.0 [10.0, 30.0] | 20.0 [10.0, 30.0] |"
+    assert lines[3].startswith("| 2D | nan | nan |")
+    records = evaluate.signal_noise_records([row], "smoke", 0)
+    assert [r.metric for r in records] == [c.lower() for c in evaluate.ACC_COLUMNS]
+    assert all((r.value, r.ci_low, r.ci_high) == (20.0, 10.0, 30.0) for r in records)
