@@ -482,12 +482,12 @@ def memoized_matcher(match: Callable) -> Callable:
 
 
 def variant_by_name(name: str):
-    from .train import paper_variants
+    from .train import all_variants
 
-    for v in paper_variants():
+    for v in all_variants():
         if v.name == name:
             return v
-    raise KeyError(f"no paper variant named {name!r}; known: {[v.name for v in paper_variants()]}")
+    raise KeyError(f"no paper variant named {name!r}; known: {[v.name for v in all_variants()]}")
 
 
 def variant_source(scale, variant, source=None):
@@ -505,7 +505,7 @@ def variant_source(scale, variant, source=None):
 def learned_method(scale, name: str, source=None, label: str | None = None, nocs_filter: float | None = None,
                    nocs_maps: Callable | None = None, progress: bool = False) -> Method:
     """A Method of a trained matcher on the scale's features: `PRETRAINED_2D` (stage 1, or the
-    pretrained LightGlue backbone) or a `train.paper_variants()` name (trained on first use via
+    pretrained LightGlue backbone) or a `train.all_variants()` name (trained on first use via
     `train.ensure_variant`), with its 3D signal `source` (default: the one it was trained with)."""
     from . import train
     from .scales import get_scale
@@ -650,7 +650,9 @@ def pr_markdown(rows_by_split: dict[str, list[dict]], reference: str) -> str:
 
 
 # ------------------------------------------------------------------ the learned experiments
-FIG4_SPLITS = {"shoe": ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
+# the rendered-NOCS LFM-3D (train.reference_variants) is the upper bound, beyond the paper
+REFERENCE_3D = "LFM-3D NOCS (shoe, rendered NOCS)"
+FIG4_SPLITS = {"shoe": ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)", REFERENCE_3D),
                "camera": ("SG-Finetuned (camera)", "SG + MDE (camera)", "LFM-3D MDE (camera)")}
 
 
@@ -672,12 +674,12 @@ def fig4_experiment(scale, n_boot: int = 1000, seed: int = 0, progress: bool = F
 
 
 TABLE1_LEARNED = {"shoe": ("SG-Finetuned (shoe)", "SG-Finetuned (generic)", "LFM-3D NOCS (shoe)",
-                           "LFM-3D MDE (generic)"),
+                           "LFM-3D MDE (generic)", REFERENCE_3D),
                   "camera": ("SG-Finetuned (camera)", "SG-Finetuned (generic)", "LFM-3D MDE (camera)",
                              "LFM-3D MDE (generic)"),
                   "unseen": ("SG-Finetuned (generic)", "LFM-3D MDE (generic)")}
 # LFM-3D row -> the finetuned 2D row it is compared with (paired bootstrap)
-LFM3D_REFERENCES = {"LFM-3D NOCS (shoe)": "SG-Finetuned (shoe)", "LFM-3D MDE (camera)": "SG-Finetuned (camera)",
+LFM3D_REFERENCES = {"LFM-3D NOCS (shoe)": "SG-Finetuned (shoe)", REFERENCE_3D: "SG-Finetuned (shoe)", "LFM-3D MDE (camera)": "SG-Finetuned (camera)",
                     "LFM-3D MDE (generic)": "SG-Finetuned (generic)"}
 
 
@@ -860,24 +862,29 @@ NOISE_SIGMAS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
 
 def signal_noise_curve(scale, sigmas: Iterable[float] = NOISE_SIGMAS, n_boot: int = 1000, seed: int = 0,
                        progress: bool = False) -> list[dict]:
-    """LFM-3D (NOCS, shoe) on the shoe test pairs with the oracle NOCS plus Gaussian noise of
-    each std `sigma` (`signals.NoisyOracle`), and with the NOCS network (sigma NaN): one
-    `summarize` row each, plus `sigma` and `nocs_cm`, the source's mean NOCS error (cm) on the
-    shoe test views (the curve's x axis, where the network's NOCS sits on it)."""
+    """On the shoe test pairs: the LFM-3D trained with the rendered NOCS (`REFERENCE_3D`) fed the
+    rendered NOCS plus Gaussian noise of each std `sigma` (`signals.NoisyOracle`), then fed the
+    NOCS network's NOCS, and the LFM-3D trained with the network's NOCS fed the same (sigma NaN
+    for both): one `summarize` row each, plus `sigma` and `nocs_cm`, the source's mean NOCS
+    error (cm) on the shoe test views (the curve's x axis, where the network sits on it)."""
     from . import signals
     from .scales import get_scale
 
     S = get_scale(scale)
     pairs = rendered_test_splits(S)["shoe"]
     views = signals.split_views(S, "test", ["shoe"], S.signals.eval_views, S.seed)
-    sources = [(float(s), f"LFM-3D NOCS (shoe), oracle + noise σ = {s:g}", signals.NoisyOracle("nocs", float(s), seed=seed))
-               for s in sigmas]
-    sources.append((float("nan"), "LFM-3D NOCS (shoe), NOCS network", signals.ensure_nocs_net(S, "shoe", progress)))
-    rows = []
-    for sigma, label, source in sources:
-        m = learned_method(S, "LFM-3D NOCS (shoe)", source=source, label=label, progress=progress)
+    network = signals.ensure_nocs_net(S, "shoe", progress)
+    runs = [(float(s), REFERENCE_3D, f"{REFERENCE_3D}, fed rendered NOCS + noise σ = {s:g}",
+             signals.NoisyOracle("nocs", float(s), seed=seed)) for s in sigmas]
+    runs += [(float("nan"), REFERENCE_3D, f"{REFERENCE_3D}, fed the NOCS network", network),
+             (float("nan"), "LFM-3D NOCS (shoe)", "LFM-3D NOCS (shoe), fed the NOCS network", network)]
+    rows, errors = [], {}
+    for sigma, model, label, source in runs:
+        m = learned_method(S, model, source=source, label=label, progress=progress)
         row = summarize(evaluate(pairs, [m], S.features.max_keypoints), n_boot, seed)[0]
-        row.update(sigma=sigma, nocs_cm=signals.evaluate_source(source, views, "nocs")["nocs_cm"])
+        if id(source) not in errors:
+            errors[id(source)] = signals.evaluate_source(source, views, "nocs")["nocs_cm"]
+        row.update(sigma=sigma, nocs_cm=errors[id(source)])
         rows.append(row)
     return rows
 

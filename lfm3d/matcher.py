@@ -47,6 +47,7 @@ class MatcherConfig:
     keypoint_encoder: tuple[int, ...] = (32, 64, 128, 256)    # SuperGlue's MLP_2D, then D
     sinkhorn_iterations: int = 100        # SuperGlue: 100
     match_threshold: float = 0.2          # SuperGlue: 0.2 (LightGlue's own default is 0.1)
+    signal_gate: bool = False             # 3D term g * LayerNorm(MLP_3D(.)), g zero-initialised (bounded)
 
     def __post_init__(self):
         if self.backbone not in BACKBONES:
@@ -81,10 +82,10 @@ def matcher_config_from_scale(scale, **overrides) -> MatcherConfig:
     s = get_scale(scale)
     m = s.matcher
     if m.backbone == "lightglue":
-        return lightglue_config(layers=m.layers, **overrides)
+        return lightglue_config(layers=m.layers, **{"signal_gate": m.signal_gate, **overrides})
     base = dict(backbone="superglue", descriptor_dim=DESCRIPTOR_DIMS[s.features.extractor], dim=m.dim, layers=m.layers,
                 heads=m.heads, sinkhorn_iterations=m.sinkhorn_iterations,
-                keypoint_encoder=tuple(m.keypoint_encoder))
+                keypoint_encoder=tuple(m.keypoint_encoder), signal_gate=m.signal_gate)
     return MatcherConfig(**{**base, **overrides})
 
 
@@ -147,20 +148,26 @@ class MLP(nn.Sequential):
 
 class SignalEncoder(nn.Module):
     """MLP_3D of Eq. 2 ("raw") or MLP_3D(PE(n)) of Eq. 3 ("pe"), widths [64, 64, 128, 128, D].
-    Its last layer starts at zero, so a 3D model initialized from a 2D one computes the 2D
-    model's output. signal: (B, N, V) -> (B, N, D)."""
+    The term starts at zero, so a 3D model initialized from a 2D one computes the 2D model's
+    output: the MLP's last layer is zero, or with `signal_gate` the per-channel gate g in
+    g * LayerNorm(MLP_3D(.)), which bounds the term by |g| whatever the signal's quality.
+    signal: (B, N, V) -> (B, N, D)."""
 
     def __init__(self, config: MatcherConfig):
         super().__init__()
         self.encoding = config.signal_encoding
         self.frequencies = config.pe_frequencies
         in_dim = config.signal_dim * (1 + 2 * config.pe_frequencies if self.encoding == "pe" else 1)
-        self.mlp = MLP([in_dim, *config.mlp3d_widths, config.dim], zero_last=True)
+        self.mlp = MLP([in_dim, *config.mlp3d_widths, config.dim], zero_last=not config.signal_gate)
+        if config.signal_gate:
+            self.norm = nn.LayerNorm(config.dim, elementwise_affine=False)
+            self.gate = nn.Parameter(torch.zeros(config.dim))
 
     def forward(self, signal: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         if self.encoding == "pe":
             signal = positional_encoding(signal, self.frequencies)
-        return self.mlp(signal, mask)
+        out = self.mlp(signal, mask)
+        return self.gate * self.norm(out) if hasattr(self, "gate") else out
 
 
 # ---------------------------------------------------------------------------------------------

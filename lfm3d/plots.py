@@ -213,11 +213,11 @@ def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "
         x = [r["nocs_cm"] for r in curve]
         y = np.array([r[col] for r in curve])
         err = np.array([[r[col] - r[f"{col}_lo"], r[f"{col}_hi"] - r[col]] for r in curve]).T
-        ax.errorbar(x, y, yerr=np.nan_to_num(err), fmt="o-", ms=4, capsize=2, label="oracle NOCS + noise")
+        ax.errorbar(x, y, yerr=np.nan_to_num(err), fmt="o-", ms=4, capsize=2, label="rendered NOCS + noise")
         for r in curve:
             ax.annotate(f"σ={r['sigma']:g}", (r["nocs_cm"], r[col]), fontsize=6, xytext=(3, 3), textcoords="offset points")
-        for r in est:
-            ax.plot([r["nocs_cm"]], [r[col]], "*", ms=12, color="C3", label="NOCS network")
+        for i, r in enumerate(est):
+            ax.plot([r["nocs_cm"]], [r[col]], "*^"[i % 2], ms=10, color=f"C{3 + i}", label=r["method"])
         ax.set_xlabel("mean NOCS error of the signal (cm)"), ax.set_ylabel(f"{col} (%)")
         ax.legend(fontsize=7)
     return fig

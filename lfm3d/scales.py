@@ -49,6 +49,10 @@ class MatcherScale:
     heads: int = 4
     keypoint_encoder: tuple[int, ...] = (32, 64)   # MLP_2D hidden widths (paper: 32, 64, 128, 256)
     sinkhorn_iterations: int = 20    # paper (SuperGlue): 100
+    # Bound the 3D term (gate * LayerNorm, lfm3d.matcher.SignalEncoder): with our estimated NOCS
+    # or depth the plain Eq. 3 term grew as large as the descriptors and training collapsed (no
+    # match even at 10-120 deg); the paper (Eq. 3) has no gate.
+    signal_gate: bool = True
 
 
 @dataclass(frozen=True)
@@ -57,9 +61,12 @@ class TrainScale:
     stage1_steps: int = 300
     stage2_steps: int = 150
     batch_size: int = 8
-    lr: float = 1e-4                 # stage 2 (finetuning); paper: 8e-5 at batch 56
+    lr: float = 3e-4                 # stage 2 (finetuning); paper: 8e-5 at batch 56
     stage1_lr: float = 1e-3          # homography + stage 1, superglue from scratch
-    signal_lr_factor: float = 1.0    # 3D branch lr / lr (paper: 1; x10 hurt estimated depth on val)
+    # 3D branch lr / lr (paper: 1). On held-out 90-120 deg training pairs (shoe, rendered NOCS,
+    # 150 steps) recall was 0.03 at x1, 0.14 at x10 and 0.54 at x30 with the gate.
+    signal_lr_factor: float = 30.0
+    grad_clip: float = 1.0           # gradient global-norm clipping (paper: none)
     stage2_trainable: str = "all"    # "all" | "3d_top" (3D branch + top layers only)
     top_layers: int = 1              # layer pairs trained with "3d_top"
     val_every: int = 100
@@ -116,9 +123,9 @@ SCALES: dict[str, Scale] = {
                        homography_pairs=100_000),
         features=FeatureScale(max_keypoints=1024, extractor="superpoint"),
         matcher=MatcherScale(backbone="superglue", dim=256, layers=9, heads=4,
-                             keypoint_encoder=(32, 64, 128, 256), sinkhorn_iterations=100),
+                             keypoint_encoder=(32, 64, 128, 256), sinkhorn_iterations=100, signal_gate=False),
         train=TrainScale(homography_steps=900_000, stage1_steps=900_000, stage2_steps=750_000,
-                         batch_size=56, lr=8e-5, stage1_lr=1e-4, signal_lr_factor=1.0, val_every=5000,
+                         batch_size=56, lr=8e-5, stage1_lr=1e-4, signal_lr_factor=1.0, grad_clip=0.0, val_every=5000,
                          max_keypoints=1024),
         signals=SignalScale(nocs_width=104, depth_width=64, train_views=163_500, steps=300_000,
                             batch_size=96, image_size=256, mults=(1, 2, 3, 4), blocks=2, heads=4,

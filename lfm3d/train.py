@@ -51,6 +51,7 @@ class TrainConfig:
     trainable: str = "all"          # "all" | "3d_top": the 3D branch + the top layers only
     top_layers: int = 1             # layer pairs trained with "3d_top" (plus the assignment head)
     signal_lr_factor: float = 1.0   # the 3D branch's lr relative to `lr` (the paper: 1)
+    grad_clip: float = 0.0          # clip the gradient's global norm to this (0: no clipping)
     val_every: int = 100
     checkpoint_every: int = 100
     seed: int = 0
@@ -71,7 +72,7 @@ def train_config_from_scale(scale, stage: str, **overrides) -> TrainConfig:
     if stage not in steps:
         raise ValueError(f"stage must be one of {sorted(steps)}, got {stage!r}")
     base = dict(steps=steps[stage], batch_size=t.batch_size, lr=t.lr if stage == "stage2" else t.stage1_lr,
-                signal_lr_factor=t.signal_lr_factor,
+                signal_lr_factor=t.signal_lr_factor, grad_clip=t.grad_clip,
                 trainable=t.stage2_trainable if stage == "stage2" else "all", top_layers=t.top_layers,
                 val_every=t.val_every, checkpoint_every=t.val_every, seed=get_scale(scale).seed)
     return TrainConfig(**{**base, **overrides})
@@ -504,6 +505,8 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
             raise FloatingPointError(f"non-finite loss {float(loss)} at step {step} (pairs {picked.tolist()})")
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         optimizer.step()
         history["train"].append({"step": step, "loss": float(loss.detach()), "lr": optimizer.param_groups[0]["lr"]})
         scheduler.step()
@@ -565,6 +568,17 @@ def paper_variants(nocs_class: str = "shoe", depth_class: str = "camera") -> tup
             Variant(f"SG + MDE ({depth_class})", "raw", "inverse_depth", depth_class),
             Variant(f"LFM-3D MDE ({depth_class})", "pe", "inverse_depth", depth_class),
             Variant("LFM-3D MDE (generic)", "pe", "inverse_depth", None))
+
+
+def reference_variants(nocs_class: str = "shoe") -> tuple[Variant, ...]:
+    """Beyond the paper: LFM-3D trained and evaluated with the rendered (exact) NOCS, the upper
+    bound of what the 3D input can add, and the model of the signal-noise curve."""
+    return (Variant(f"LFM-3D NOCS ({nocs_class}, rendered NOCS)", "pe", "nocs", nocs_class, source="oracle_nocs"),)
+
+
+def all_variants() -> tuple[Variant, ...]:
+    """Every stage-2 model `make figures` trains: `paper_variants()` + `reference_variants()`."""
+    return paper_variants() + reference_variants()
 
 
 def category_features(scale, split: str, category: str, progress: bool = True) -> list[dict]:

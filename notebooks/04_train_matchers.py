@@ -33,7 +33,7 @@ from lfm3d import io, plots, train
 
 stage1 = train.ensure_stage1(S)
 print("stage 1:", stage1 or f"pretrained {S.matcher.backbone} weights (no stage-1 training)")
-checkpoints = {v.name: train.ensure_variant(S, v) for v in train.paper_variants()}
+checkpoints = {v.name: train.ensure_variant(S, v) for v in train.all_variants()}
 for name, path in checkpoints.items():
     print(f"{name:28s} {path.relative_to(path.parents[2])}")
 

@@ -120,7 +120,7 @@ def test_keypoint_counts_keep_the_paper_ratio():
 def test_every_learned_row_names_a_paper_variant_and_a_paper_row():
     from lfm3d import paper, train
 
-    names = {v.name for v in train.paper_variants()}
+    names = {v.name for v in train.all_variants()}
     for table in (evaluate.TABLE1_LEARNED, evaluate.FIG4_SPLITS):
         assert {n for ns in table.values() for n in ns} <= names
     assert set(evaluate.LEARNED_PAPER_ROWS.values()) <= set(paper.TABLE1)

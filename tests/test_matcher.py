@@ -173,10 +173,10 @@ def test_batchnorm_statistics_ignore_padding():
 
 # --- the 3D branch starts at zero ------------------------------------------------------------
 
-@pytest.mark.parametrize("encoding", ["raw", "pe"])
-def test_zero_initialized_3d_branch_reproduces_the_2d_model(encoding):
+@pytest.mark.parametrize("encoding,gate", [("raw", False), ("pe", False), ("pe", True)])
+def test_zero_initialized_3d_branch_reproduces_the_2d_model(encoding, gate):
     model2d = superglue()
-    model3d = Matcher(MatcherConfig(**SMALL, signal_encoding=encoding)).eval()
+    model3d = Matcher(MatcherConfig(**SMALL, signal_encoding=encoding, signal_gate=gate)).eval()
     load_matcher_state(model3d, model2d.state_dict(), allow_2d_into_3d=True)
     b = batch(2)
     with torch.no_grad():
@@ -186,6 +186,18 @@ def test_zero_initialized_3d_branch_reproduces_the_2d_model(encoding):
     b["signal0"] = b["signal0"] * 0 + 0.5       # the signal itself is ignored at zero init
     with torch.no_grad():
         assert torch.equal(model3d(b)["log_assignment"], out2d["log_assignment"])
+
+
+def test_gated_3d_term_is_bounded_by_its_gate_whatever_the_signal():
+    model = Matcher(MatcherConfig(**SMALL, signal_encoding="pe", signal_gate=True)).eval()
+    with torch.no_grad():
+        model.signal_encoder.gate.fill_(0.25)
+        for scale in (0.1, 1.0, 1e3):                   # small to huge MLP outputs
+            model.signal_encoder.mlp[-1].weight.normal_(0, scale)
+            term = model.signal_encoder(torch.rand(2, 40, 3))
+            # LayerNorm without affine: each keypoint's vector has zero mean, unit variance
+            norm, bound = term.norm(dim=-1), 0.25 * SMALL["dim"] ** 0.5
+            assert (norm <= bound * (1 + 1e-5)).all() and torch.allclose(norm, torch.full_like(norm, bound), rtol=0.01)
 
 
 def test_lightglue_backbone_reproduces_kornia_lightglue():
