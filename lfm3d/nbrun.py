@@ -125,6 +125,10 @@ def main(argv: list[str] | None = None) -> int:
         execute(py, args.scale, args.output_dir, args.seed, timeout=args.timeout)
         print(f"[nbrun] {py.name} done in {time.perf_counter() - t:.0f} s", flush=True)
     print(f"[nbrun] {len(notebooks)} notebooks in {time.perf_counter() - total:.0f} s")
+    if (Path(args.output_dir) / "results.json").exists():
+        from .report import results_header, write_results_markdown
+
+        print("[nbrun] wrote", write_results_markdown(args.output_dir, results_header(args.scale, args.seed)))
     return 0
 
 

@@ -13,8 +13,9 @@
 # # 08 · Qualitative matches — paper Figs. 1 and 5
 #
 # Matches on held-out 90–120° pairs for the pretrained 2D matcher, the 2D finetuned one and
-# LFM-3D: green where the match agrees with the ground truth (reprojection within the
-# threshold of `lfm3d.groundtruth`), red where not. Then LFM-3D's failure cases (its largest
+# LFM-3D (on shoes also the LFM-3D trained and fed with the rendered NOCS): green where the
+# match agrees with the ground truth (reprojection within the threshold of
+# `lfm3d.groundtruth`), red where not. Then LFM-3D's failure cases (its largest
 # rotation errors) and a temple photograph pair (no ground truth: random colours).
 
 # %% tags=["parameters"]
@@ -31,7 +32,7 @@ assert S.name == scale
 from lfm3d import evaluate, plots
 
 splits = evaluate.rendered_test_splits(S)
-shoe_models = (evaluate.PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)")
+shoe_models = (evaluate.PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", evaluate.REFERENCE_3D)
 camera_models = (evaluate.PRETRAINED_2D, "SG-Finetuned (camera)", "LFM-3D MDE (camera)")
 for split, models in (("shoe", shoe_models), ("camera", camera_models)):
     pair = splits[split][0]

@@ -1,7 +1,9 @@
 import json
+from dataclasses import asdict
 
 import pytest
 
+from lfm3d import report
 from lfm3d.report import Record, markdown_table, update_results
 
 
@@ -28,3 +30,44 @@ def test_markdown_table_puts_paper_beside_ours():
     lines = text.splitlines()
     assert lines[2] == "| ours | 30.0 [29.0, 31.0] |"
     assert lines[3] == "| *paper: Theirs* | *40.2* |"
+
+
+def as_json(table, row, split, metric, value, lo, hi):
+    return asdict(Record(table, row, split, metric, value, lo, hi, "smoke", 0))
+
+
+def test_verdicts_follow_the_interval():
+    assert report.verdict(0.5, 3.0) == report.SIGNIFICANT
+    assert report.verdict(-3.0, -0.1) == report.REVERSED
+    assert report.verdict(-1.0, 2.0) == report.UNRESOLVED
+    assert report.verdict(None, None) == report.MISSING
+
+
+def test_claims_read_paired_differences_and_separated_intervals():
+    records = [as_json("table1", "LFM-3D NOCS (shoe)", "shoe", "acc@15", 30.0, 20.0, 40.0),
+               as_json("table1", "SG-Finetuned (shoe)", "shoe", "acc@15", 10.0, 5.0, 15.0),
+               as_json("table1", "LFM-3D NOCS (shoe)", "shoe", "acc@15 - SG-Finetuned (shoe)", 20.0, 8.0, 31.0),
+               as_json("table1", "2D matcher (pretrained)", "shoe", "acc@15", 12.0, 6.0, 18.0),
+               as_json("fig4", "LFM-3D MDE (camera)", "camera", "recall_gain", -4.0, -6.0, -1.0)]
+    found = {c: (e, v) for c, e, v in report.claims(records)}
+    shoe = found["Table 1: LFM-3D NOCS (shoe) beats SG-Finetuned (shoe) on shoe 90–120° pairs (Acc@15)"]
+    assert shoe == ("Acc@15 30.0 [20.0, 40.0] vs 10.0 [5.0, 15.0]; paired difference 20.0 [8.0, 31.0]",
+                    report.SIGNIFICANT)
+    assert found["Fig. 4: LFM-3D raises the match recall over the finetuned 2D model (camera)"][1] == report.REVERSED
+    # finetuned 10 [5, 15] vs pretrained 12 [6, 18]: overlapping intervals are not a result
+    assert found["Table 1: finetuning on object renders beats the pretrained 2D matcher (shoe)"][1].startswith(
+        "not resolved")
+    assert found["Table 1: LFM-3D MDE (camera) beats SG-Finetuned (camera) on camera 90–120° pairs (Acc@15)"][1] \
+        == report.MISSING
+
+
+def test_results_markdown_puts_every_table_beside_the_paper(tmp_path):
+    records = [as_json("table1", "SIFT + MNN", s, "acc@15", 1.0, 0.0, 2.0) for s in ("unseen", "shoe")]
+    records.append(as_json("table4", "LFM-3D (512)", "shoe", "acc@5", 3.0, 1.0, 5.0))
+    report.write_json(tmp_path / "results.json", records)
+    text = report.write_results_markdown(tmp_path, "# header").read_text()
+    assert text.startswith("# header\n")
+    table1 = text[text.index("## Table 1"):]
+    assert "| method | shoe acc@5 | shoe acc@10 | shoe acc@15 | unseen acc@5 |" in table1   # shoe first
+    assert "| *paper: SIFT + MNN* | *4.0* | *7.8* | *11.8* | *4.8* | *9.2* | *12.9* |" in table1
+    assert "| *paper: SP (1024) + LFM-3D* | *14.3* | *29.3* | *40.2* |" in text      # 512 -> the paper's 1024
