@@ -789,10 +789,11 @@ def difference_records(diffs: dict[str, list[dict]], table: str, scale: str, see
 
 
 def keypoint_counts(scale, ratios: tuple[int, ...] = (1, 2, 4)) -> tuple[int, ...]:
-    """Table 4's keypoint counts: the scale's evaluation count times the paper's 1:2:4."""
+    """Table 4's keypoint counts: the training count times the paper's 1:2:4 (it trains with
+    1024 and tests 1024/2048/4096)."""
     from .scales import get_scale
 
-    return tuple(r * get_scale(scale).features.max_keypoints for r in ratios)
+    return tuple(r * get_scale(scale).train.max_keypoints for r in ratios)
 
 
 def keypoint_table(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000, progress: bool = False) -> dict:

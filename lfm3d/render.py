@@ -74,7 +74,10 @@ class CameraDistribution:
     size and aspect ratio, crop; object extent kept about constant)."""
 
     distance: tuple[float, float] = (0.5, 1.2)      # metres from the object centre
-    fill: tuple[float, float] = (0.6, 0.9)          # bounding-sphere diameter / shorter side
+    # bounding-sphere diameter / shorter side. Above 1 an elongated object may lose its tips at
+    # the border; at (0.6, 0.9) a shoe covered 8% of the image and 90-120 deg pairs had a median
+    # of 7 ground-truth ALIKED matches, too few for a relative pose (14 at (1.0, 1.4)).
+    fill: tuple[float, float] = (1.0, 1.4)
     aspect: tuple[float, float] = (0.75, 4 / 3)     # width / height (log-uniform)
     principal_shift: float = 0.08                   # max principal-point offset / image side
     roll_deg: float = 25.0                          # in-plane roll, uniform in +-roll_deg
@@ -110,7 +113,7 @@ def sample_camera(rng: np.random.Generator, image_size: int, radius: float,
 
     direction (3,): unit vector from the centre to the camera (random in `dist.elevation_deg`
     when None). The focal length is chosen so the bounding sphere spans `fill` of the shorter
-    image side at the drawn distance (so the object stays in view); the principal point is
+    image side at the drawn distance (the object stays about centred and of similar size); the principal point is
     moved off centre (a crop) and the camera rolled about its optical axis. The optical axis
     passes through `centre`, so the angle between two cameras' optical axes is the angle
     between their directions."""

@@ -108,7 +108,7 @@ def test_memoized_matcher_calls_once_per_pair():
 def test_keypoint_counts_keep_the_paper_ratio():
     from lfm3d.scales import get_scale
 
-    n = get_scale("smoke").features.max_keypoints
+    n = get_scale("smoke").train.max_keypoints
     assert evaluate.keypoint_counts("smoke") == (n, 2 * n, 4 * n)
     rows = evaluate.table4_paper_rows("smoke")
     assert rows[f"LFM-3D ({4 * n})"] == "SP (4096) + LFM-3D" and rows[f"SG-Finetuned ({n})"] == "SP (1024) + SG"

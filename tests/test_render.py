@@ -157,7 +157,7 @@ def test_sample_camera_ranges_and_object_in_view():
         assert np.allclose(uv[0], cam.K[:2, 2])  # the optical axis passes through the centre
         shift = np.abs(cam.K[:2, 2] - [(cam.width - 1) / 2, (cam.height - 1) / 2]) / [cam.width, cam.height]
         assert np.all(shift <= dist.principal_shift + 1e-9)
-        # the bounding sphere's image radius is fill/2 of the shorter side: inside the frame
+        # the bounding sphere's image radius is fill/2 of the shorter side
         r_img = cam.K[0, 0] * radius / np.sqrt(d * d - radius * radius)
         fill = 2 * r_img / min(cam.width, cam.height)
         assert dist.fill[0] - 1e-9 <= fill <= dist.fill[1] + 1e-9
