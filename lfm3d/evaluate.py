@@ -278,11 +278,14 @@ def signal_noise_markdown(rows: list[dict], baseline: dict) -> str:
 
 
 def signal_noise_records(rows: list[dict], scale: str, seed: int) -> list:
-    """Acc@N records (table "signal_noise") of the `signal_noise_curve` rows."""
+    """Acc@N, match precision and recall records (table "signal_noise") of the
+    `signal_noise_curve` rows, and each source's NOCS error (metric "nocs_cm", no interval)."""
     from .report import Record
 
-    return [Record("signal_noise", r["method"], "shoe", col.lower(), float(r[col]), float(r[f"{col}_lo"]),
-                   float(r[f"{col}_hi"]), scale, seed) for r in rows for col in ACC_COLUMNS]
+    out = [Record("signal_noise", r["method"], "shoe", col.lower(), float(r[col]), float(r[f"{col}_lo"]),
+                  float(r[f"{col}_hi"]), scale, seed) for r in rows for col in ACC_COLUMNS + ("precision", "recall")]
+    return out + [Record("signal_noise", r["method"], "shoe", "nocs_cm", float(r["nocs_cm"]), None, None, scale, seed)
+                  for r in rows if np.isfinite(r["nocs_cm"])]
 
 
 def format_cell(row: dict, col: str) -> str:

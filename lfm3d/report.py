@@ -83,6 +83,7 @@ SIGNIFICANT = "holds here"
 REVERSED = "reversed here"
 UNRESOLVED = "not resolved here (the interval contains 0)"
 MISSING = "not measured"
+FLOOR = "not measurable here (both at 0)"
 
 
 def verdict(low: float | None, high: float | None) -> str:
@@ -101,10 +102,16 @@ def _cell(r: dict | None) -> str:
     return "–" if r is None else _fmt(r["value"], r["ci_low"], r["ci_high"])
 
 
+def _both_zero(a: dict | None, b: dict | None) -> bool:
+    return a is not None and b is not None and a["ci_high"] == 0 and b["ci_high"] == 0
+
+
 def _separated(a: dict | None, b: dict | None) -> str:
     """Two unpaired estimates: a above b when their intervals do not overlap."""
     if a is None or b is None:
         return MISSING
+    if _both_zero(a, b):
+        return FLOOR
     if a["ci_low"] > b["ci_high"]:
         return SIGNIFICANT
     if a["ci_high"] < b["ci_low"]:
@@ -125,13 +132,19 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
     for lfm, ref in LFM3D_REFERENCES.items():
         split = splits[lfm]
         d = _find(records, "table1", lfm, split, f"acc@15 - {ref}")
-        ours = f"Acc@15 {_cell(_find(records, 'table1', lfm, split, 'acc@15'))} vs " \
-               f"{_cell(_find(records, 'table1', ref, split, 'acc@15'))}; paired difference {_cell(d)}"
+        a, b = (_find(records, "table1", n, split, "acc@15") for n in (lfm, ref))
+        ours = f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}"
         what = ("beyond the paper: LFM-3D with the rendered (exact) NOCS beats" if lfm == REFERENCE_3D
                 else f"Table 1: {lfm} beats") + f" {ref} on {split} 90–120° pairs (Acc@15)"
-        out.append((what, ours, verdict(d and d["ci_low"], d and d["ci_high"])))
+        out.append((what, ours, FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"])))
     for split, lfm, raw in (("shoe", "LFM-3D NOCS (shoe)", "SG + NOCS (shoe)"),
-                            ("camera", "LFM-3D MDE (camera)", "SG + MDE (camera)")):
+                            ("camera", "LFM-3D MDE (camera)", "SG + MDE (camera)"),
+                            ("shoe", REFERENCE_3D, None)):
+        if raw is None:     # beyond the paper: the upper bound's recall gain only
+            gain = _find(records, "fig4", lfm, split, "recall_gain")
+            out.append(("beyond the paper: LFM-3D with the rendered NOCS raises the match recall (shoe, Fig. 4)",
+                        f"max-recall gain {_cell(gain)} points", verdict(gain and gain["ci_low"], gain and gain["ci_high"])))
+            continue
         gain = _find(records, "fig4", lfm, split, "recall_gain")
         prec = _find(records, "fig4", lfm, split, "precision_gain@baseline_max_recall")
         paper_txt = (f" (paper: +{paper.FIG4['shoe']['recall_gain_over_finetuned']} recall, "
@@ -148,6 +161,18 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
         a, b = (_find(records, "table1", n, split, "acc@15") for n in (ft, PRETRAINED_2D))
         out.append((f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
                     f"Acc@15 {_cell(a)} vs {_cell(b)}", _separated(a, b)))
+    noisy = [r for r in records if r["table"] == "signal_noise" and r["metric"] == "precision"
+             and r["row"].startswith(f"{REFERENCE_3D}, fed rendered NOCS")]
+    net = _find(records, "signal_noise", f"{REFERENCE_3D}, fed the NOCS network", "shoe", "precision")
+    if noisy and net:
+        def cm(row):
+            r = _find(records, "signal_noise", row, "shoe", "nocs_cm")
+            return f"{r['value']:.1f} cm" if r else "?"
+        curve = ", ".join(f"{cm(r['row'])}: {r['value']:.1f}" for r in noisy)
+        out.append(("beyond the paper: LFM-3D's gain needs an accurate NOCS (match precision of the rendered-NOCS "
+                    "model as its input's NOCS error grows)",
+                    f"precision by input error {curve}; with the NOCS network ({cm(net['row'])}): {_cell(net)}",
+                    _separated(noisy[0], net)))
     sift = [_find(records, "table1", "SIFT + MNN", s, "acc@15") for s in ("shoe", "camera", "unseen")]
     if all(sift):
         low = all(r["value"] < 15 for r in sift)

@@ -156,6 +156,9 @@ def test_signal_noise_table_and_records_from_hand_built_rows():
     lines = evaluate.signal_noise_markdown([row], base).splitlines()
     assert lines[2] == "| oracle σ=0.05 | 0.05 | 1.50 | 20.0 [10.0, 30.0] | 20.0 [10.0, 30.0] |"
     assert lines[3].startswith("| 2D | nan | nan |")
+    for col in ("recall",):
+        row.update({col: 20.0, f"{col}_lo": 10.0, f"{col}_hi": 30.0})
     records = evaluate.signal_noise_records([row], "smoke", 0)
-    assert [r.metric for r in records] == [c.lower() for c in evaluate.ACC_COLUMNS]
-    assert all((r.value, r.ci_low, r.ci_high) == (20.0, 10.0, 30.0) for r in records)
+    assert [r.metric for r in records] == [c.lower() for c in evaluate.ACC_COLUMNS] + ["precision", "recall", "nocs_cm"]
+    assert all((r.value, r.ci_low, r.ci_high) == (20.0, 10.0, 30.0) for r in records[:-1])
+    assert (records[-1].value, records[-1].ci_low) == (1.5, None)

@@ -49,6 +49,11 @@ def test_claims_read_paired_differences_and_separated_intervals():
                as_json("table1", "LFM-3D NOCS (shoe)", "shoe", "acc@15 - SG-Finetuned (shoe)", 20.0, 8.0, 31.0),
                as_json("table1", "2D matcher (pretrained)", "shoe", "acc@15", 12.0, 6.0, 18.0),
                as_json("fig4", "LFM-3D MDE (camera)", "camera", "recall_gain", -4.0, -6.0, -1.0)]
+    ref = "LFM-3D NOCS (shoe, rendered NOCS)"
+    records += [as_json("signal_noise", f"{ref}, fed rendered NOCS + noise σ = 0", "shoe", "precision", 40.0, 33.0, 46.0),
+                as_json("signal_noise", f"{ref}, fed rendered NOCS + noise σ = 0", "shoe", "nocs_cm", 0.0, None, None),
+                as_json("signal_noise", f"{ref}, fed the NOCS network", "shoe", "precision", 1.0, 0.5, 2.0),
+                as_json("signal_noise", f"{ref}, fed the NOCS network", "shoe", "nocs_cm", 5.7, None, None)]
     found = {c: (e, v) for c, e, v in report.claims(records)}
     shoe = found["Table 1: LFM-3D NOCS (shoe) beats SG-Finetuned (shoe) on shoe 90–120° pairs (Acc@15)"]
     assert shoe == ("Acc@15 30.0 [20.0, 40.0] vs 10.0 [5.0, 15.0]; paired difference 20.0 [8.0, 31.0]",
@@ -57,6 +62,9 @@ def test_claims_read_paired_differences_and_separated_intervals():
     # finetuned 10 [5, 15] vs pretrained 12 [6, 18]: overlapping intervals are not a result
     assert found["Table 1: finetuning on object renders beats the pretrained 2D matcher (shoe)"][1].startswith(
         "not resolved")
+    noise = next(v for c, v in found.items() if c.startswith("beyond the paper: LFM-3D's gain needs"))
+    assert noise == ("precision by input error 0.0 cm: 40.0; with the NOCS network (5.7 cm): 1.0 [0.5, 2.0]",
+                     report.SIGNIFICANT)
     assert found["Table 1: LFM-3D MDE (camera) beats SG-Finetuned (camera) on camera 90–120° pairs (Acc@15)"][1] \
         == report.MISSING
 
