@@ -14,7 +14,8 @@
 #
 # Pooled precision and recall of the matches on rendered held-out 90–120° test pairs while the
 # confidence threshold sweeps [0, 1]: shoes with NOCS, cameras with inverse depth; the
-# pretrained 2D matcher, the 2D finetuned one, + 3D without positional encoding, and LFM-3D.
+# pretrained 2D matcher, the 2D finetuned one, + 3D without positional encoding, and LFM-3D;
+# on shoes also the LFM-3D trained and tested with the rendered NOCS (the upper bound).
 # The paper's two numbers (recall gain over the finetuned 2D model; precision at the finetuned
 # model's maximum recall) with 95% bootstrap intervals over pairs.
 

@@ -12,11 +12,12 @@
 # %% [markdown]
 # # 09 · How good must the 3D signal be? — LFM-3D against NOCS noise (beyond the paper)
 #
-# LFM-3D (NOCS, shoe) evaluated on the rendered 90–120° shoe test pairs with the rendered NOCS
-# plus Gaussian noise of growing std (`signals.NoisyOracle`), without retraining; the x axis is
-# the signal's mean NOCS error in cm on the shoe test views, and the trained NOCS network of
-# `02_nocs` (what the model was trained with) is marked on the same axis. The finetuned 2D
-# matcher (no signal) is the level LFM-3D must beat.
+# The LFM-3D trained with the rendered NOCS (shoe) evaluated on the rendered 90–120° shoe test
+# pairs with the rendered NOCS plus Gaussian noise of growing std (`signals.NoisyOracle`),
+# without retraining; the x axis is the input's mean NOCS error in cm on the shoe test views.
+# Marked on the same axis: that model fed the NOCS network of `02_nocs`, and the LFM-3D trained
+# with the network's NOCS (the paper's recipe) fed the same. The finetuned 2D matcher (no
+# signal) is the level LFM-3D must beat.
 
 # %% tags=["parameters"]
 scale = "small"
