@@ -279,11 +279,13 @@ def signal_noise_markdown(rows: list[dict], baseline: dict) -> str:
 
 def signal_noise_records(rows: list[dict], scale: str, seed: int) -> list:
     """Acc@N, match precision and recall records (table "signal_noise") of the
-    `signal_noise_curve` rows, and each source's NOCS error (metric "nocs_cm", no interval)."""
+    `signal_noise_curve` rows, and each source's NOCS error (metric "nocs_cm", no interval).
+    Precision is left out where undefined (no match predicted on any pair)."""
     from .report import Record
 
-    out = [Record("signal_noise", r["method"], "shoe", col.lower(), float(r[col]), float(r[f"{col}_lo"]),
-                  float(r[f"{col}_hi"]), scale, seed) for r in rows for col in ACC_COLUMNS + ("precision", "recall")]
+    out = [Record("signal_noise", r["method"], "shoe", col.lower(), float(r[col]), _finite(r[f"{col}_lo"]),
+                  _finite(r[f"{col}_hi"]), scale, seed)
+           for r in rows for col in ACC_COLUMNS + ("precision", "recall") if _finite(r[col]) is not None]
     return out + [Record("signal_noise", r["method"], "shoe", "nocs_cm", float(r["nocs_cm"]), None, None, scale, seed)
                   for r in rows if np.isfinite(r["nocs_cm"])]
 
@@ -708,19 +710,6 @@ def differences_markdown(diffs: dict[str, list[dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def unseen_by_category(scale) -> dict[str, list[dict]]:
-    """Rendered 90-120 deg test pairs of each unseen category (paper Table 3), capped per
-    category at the scale's `features.eval_pairs_per_split`."""
-    from .data import ensure_pairs
-    from .scales import get_scale
-    from .shapes import UNSEEN_CATEGORIES
-
-    cap = get_scale(scale).features.eval_pairs_per_split or None
-    unseen = ensure_pairs(scale, "test", UNSEEN_CATEGORIES, progress=False)
-    pairs = [unseen[i] for i in range(len(unseen))]
-    return {c: [p for p in pairs if p["category"] == c][:cap] for c in UNSEEN_CATEGORIES}
-
-
 def learned_tables(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000, progress: bool = False) -> dict:
     """Table 1's learned rows (`table1_learned.*`), Table 2 (`table2.*`: the shoe finetuned 2D
     matcher's matches filtered by the shoe NOCS network's NOCS at each distance d, beside
@@ -728,6 +717,7 @@ def learned_tables(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000
     (`table1_temple_learned.*`), Markdown + CSV in out_dir. Returns {"table1", "table2",
     "table3", "temple": summaries per split, "differences": split -> LFM-3D minus 2D}."""
     from .scales import get_scale
+    from .shapes import UNSEEN_CATEGORIES
     from .signals import ensure_nocs_net
 
     S = get_scale(scale)
@@ -762,10 +752,11 @@ def learned_tables(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000
     out["table2"] = write_results({"shoe": t2}, out_dir, "table2", "Table 2: NOCS filtering of the finetuned 2D "
                                   "matcher (shoe)", reference=finetuned.name, n_boot=n_boot, seed=seed,
                                   notes=note + " NOCS from the shoe NOCS network.")
-    # Table 3: per unseen class
-    t3 = {c: evaluate(pairs, [method(PRETRAINED_2D), method("SG-Finetuned (generic)"), method("LFM-3D MDE (generic)")],
-                      S.features.max_keypoints, progress=progress)
-          for c, pairs in unseen_by_category(S).items() if pairs}
+    # Table 3: Table 1's unseen records of its three generic rows, per category
+    t3_rows = (PRETRAINED_2D, "SG-Finetuned (generic)", "LFM-3D MDE (generic)")
+    t3 = {c: [r for r in records["unseen"] if r["method"] in t3_rows and splits["unseen"][r["pair"]]["category"] == c]
+          for c in UNSEEN_CATEGORIES}
+    t3 = {c: rs for c, rs in t3.items() if rs}
     out["table3"] = write_results(t3, out_dir, "table3", "Table 3: per unseen category", reference="SG-Finetuned (generic)",
                                   n_boot=n_boot, seed=seed, notes=note)
     # temple photographs: the generic models (no class of the temple was seen)
@@ -852,13 +843,14 @@ def qualitative_matches(scale, pair: dict, names: Iterable[str], max_keypoints: 
 def failure_pairs(scale, name: str = "LFM-3D NOCS (shoe)", split: str = "shoe", count: int = 2,
                   progress: bool = False) -> list[int]:
     """Indices (into `rendered_test_splits(scale)[split]`) of the `count` pairs with the largest
-    rotation error of `name` (the failure cases of Fig. 5)."""
+    rotation error of `name` (the failure cases of Fig. 5); among equal errors (failures all count
+    180 deg) those with the most ground-truth matches: matchable, yet failed."""
     from .scales import get_scale
 
     S = get_scale(scale)
     recs = evaluate(rendered_test_splits(S)[split], [learned_method(S, name, progress=progress)],
                     S.features.max_keypoints)
-    return [r["pair"] for r in sorted(recs, key=lambda r: -r["rot_err"])[:count]]
+    return [r["pair"] for r in sorted(recs, key=lambda r: (-r["rot_err"], -r["gt"]))[:count]]
 
 
 NOISE_SIGMAS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
@@ -882,13 +874,13 @@ def signal_noise_curve(scale, sigmas: Iterable[float] = NOISE_SIGMAS, n_boot: in
              signals.NoisyOracle("nocs", float(s), seed=seed)) for s in sigmas]
     runs += [(float("nan"), REFERENCE_3D, f"{REFERENCE_3D}, fed the NOCS network", network),
              (float("nan"), "LFM-3D NOCS (shoe)", "LFM-3D NOCS (shoe), fed the NOCS network", network)]
-    rows, errors = [], {}
-    for sigma, model, label, source in runs:
-        m = learned_method(S, model, source=source, label=label, progress=progress)
-        row = summarize(evaluate(pairs, [m], S.features.max_keypoints), n_boot, seed)[0]
+    methods = [learned_method(S, model, source=source, label=label, progress=progress)
+               for _, model, label, source in runs]
+    rows = summarize(evaluate(pairs, methods, S.features.max_keypoints), n_boot, seed)  # features once
+    errors = {}
+    for row, (sigma, _, _, source) in zip(rows, runs):
         if id(source) not in errors:
             errors[id(source)] = signals.evaluate_source(source, views, "nocs")["nocs_cm"]
         row.update(sigma=sigma, nocs_cm=errors[id(source)])
-        rows.append(row)
     return rows
 
