@@ -106,8 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="", help="comma-separated notebook names or NN prefixes")
     ap.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
     ap.add_argument("--pair", action="store_true", help="only rewrite each .ipynb from its .py")
+    ap.add_argument("--results", action="store_true", help="only rewrite RESULTS.md from results.json")
     args = ap.parse_args(argv)
     get_scale(args.scale)
+    if args.results:
+        return write_results(args)
     notebooks = discover()
     if args.pair:
         for py in notebooks:
@@ -125,10 +128,16 @@ def main(argv: list[str] | None = None) -> int:
         execute(py, args.scale, args.output_dir, args.seed, timeout=args.timeout)
         print(f"[nbrun] {py.name} done in {time.perf_counter() - t:.0f} s", flush=True)
     print(f"[nbrun] {len(notebooks)} notebooks in {time.perf_counter() - total:.0f} s")
-    if (Path(args.output_dir) / "results.json").exists():
-        from .report import results_header, write_results_markdown
+    return write_results(args) if (Path(args.output_dir) / "results.json").exists() else 0
 
-        print("[nbrun] wrote", write_results_markdown(args.output_dir, results_header(args.scale, args.seed)))
+
+def write_results(args) -> int:
+    """RESULTS.md in the output folder from its results.json (lfm3d.report)."""
+    from .report import results_header, write_results_markdown
+
+    if not (Path(args.output_dir) / "results.json").exists():
+        raise SystemExit(f"no results.json in {args.output_dir}: run the notebooks first")
+    print("[nbrun] wrote", write_results_markdown(args.output_dir, results_header(args.scale, args.seed)))
     return 0
 
 

@@ -48,17 +48,27 @@ def update_results(path: str | Path, records: list[Record]) -> list[dict]:
     return merged
 
 
-def _fmt(value: float | None, lo: float | None = None, hi: float | None = None) -> str:
+def _fmt(value: float | None, lo: float | None = None, hi: float | None = None, digits: int = 1) -> str:
     if value is None:
         return "–"
-    text = f"{value:.1f}"
-    return text + (f" [{lo:.1f}, {hi:.1f}]" if lo is not None and hi is not None else "")
+    text = f"{value:.{digits}f}"
+    return text + (f" [{lo:.{digits}f}, {hi:.{digits}f}]" if lo is not None and hi is not None else "")
+
+
+def metric_order(metric: str) -> tuple:
+    """Sort key: acc@N by N, then auc@N by N, then every other metric."""
+    kind, _, n = metric.partition("@")
+    rank = {"acc": 0, "auc": 1}.get(kind, 2)
+    try:
+        return rank, float(n) if rank < 2 else 0.0, ""
+    except ValueError:
+        return rank, 0.0, metric
 
 
 def markdown_table(records: list[Record], metrics: tuple[str, ...], splits: tuple[str, ...],
-                   paper: dict | None = None, paper_rows: dict[str, str] | None = None) -> str:
-    """Rows x (split, metric) with 95% intervals; with `paper` (row -> split -> metric -> value)
-    and `paper_rows` (our row -> the paper's row name) a 'paper' line follows each row."""
+                   paper: dict | None = None, paper_rows: dict[str, str] | None = None, digits: int = 1) -> str:
+    """Rows x (split, metric) with 95% intervals (`digits` decimals); with `paper` (row -> split ->
+    metric -> value) and `paper_rows` (our row -> the paper's row name) a 'paper' line follows each row."""
     by_key = {(r.row, r.split, r.metric): r for r in records}
     rows = list(dict.fromkeys(r.row for r in records))
     head = ["method"] + [f"{s} {m}" for s in splits for m in metrics]
@@ -68,7 +78,7 @@ def markdown_table(records: list[Record], metrics: tuple[str, ...], splits: tupl
         for s in splits:
             for m in metrics:
                 r = by_key.get((row, s, m))
-                cells.append(_fmt(r.value, r.ci_low, r.ci_high) if r else "–")
+                cells.append(_fmt(r.value, r.ci_low, r.ci_high, digits) if r else "–")
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
         ref = (paper_rows or {}).get(row)
         if paper and ref in paper:
@@ -223,10 +233,11 @@ def results_markdown(records: list[dict], header: str) -> str:
         rs = table(name)
         if not rs:
             continue
-        metrics = tuple(dict.fromkeys(r.metric for r in rs))
-        if name.startswith("table"):
+        metrics = tuple(sorted(dict.fromkeys(r.metric for r in rs), key=metric_order))
+        if name.startswith("table") or name == "temple":
             metrics = paper.ACC           # the paper's columns; AUCs are in results.json and <table>.md
-        parts += [f"## {title}\n", markdown_table(rs, metrics, splits_of(rs), paper_table, row_maps.get(name))]
+        digits = {"depth": 3, "nocs": 2}.get(name, 1)
+        parts += [f"## {title}\n", markdown_table(rs, metrics, splits_of(rs), paper_table, row_maps.get(name), digits)]
     diffs = [r for r in recs if " - " in r.metric]
     if diffs:
         parts += ["## LFM-3D minus the finetuned 2D matcher on the same pairs (paired bootstrap)\n",

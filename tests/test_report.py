@@ -79,3 +79,22 @@ def test_results_markdown_puts_every_table_beside_the_paper(tmp_path):
     assert "| method | shoe acc@5 | shoe acc@10 | shoe acc@15 | unseen acc@5 |" in table1   # shoe first
     assert "| *paper: SIFT + MNN* | *4.0* | *7.8* | *11.8* | *4.8* | *9.2* | *12.9* |" in table1
     assert "| *paper: SP (1024) + LFM-3D* | *14.3* | *29.3* | *40.2* |" in text      # 512 -> the paper's 1024
+
+
+def test_metric_order_and_decimals():
+    assert sorted(["precision", "auc@10", "acc@15", "acc@5", "acc@10"], key=report.metric_order) == \
+        ["acc@5", "acc@10", "acc@15", "auc@10", "precision"]
+    text = markdown_table([Record("depth", "net", "synthetic", "absrel", 0.0404, None, None, "smoke", 0)],
+                          ("absrel",), ("synthetic",), digits=3)
+    assert "| net | 0.040 |" in text
+
+
+def test_nbrun_results_rewrites_results_md(tmp_path):
+    from lfm3d import nbrun
+
+    with pytest.raises(SystemExit, match="no results.json"):
+        nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)])
+    update_results(tmp_path / "results.json", [rec("SIFT + MNN", 3.0)])
+    assert nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)]) == 0
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert text.startswith("# Results at scale `smoke`, seed 0") and "| SIFT + MNN | – | – | 3.0 [2.0, 4.0] |" in text
