@@ -129,6 +129,13 @@ def _separated(a: dict | None, b: dict | None) -> str:
     return "not resolved here (the intervals overlap)"
 
 
+def _below_paper(r: dict | None, paper_value: float | None) -> str:
+    """'; smaller than the paper's' when the paper's number lies above our 95% interval."""
+    if r is None or paper_value is None or r["ci_high"] is None or r["ci_high"] >= paper_value:
+        return ""
+    return f"; smaller than the paper's (+{paper_value:g} lies above the interval)"
+
+
 def claims(records: list[dict]) -> list[tuple[str, str, str]]:
     """The paper's claims checked against our records: (claim, our evidence, verdict). LFM-3D
     against the finetuned 2D matcher uses the paired-bootstrap differences of Table 1 and
@@ -159,10 +166,15 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
         prec = _find(records, "fig4", lfm, split, "precision_gain@baseline_max_recall")
         paper_txt = (f" (paper: +{paper.FIG4['shoe']['recall_gain_over_finetuned']} recall, "
                      f"+{paper.FIG4['shoe']['precision_gain_at_finetuned_max_recall']} precision)") if split == "shoe" else ""
+        ref = paper.FIG4.get(split, {})
         out.append((f"Fig. 4: LFM-3D raises the match recall over the finetuned 2D model ({split}){paper_txt}",
-                    f"max-recall gain {_cell(gain)} points", verdict(gain and gain["ci_low"], gain and gain["ci_high"])))
+                    f"max-recall gain {_cell(gain)} points",
+                    verdict(gain and gain["ci_low"], gain and gain["ci_high"])
+                    + _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
         out.append((f"Fig. 4: LFM-3D is more precise at the finetuned model's maximum recall ({split})",
-                    f"precision gain {_cell(prec)} points", verdict(prec and prec["ci_low"], prec and prec["ci_high"])))
+                    f"precision gain {_cell(prec)} points",
+                    verdict(prec and prec["ci_low"], prec and prec["ci_high"])
+                    + _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
         a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm, raw))
         out.append((f"Fig. 4: the positional encoding helps: LFM-3D above +3D without PE ({split})",
                     f"max recall {_cell(a)} vs {_cell(b)}", _separated(a, b)))

@@ -48,7 +48,8 @@ def test_claims_read_paired_differences_and_separated_intervals():
                as_json("table1", "SG-Finetuned (shoe)", "shoe", "acc@15", 10.0, 5.0, 15.0),
                as_json("table1", "LFM-3D NOCS (shoe)", "shoe", "acc@15 - SG-Finetuned (shoe)", 20.0, 8.0, 31.0),
                as_json("table1", "2D matcher (pretrained)", "shoe", "acc@15", 12.0, 6.0, 18.0),
-               as_json("fig4", "LFM-3D MDE (camera)", "camera", "recall_gain", -4.0, -6.0, -1.0)]
+               as_json("fig4", "LFM-3D MDE (camera)", "camera", "recall_gain", -4.0, -6.0, -1.0),
+               as_json("fig4", "LFM-3D NOCS (shoe)", "shoe", "recall_gain", 0.3, -0.1, 0.8)]
     ref = "LFM-3D NOCS (shoe, rendered NOCS)"
     records += [as_json("signal_noise", f"{ref}, fed rendered NOCS + noise σ = 0", "shoe", "precision", 40.0, 33.0, 46.0),
                 as_json("signal_noise", f"{ref}, fed rendered NOCS + noise σ = 0", "shoe", "nocs_cm", 0.0, None, None),
@@ -59,6 +60,9 @@ def test_claims_read_paired_differences_and_separated_intervals():
     assert shoe == ("Acc@15 30.0 [20.0, 40.0] vs 10.0 [5.0, 15.0]; paired difference 20.0 [8.0, 31.0]",
                     report.SIGNIFICANT)
     assert found["Fig. 4: LFM-3D raises the match recall over the finetuned 2D model (camera)"][1] == report.REVERSED
+    # the paper's +6.2 recall gain lies above [-0.1, 0.8]
+    shoe_gain = next(v for c, v in found.items() if c.startswith("Fig. 4: LFM-3D raises the match recall") and "(shoe)" in c)
+    assert shoe_gain[1] == report.UNRESOLVED + "; smaller than the paper's (+6.2 lies above the interval)"
     # finetuned 10 [5, 15] vs pretrained 12 [6, 18]: overlapping intervals are not a result
     assert found["Table 1: finetuning on object renders beats the pretrained 2D matcher (shoe)"][1].startswith(
         "not resolved")
