@@ -201,9 +201,11 @@ def matches_figure(pair: dict, panels: list[dict], max_lines: int = 150, seed: i
     return fig
 
 
-def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "precision")):
+def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "precision"),
+                       baseline: dict | None = None):
     """LFM-3D accuracy / match precision against the NOCS error of its signal (cm): noisy-oracle
-    rows (finite `sigma`) as a curve with intervals, the estimated NOCS (NaN sigma) as a star."""
+    rows (finite `sigma`) as a curve with intervals, the estimated NOCS (NaN sigma) as markers,
+    `baseline` (a `summarize` row, e.g. the 2D model) as a dashed line; one legend below."""
     import numpy as np
 
     fig, axes = plt.subplots(1, len(columns), figsize=(4.6 * len(columns), 3.6), squeeze=False)
@@ -218,6 +220,10 @@ def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "
             ax.annotate(f"σ={r['sigma']:g}", (r["nocs_cm"], r[col]), fontsize=6, xytext=(3, 3), textcoords="offset points")
         for i, r in enumerate(est):
             ax.plot([r["nocs_cm"]], [r[col]], "*^"[i % 2], ms=10, color=f"C{3 + i}", label=r["method"])
+        if baseline is not None:
+            ax.axhline(baseline[col], color="grey", ls="--", lw=1, label=f"{baseline['method']}, no signal")
         ax.set_xlabel("mean NOCS error of the signal (cm)"), ax.set_ylabel(f"{col} (%)")
-        ax.legend(fontsize=7)
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="lower center", ncol=2, fontsize=7,
+               bbox_to_anchor=(0.5, -0.02))
+    fig.subplots_adjust(bottom=0.32, wspace=0.25)
     return fig

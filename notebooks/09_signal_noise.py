@@ -36,11 +36,7 @@ rows = evaluate.signal_noise_curve(S, seed=seed)
 baseline = evaluate.summarize(evaluate.evaluate(evaluate.rendered_test_splits(S)["shoe"],
                                                 [evaluate.learned_method(S, "SG-Finetuned (shoe)")],
                                                 S.features.max_keypoints), seed=seed)[0]
-fig = plots.noise_curve_figure(rows)
-for ax, col in zip(fig.axes, ("Acc@10", "precision")):
-    ax.axhline(baseline[col], color="grey", ls="--", lw=1, label="SG-Finetuned (shoe), no signal")
-    ax.legend(fontsize=7)
-plots.save_figure(fig, out / "signal_noise.png")
+plots.save_figure(plots.noise_curve_figure(rows, baseline=baseline), out / "signal_noise.png")
 
 # %%
 table = evaluate.signal_noise_markdown(rows, baseline)
