@@ -857,12 +857,13 @@ NOISE_SIGMAS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
 
 
 def signal_noise_curve(scale, sigmas: Iterable[float] = NOISE_SIGMAS, n_boot: int = 1000, seed: int = 0,
-                       progress: bool = False) -> list[dict]:
+                       progress: bool = False) -> tuple[list[dict], dict]:
     """On the shoe test pairs: the LFM-3D trained with the rendered NOCS (`REFERENCE_3D`) fed the
     rendered NOCS plus Gaussian noise of each std `sigma` (`signals.NoisyOracle`), then fed the
     NOCS network's NOCS, and the LFM-3D trained with the network's NOCS fed the same (sigma NaN
     for both): one `summarize` row each, plus `sigma` and `nocs_cm`, the source's mean NOCS
-    error (cm) on the shoe test views (the curve's x axis, where the network sits on it)."""
+    error (cm) on the shoe test views (the curve's x axis, where the network sits on it). Returns
+    (rows, baseline): baseline is the `summarize` row of "SG-Finetuned (shoe)", no signal."""
     from . import signals
     from .scales import get_scale
 
@@ -875,12 +876,12 @@ def signal_noise_curve(scale, sigmas: Iterable[float] = NOISE_SIGMAS, n_boot: in
     runs += [(float("nan"), REFERENCE_3D, f"{REFERENCE_3D}, fed the NOCS network", network),
              (float("nan"), "LFM-3D NOCS (shoe)", "LFM-3D NOCS (shoe), fed the NOCS network", network)]
     methods = [learned_method(S, model, source=source, label=label, progress=progress)
-               for _, model, label, source in runs]
-    rows = summarize(evaluate(pairs, methods, S.features.max_keypoints), n_boot, seed)  # features once
+               for _, model, label, source in runs] + [learned_method(S, "SG-Finetuned (shoe)", progress=progress)]
+    *rows, baseline = summarize(evaluate(pairs, methods, S.features.max_keypoints), n_boot, seed)  # features once
     errors = {}
     for row, (sigma, _, _, source) in zip(rows, runs):
         if id(source) not in errors:
             errors[id(source)] = signals.evaluate_source(source, views, "nocs")["nocs_cm"]
         row.update(sigma=sigma, nocs_cm=errors[id(source)])
-    return rows
+    return rows, baseline
 

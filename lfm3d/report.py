@@ -58,11 +58,9 @@ def _fmt(value: float | None, lo: float | None = None, hi: float | None = None, 
 def metric_order(metric: str) -> tuple:
     """Sort key: acc@N by N, then auc@N by N, then every other metric."""
     kind, _, n = metric.partition("@")
-    rank = {"acc": 0, "auc": 1}.get(kind, 2)
-    try:
-        return rank, float(n) if rank < 2 else 0.0, ""
-    except ValueError:
-        return rank, 0.0, metric
+    if kind in ("acc", "auc") and n.replace(".", "", 1).isdigit():
+        return (0 if kind == "acc" else 1), float(n)
+    return 2, 0.0
 
 
 def markdown_table(records: list[Record], metrics: tuple[str, ...], splits: tuple[str, ...],
@@ -164,9 +162,9 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
             continue
         gain = _find(records, "fig4", lfm, split, "recall_gain")
         prec = _find(records, "fig4", lfm, split, "precision_gain@baseline_max_recall")
-        paper_txt = (f" (paper: +{paper.FIG4['shoe']['recall_gain_over_finetuned']} recall, "
-                     f"+{paper.FIG4['shoe']['precision_gain_at_finetuned_max_recall']} precision)") if split == "shoe" else ""
         ref = paper.FIG4.get(split, {})
+        paper_txt = (f" (paper: +{ref['recall_gain_over_finetuned']} recall, "
+                     f"+{ref['precision_gain_at_finetuned_max_recall']} precision)") if ref else ""
         out.append((f"Fig. 4: LFM-3D raises the match recall over the finetuned 2D model ({split}){paper_txt}",
                     f"max-recall gain {_cell(gain)} points",
                     verdict(gain and gain["ci_low"], gain and gain["ci_high"])

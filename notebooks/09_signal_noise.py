@@ -32,10 +32,7 @@ assert S.name == scale
 # %%
 from lfm3d import evaluate, plots, report
 
-rows = evaluate.signal_noise_curve(S, seed=seed)
-baseline = evaluate.summarize(evaluate.evaluate(evaluate.rendered_test_splits(S)["shoe"],
-                                                [evaluate.learned_method(S, "SG-Finetuned (shoe)")],
-                                                S.features.max_keypoints), seed=seed)[0]
+rows, baseline = evaluate.signal_noise_curve(S, seed=seed)
 plots.save_figure(plots.noise_curve_figure(rows, baseline=baseline), out / "signal_noise.png")
 
 # %%
