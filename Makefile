@@ -41,7 +41,7 @@ notebooks: setup
 	$(PY) -m pytest tests -m notebooks
 
 figures: setup
-	$(PY) -m lfm3d.nbrun --scale $(SCALE)
+	$(PY) -m lfm3d.experiments.nbrun --scale $(SCALE)
 
 bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

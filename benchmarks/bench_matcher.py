@@ -48,7 +48,8 @@ def _peak_mb(device, baseline_kb: float) -> float:
 
 def _build(name: str, device):
     import torch
-    from lfm3d.matcher import Matcher, lightglue_config, matcher_config_from_scale
+    from lfm3d.experiments.matchers import matcher_config_from_scale
+    from lfm3d.matcher import Matcher, lightglue_config
 
     encoding = "pe" if name.endswith("+3d") else "none"
     if name.startswith("superglue"):
@@ -56,9 +57,9 @@ def _build(name: str, device):
     elif name.startswith("lightglue"):
         model = Matcher(lightglue_config(layers=9, signal_encoding=encoding))
     else:
-        from lfm3d.baselines import load_pretrained_lightglue
+        from lfm3d.baselines import kornia_lightglue
 
-        model = load_pretrained_lightglue(depth_confidence=-1, width_confidence=-1, flash=False,
+        model = kornia_lightglue(depth_confidence=-1, width_confidence=-1, flash=False,
                                           filter_threshold=0.1)
     if encoding == "pe":   # a finetuned 3D branch: non-zero last layer (cost is the same)
         with torch.no_grad():
@@ -67,7 +68,7 @@ def _build(name: str, device):
 
 
 def _inputs(name: str, keypoints: int, device):
-    from lfm3d.train import collate_pairs, synthetic_pairs
+    from lfm3d.featurepairs import collate_pairs, synthetic_pairs
 
     dim = 256 if name.startswith("superglue") else 128
     pair = synthetic_pairs(1, keypoints, dim, seed=keypoints, count_jitter=0.0)[0]
@@ -161,9 +162,11 @@ def training_throughput(device_name: str, repeats: int) -> list[dict]:
     """Pairs/s of a full training step (forward, backward, Adam) of the `small` variants on
     batches of 8 pairs with `small`'s max_keypoints."""
     import torch
-    from lfm3d.matcher import Matcher, matcher_config_from_scale
-    from lfm3d.scales import get_scale
-    from lfm3d.train import TrainConfig, assignment_nll, collate_pairs, set_trainable, synthetic_pairs, train_mode
+    from lfm3d.experiments.matchers import matcher_config_from_scale
+    from lfm3d.experiments.scales import get_scale
+    from lfm3d.featurepairs import collate_pairs, synthetic_pairs
+    from lfm3d.matcher import Matcher
+    from lfm3d.train import TrainConfig, assignment_nll, set_trainable, train_mode
 
     device = torch.device(device_name)
     small = get_scale("small")

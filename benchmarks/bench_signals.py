@@ -10,7 +10,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 from lfm3d import signals  # noqa: E402
-from lfm3d.scales import get_scale  # noqa: E402
+from lfm3d.experiments.scales import get_scale  # noqa: E402
 
 
 def time_per_view(source, view, repeats: int) -> float:

@@ -69,9 +69,9 @@ def _write_pairs_args(p: argparse.ArgumentParser) -> None:
 
 
 def _write_pairs(args) -> int:
-    from lfm3d import data
+    from lfm3d.experiments import datasets
 
-    ds = data.ensure_pairs(args.scale, args.split, args.categories, shard=args.shard)
+    ds = datasets.ensure_pairs(args.scale, args.split, args.categories, shard=args.shard)
     missing = ds.missing_shards()
     print(f"{ds.root}: {len(ds.manifest['shards']) - len(missing)}/{len(ds.manifest['shards'])} shards present")
     return 0
@@ -83,9 +83,9 @@ def _write_homographies_args(p: argparse.ArgumentParser) -> None:
 
 
 def _write_homographies(args) -> int:
-    from lfm3d import data
+    from lfm3d.experiments import datasets
 
-    ds = data.ensure_homography_pairs(args.scale, shard=args.shard)
+    ds = datasets.ensure_homography_pairs(args.scale, shard=args.shard)
     print(f"{ds.root}: {len(ds)} homography pairs")
     return 0
 

@@ -300,9 +300,8 @@ class PairSetConfig:
     cameras: CameraDistribution = field(default_factory=CameraDistribution)
 
     def params(self) -> dict:
-        """The parameters plus a fingerprint of the generating code (caches follow code changes)."""
-        code = io.source_fingerprint("shapes", "textures", "render", "data")
-        return json.loads(json.dumps({**dataclasses.asdict(self), "code": code}))
+        """Every parameter, JSON-able (the shard manifest's `params`)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
 @functools.lru_cache(maxsize=32)
@@ -356,47 +355,6 @@ def write_pairs(root: str | Path, config: PairSetConfig, shard: tuple[int, int] 
 
     return write_shards(root, "pairs", config.params(), config.n_pairs, config.pairs_per_shard, make_items,
                         shard, progress)
-
-
-def pair_config(scale, split: str, categories: tuple[str, ...] | list[str]) -> PairSetConfig:
-    """The pair dataset of a scale preset: split "train" uses instances [0, train_instances)
-    and `train_angle`; "test" the held-out [train_instances, train_instances + test_instances)
-    and `test_angle`. Pairs per category come from `train_pairs` / `test_pairs`."""
-    from lfm3d.scales import get_scale
-
-    S = get_scale(scale)
-    d = S.data
-    if split == "train":
-        instances, angle, per_cat, seed = range(d.train_instances), d.train_angle, d.train_pairs, S.seed
-    elif split == "test":
-        instances = range(d.train_instances, d.train_instances + d.test_instances)
-        angle, per_cat, seed = d.test_angle, d.test_pairs, S.seed + 1
-    else:
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
-    categories = tuple(categories)
-    return PairSetConfig(categories=categories, instances=tuple(instances), n_pairs=per_cat * len(categories),
-                         angle_range=tuple(angle), image_size=d.image_size, seed=seed,
-                         pairs_per_shard=d.pairs_per_shard)
-
-
-def pairs_dir(scale, config: PairSetConfig) -> Path:
-    """runs/<scale>/pairs/<params_key>/"""
-    from lfm3d.scales import run_dir
-
-    return run_dir(scale, "pairs", io.params_key(config.params()))
-
-
-def ensure_pairs(scale, split: str, categories=None, shard: tuple[int, int] | None = None,
-                 progress: bool = True) -> PairDataset:
-    """The cached pair dataset of `scale` (name or Scale) for `split` ("train" / "test") and
-    `categories` (default: the seen categories), rendered on first use under
-    runs/<scale>/pairs/<params_key>/."""
-    if categories is None:
-        from lfm3d.shapes import SEEN_CATEGORIES
-
-        categories = SEEN_CATEGORIES
-    config = pair_config(scale, split, categories)
-    return PairDataset(write_pairs(pairs_dir(scale, config), config, shard, progress))
 
 
 def gallery_views(categories, instances, image_size: int = 128, object_seed: int = 0,
@@ -486,7 +444,7 @@ class HomographySetConfig:
     sources: str = "photos+textures"  # `background_images()`
 
     def params(self) -> dict:
-        return {**dataclasses.asdict(self), "code": io.source_fingerprint("textures", "data")}
+        return dataclasses.asdict(self)
 
 
 def write_homography_pairs(root: str | Path, config: HomographySetConfig, photos: list[np.ndarray] | None = None,
@@ -505,13 +463,3 @@ def write_homography_pairs(root: str | Path, config: HomographySetConfig, photos
                         shard, progress)
 
 
-def ensure_homography_pairs(scale, shard: tuple[int, int] | None = None, progress: bool = True) -> ShardDataset:
-    """The cached homography pairs of `scale` under runs/<scale>/homography/<params_key>/;
-    items are dicts image0, image1 (H,W,3) uint8 and H (3,3)."""
-    from lfm3d.scales import get_scale, run_dir
-
-    S = get_scale(scale)
-    config = HomographySetConfig(n_pairs=S.data.homography_pairs, image_size=S.data.image_size, seed=S.seed,
-                                 pairs_per_shard=S.data.pairs_per_shard)
-    root = run_dir(S, "homography", io.params_key(config.params()))
-    return ShardDataset(write_homography_pairs(root, config, shard=shard, progress=progress))

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import geometry, io
+from . import geometry
 from .features import check_keypoints, sample_map
 
 
@@ -29,13 +29,6 @@ class GTConfig:
     match_px: float = 3.0          # mutual nearest neighbours closer than this are matches
     unmatched_px: float = 5.0      # farther than this from every keypoint: unmatched
     depth_rel_tol: float = 0.05    # |z_reprojected - depth_other| / depth_other above this: occluded
-
-
-def labels_params(cfg: GTConfig = GTConfig()) -> dict:
-    """What labelled-feature caches must be keyed by: a fingerprint of the labelling code (and
-    the keypoint look-ups it uses), and its thresholds."""
-    return {"code": io.source_fingerprint("groundtruth", "features"), "match_px": cfg.match_px,
-            "unmatched_px": cfg.unmatched_px, "depth_rel_tol": cfg.depth_rel_tol}
 
 
 def _reproject(kp: np.ndarray, depth: np.ndarray, mask: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,

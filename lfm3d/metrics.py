@@ -1,4 +1,5 @@
-"""Evaluation metrics: match precision/recall and PR curves (paper Sec. 4.3, Fig. 4), relative
+"""Evaluation metrics: match precision/recall (paper Sec. 4.3; the PR curves of Fig. 4 are in
+`lfm3d.statistics`), relative
 pose from matches with known intrinsics, Acc@N (paper Table 1), pose AUC (SuperGlue's
 convention) and 95% bootstrap intervals, including paired differences between two methods.
 """
@@ -28,34 +29,18 @@ def match_counts(matches0: np.ndarray, gt0: np.ndarray) -> dict[str, int]:
             "gt": int((gt0 >= 0).sum())}
 
 
-def precision_recall(matches0: np.ndarray, gt0: np.ndarray) -> tuple[float, float]:
-    """Precision = correct / predicted (1.0 when nothing is predicted), recall = correct / GT
-    matches (NaN when the pair has none)."""
-    c = match_counts(matches0, gt0)
-    precision = c["correct"] / c["predicted"] if c["predicted"] else 1.0
-    recall = c["correct"] / c["gt"] if c["gt"] else float("nan")
+def pooled_precision_recall(counts: dict[str, int]) -> tuple[float, float]:
+    """(precision, recall) of `match_counts` (of one pair, or summed over pairs). The one
+    convention of the project: precision = correct / predicted is undefined, NaN, when nothing
+    is predicted; recall = correct / gt is NaN when there is no ground-truth match."""
+    precision = counts["correct"] / counts["predicted"] if counts["predicted"] else float("nan")
+    recall = counts["correct"] / counts["gt"] if counts["gt"] else float("nan")
     return precision, recall
 
 
-def pr_curve(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
-             thresholds: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Pooled precision/recall over pairs while sweeping the confidence threshold over [0,1]
-    (paper Fig. 4). pairs: (matches0 (N0,), matching_scores0 (N0,), gt0 (N0,)) per pair.
-    Returns thresholds (T,), precision (T,) (NaN where nothing is kept), recall (T,)."""
-    t = np.linspace(0.0, 1.0, 101) if thresholds is None else np.asarray(thresholds, float)
-    predicted, correct, gt = np.zeros(len(t)), np.zeros(len(t)), 0
-    for matches0, scores0, gt0 in pairs:
-        matches0, scores0, gt0 = np.asarray(matches0), np.asarray(scores0), np.asarray(gt0)
-        pred = (matches0 >= 0) & (gt0 != -2)
-        ok = pred & (matches0 == gt0)
-        keep = scores0[None, :] >= t[:, None]
-        predicted += (keep & pred).sum(1)
-        correct += (keep & ok).sum(1)
-        gt += int((gt0 >= 0).sum())
-    with np.errstate(invalid="ignore", divide="ignore"):
-        precision = np.where(predicted > 0, correct / predicted, np.nan)
-    recall = correct / gt if gt else np.full(len(t), np.nan)
-    return {"thresholds": t, "precision": precision, "recall": recall}
+def precision_recall(matches0: np.ndarray, gt0: np.ndarray) -> tuple[float, float]:
+    """`pooled_precision_recall` of one pair's matches0 (N0,) against its labels gt0 (N0,)."""
+    return pooled_precision_recall(match_counts(matches0, gt0))
 
 
 # ------------------------------------------------------------------------------ relative pose

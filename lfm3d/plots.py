@@ -8,6 +8,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np
 
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
@@ -25,8 +26,6 @@ def signal_examples_figure(examples: list[dict], rows: list[tuple[str, str]], er
     one row per (key, title) of `rows`. Each example maps a key to an image: (H,W,3) uint8 or
     float NOCS in [0,1] (NaN = background, shown white), (H,W) bool mask, or (H,W) float map
     (NaN = invalid; key "error" gets a shared colour bar labelled `error_label`)."""
-    import numpy as np
-
     n_rows, n_cols = len(rows), max(1, len(examples))
     fig, axes = plt.subplots(n_rows, n_cols, figsize=(1.9 * n_cols + 0.8, 1.9 * n_rows), squeeze=False)
     err_img = None
@@ -85,8 +84,6 @@ def gallery_figure(images: dict[str, list]):
 
 def pair_figure(pair: dict):
     """The two views of a pair (rows): rgb, depth (m), mask, NOCS as RGB (white = background)."""
-    import numpy as np
-
     fig, axes = plt.subplots(2, 4, figsize=(9.5, 5.0), squeeze=False)
     depths = [pair[f"depth{i}"][pair[f"mask{i}"]] for i in (0, 1)]
     lo = min(float(d.min()) for d in depths if d.size)
@@ -110,8 +107,6 @@ def pair_figure(pair: dict):
 def angle_histogram(angles: dict[str, "np.ndarray"], bands: dict[str, tuple[float, float]] | None = None):
     """Histogram (degrees) of the optical-axis angle of each labelled set of pairs; dashed lines
     mark each set's requested band."""
-    import numpy as np
-
     fig, ax = plt.subplots(figsize=(5.0, 3.0))
     bins = np.arange(0, 181, 5)
     for label, a in angles.items():
@@ -130,8 +125,6 @@ def angle_histogram(angles: dict[str, "np.ndarray"], bands: dict[str, tuple[floa
 def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
     """Matcher training curves (`lfm3d.train` history per model name): training loss (moving
     average over `smooth` steps), validation loss, validation match precision and recall."""
-    import numpy as np
-
     fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.2))
     for k, (name, history) in enumerate(histories.items()):
         colour = f"C{k % 10}"
@@ -157,8 +150,6 @@ def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
 def pr_curves_figure(curves_by_split: dict[str, dict[str, dict]]):
     """Match precision vs recall (paper Fig. 4), one panel per split: curves_by_split[split][method]
     = {precision (T,), recall (T,)} as from `lfm3d.evaluate.pr_summary`."""
-    import numpy as np
-
     fig, axes = plt.subplots(1, len(curves_by_split), figsize=(5.0 * len(curves_by_split), 4.0), squeeze=False)
     for ax, (split, curves) in zip(axes[0], curves_by_split.items()):
         for k, (name, c) in enumerate(curves.items()):
@@ -175,8 +166,6 @@ def matches_figure(pair: dict, panels: list[dict], max_lines: int = 150, seed: i
     """Matches drawn on the two views side by side, one row per method (Figs. 1 and 5): panels
     from `lfm3d.evaluate.qualitative_matches` ({method, keypoints0, keypoints1, matches0, correct,
     rot_err}). Correct matches green, wrong red; random colours where `correct` is None."""
-    import numpy as np
-
     h0, w0 = pair["rgb0"].shape[:2]
     h1, w1 = pair["rgb1"].shape[:2]
     canvas = np.full((max(h0, h1), w0 + w1, 3), 255, np.uint8)
@@ -206,8 +195,6 @@ def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "
     """LFM-3D accuracy / match precision against the NOCS error of its signal (cm): noisy-oracle
     rows (finite `sigma`) as a curve with intervals, the estimated NOCS (NaN sigma) as markers,
     `baseline` (a `summarize` row, e.g. the 2D model) as a dashed line; one legend below."""
-    import numpy as np
-
     fig, axes = plt.subplots(1, len(columns), figsize=(4.6 * len(columns), 3.6), squeeze=False)
     curve = sorted((r for r in rows if np.isfinite(r["sigma"])), key=lambda r: r["nocs_cm"])
     est = [r for r in rows if not np.isfinite(r["sigma"])]

@@ -26,9 +26,8 @@ import numpy as np
 
 from . import geometry
 from .metrics import check_intrinsics
-from .scales import REPO_ROOT
 
-TEMPLE_DIR = REPO_ROOT / "data" / "templeSparseRing"
+TEMPLE_DIR = Path(__file__).resolve().parents[1] / "data" / "templeSparseRing"
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
@@ -61,14 +60,14 @@ def brightness_mask(rgb: np.ndarray, threshold: int = 60, open_px: int = 5) -> n
 
 
 @dataclass(frozen=True)
-class View:
+class CalibratedPhoto:
     name: str
     path: Path
     K: np.ndarray
     cam_from_world: np.ndarray
 
 
-def load_temple_views(folder: str | Path = TEMPLE_DIR) -> list[View]:
+def load_temple_views(folder: str | Path = TEMPLE_DIR) -> list[CalibratedPhoto]:
     """Views of a Middlebury `*_par.txt` (first line: count; then `name k11..k33 r11..r33 t1 t2 t3`,
     P = K [R | t]), sorted by name."""
     folder = Path(folder)
@@ -86,13 +85,13 @@ def load_temple_views(folder: str | Path = TEMPLE_DIR) -> list[View]:
         v = np.array(parts[1:], np.float64)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = v[9:18].reshape(3, 3), v[18:21]
-        views.append(View(parts[0], folder / parts[0], check_intrinsics(v[:9].reshape(3, 3), f"{parts[0]} K"), T))
+        views.append(CalibratedPhoto(parts[0], folder / parts[0], check_intrinsics(v[:9].reshape(3, 3), f"{parts[0]} K"), T))
     if len(views) != int(lines[0].split()[0]):
         raise ValueError(f"{pars[0]} announces {lines[0].split()[0]} views, holds {len(views)}")
     return sorted(views, key=lambda w: w.name)
 
 
-def view_pairs_in_band(views: list[View], band: tuple[float, float]) -> list[tuple[int, int, float]]:
+def view_pairs_in_band(views: list[CalibratedPhoto], band: tuple[float, float]) -> list[tuple[int, int, float]]:
     """(i, j, angle) for i < j whose optical axes make an angle in [low, high) degrees."""
     out = []
     for i, j in itertools.combinations(range(len(views)), 2):

@@ -26,6 +26,8 @@ import numpy as np
 
 from lfm3d import geometry
 from lfm3d.shapes import ObjectMesh
+import cv2
+import trimesh
 
 
 @dataclass(frozen=True, eq=False)
@@ -158,8 +160,6 @@ def random_background(rng: np.random.Generator, width: int, height: int,
                       photos: list[np.ndarray] | None = None, photo_prob: float = 0.5) -> np.ndarray:
     """A background (height, width, 3) uint8: a random crop of a random photo/texture (with
     probability `photo_prob` when photos are given) or a plain random colour."""
-    import cv2
-
     if photos and rng.uniform() < photo_prob:
         photo = photos[int(rng.integers(len(photos)))]
         ph, pw = photo.shape[:2]
@@ -188,8 +188,6 @@ def _pyrender_mesh(pyrender, part):
     """pyrender mesh of a trimesh part. pyrender's PBR materials default to fully metallic,
     which renders dark without an environment map: parts whose material does not say
     otherwise (plain / textured trimesh materials) are made dielectric."""
-    import trimesh
-
     mesh = pyrender.Mesh.from_trimesh(part, smooth=False)
     material = getattr(part.visual, "material", None)
     explicit = isinstance(material, trimesh.visual.material.PBRMaterial) and material.metallicFactor is not None
@@ -368,8 +366,6 @@ def _composite(rgba: np.ndarray, background, width: int, height: int) -> np.ndar
     if bg.ndim == 1:
         bg = bg[:3]
     elif bg.shape[:2] != (height, width):
-        import cv2
-
         bg = cv2.resize(np.ascontiguousarray(bg[..., :3]), (width, height), interpolation=cv2.INTER_AREA)
     else:
         bg = bg[..., :3]

@@ -1,17 +1,23 @@
-"""Reported numbers: `figures/results.json` (one record per number) and Markdown tables that
-put ours beside the paper's.
+"""Reported numbers: `figures/results.json` (one record per number), the Markdown / CSV files
+of a table (`write_results`), the conversions of table rows into records, and Markdown
+tables of records with the paper's numbers beside ours.
 
 A record is `{"table", "row", "split", "metric", "value", "ci_low", "ci_high", "scale",
 "seed"}`; re-reporting the same (table, row, split, metric, scale, seed) replaces it.
 """
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from .io import write_json
+import numpy as np
+
+from .io import atomic_write_bytes, write_json
+from .statistics import ACC_COLUMNS, AUC_COLUMNS, FIG4_STATS, paired_differences, summarize
 
 KEY = ("table", "row", "split", "metric", "scale", "seed")
 
@@ -48,7 +54,7 @@ def update_results(path: str | Path, records: list[Record]) -> list[dict]:
     return merged
 
 
-def _fmt(value: float | None, lo: float | None = None, hi: float | None = None, digits: int = 1) -> str:
+def format_value(value: float | None, lo: float | None = None, hi: float | None = None, digits: int = 1) -> str:
     if value is None:
         return "–"
     text = f"{value:.{digits}f}"
@@ -63,7 +69,7 @@ def metric_order(metric: str) -> tuple:
     return 2, 0.0
 
 
-def markdown_table(records: list[Record], metrics: tuple[str, ...], splits: tuple[str, ...],
+def records_table(records: list[Record], metrics: tuple[str, ...], splits: tuple[str, ...],
                    paper: dict | None = None, paper_rows: dict[str, str] | None = None, digits: int = 1) -> str:
     """Rows x (split, metric) with 95% intervals (`digits` decimals); with `paper` (row -> split ->
     metric -> value) and `paper_rows` (our row -> the paper's row name) a 'paper' line follows each row."""
@@ -76,236 +82,114 @@ def markdown_table(records: list[Record], metrics: tuple[str, ...], splits: tupl
         for s in splits:
             for m in metrics:
                 r = by_key.get((row, s, m))
-                cells.append(_fmt(r.value, r.ci_low, r.ci_high, digits) if r else "–")
+                cells.append(format_value(r.value, r.ci_low, r.ci_high, digits) if r else "–")
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
         ref = (paper_rows or {}).get(row)
         if paper and ref in paper:
             vals = [paper[ref].get(s, {}).get(m) for s in splits for m in metrics]
-            lines.append(f"| *paper: {ref}* | " + " | ".join(f"*{_fmt(v)}*" for v in vals) + " |")
+            lines.append(f"| *paper: {ref}* | " + " | ".join(f"*{format_value(v)}*" for v in vals) + " |")
     return "\n".join(lines) + "\n"
 
 
-# ------------------------------------------------------------------------- RESULTS.md
-SPLIT_ORDER = ("shoe", "camera", "unseen")
-SIGNIFICANT = "holds here"
-REVERSED = "reversed here"
-UNRESOLVED = "not resolved here (the interval contains 0)"
-MISSING = "not measured"
-FLOOR = "not measurable here (both at 0)"
+def format_cell(row: dict, col: str) -> str:
+    """`row[col]` as 'v [lo, hi]' (intervals `<col>_lo/_hi` where present), '–' when missing."""
+    v = row.get(col, float("nan"))
+    if v is None or not np.isfinite(v):
+        return "–"
+    lo, hi = row.get(f"{col}_lo"), row.get(f"{col}_hi")
+    if lo is not None and hi is not None and np.isfinite(lo) and np.isfinite(hi):
+        return f"{v:.1f} [{lo:.1f}, {hi:.1f}]"
+    return f"{v:.1f}"
 
 
-def verdict(low: float | None, high: float | None) -> str:
-    """A paired difference's 95% interval: above 0 holds, below 0 reversed, else unresolved."""
-    if low is None or high is None:
-        return MISSING
-    return SIGNIFICANT if low > 0 else REVERSED if high < 0 else UNRESOLVED
+def summary_table(rows: list[dict]) -> str:
+    """`statistics.summarize` rows as a Markdown table (Acc, AUC, precision, recall with intervals)."""
+    cols = ACC_COLUMNS + AUC_COLUMNS + ("precision", "recall")
+    head = ["method", "pairs", *cols, "median rot. err", "matches"]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for r in rows:
+        cells = [r["method"], str(r["pairs"]), *(format_cell(r, c) for c in cols),
+                 format_cell({"x": r["median_rot_err"]}, "x"), format_cell({"x": r["matches"]}, "x")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
-def _find(records: list[dict], table: str, row: str, split: str, metric: str) -> dict | None:
-    return next((r for r in records if (r["table"], r["row"], r["split"], r["metric"]) == (table, row, split, metric)),
-                None)
-
-
-def _cell(r: dict | None) -> str:
-    return "–" if r is None else _fmt(r["value"], r["ci_low"], r["ci_high"])
-
-
-def _both_zero(a: dict | None, b: dict | None) -> bool:
-    return a is not None and b is not None and a["ci_high"] == 0 and b["ci_high"] == 0
-
-
-def _separated(a: dict | None, b: dict | None) -> str:
-    """Two unpaired estimates: a above b when their intervals do not overlap."""
-    if a is None or b is None:
-        return MISSING
-    if _both_zero(a, b):
-        return FLOOR
-    if a["ci_low"] > b["ci_high"]:
-        return SIGNIFICANT
-    if a["ci_high"] < b["ci_low"]:
-        return REVERSED
-    return "not resolved here (the intervals overlap)"
-
-
-def _below_paper(r: dict | None, paper_value: float | None) -> str:
-    """'; smaller than the paper's' when the paper's number lies above our 95% interval."""
-    if r is None or paper_value is None or r["ci_high"] is None or r["ci_high"] >= paper_value:
+def _csv_text(rows: list[dict]) -> str:
+    if not rows:
         return ""
-    return f"; smaller than the paper's (+{paper_value:g} lies above the interval)"
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(dict.fromkeys(k for r in rows for k in r)), lineterminator="\n")
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    return buf.getvalue()
 
 
-def claims(records: list[dict]) -> list[tuple[str, str, str]]:
-    """The paper's claims checked against our records: (claim, our evidence, verdict). LFM-3D
-    against the finetuned 2D matcher uses the paired-bootstrap differences of Table 1 and
-    Fig. 4 (same pairs); other comparisons need non-overlapping intervals."""
-    from . import paper
-    from .evaluate import LFM3D_REFERENCES, PRETRAINED_2D, REFERENCE_3D
+def write_results(splits: dict[str, list[dict]], out_dir: str | Path, stem: str, title: str,
+                  reference: str | None = None, n_boot: int = 1000, seed: int = 0,
+                  notes: str = "") -> dict[str, list[dict]]:
+    """Write `<stem>.md` (one table per split, then paired differences to `reference`),
+    `<stem>.csv` (summary rows with a `split` column) and `<stem>_pairs.csv` (every record)
+    into out_dir. Returns the summary rows per split."""
+    out_dir = Path(out_dir)
+    md = [f"# {title}\n", notes + "\n" if notes else ""]
+    summary_rows, pair_rows, summaries = [], [], {}
+    for split, records in splits.items():
+        rows = summarize(records, n_boot, seed)
+        summaries[split] = rows
+        angles = [r["angle"] for r in records]
+        md.append(f"## {split}\n")
+        if angles:
+            md.append(f"{len(set(r['pair'] for r in records))} pairs, optical-axis angle "
+                      f"{min(angles):.0f}–{max(angles):.0f}°. Rotation errors; 95% bootstrap intervals over pairs.\n")
+        md.append(summary_table(rows))
+        diffs = paired_differences(records, reference, "Acc@10", n_boot, seed) if reference else []
+        if diffs:
+            md.append(f"\nAcc@10 minus that of {reference} on the same pairs (paired bootstrap):\n")
+            md.append("| method | difference | 95% interval |\n| --- | --- | --- |")
+            md.extend(f"| {d['method']} | {d['difference']:+.1f} | [{d['lo']:+.1f}, {d['hi']:+.1f}] |" for d in diffs)
+            md.append("")
+        md.append("")
+        summary_rows += [{"split": split, **r} for r in rows]
+        pair_rows += [{"split": split, **{k: v for k, v in r.items() if not isinstance(v, np.ndarray)}}
+                      for r in records]
+    atomic_write_bytes(out_dir / f"{stem}.md", "\n".join(md).encode())
+    atomic_write_bytes(out_dir / f"{stem}.csv", _csv_text(summary_rows).encode())
+    atomic_write_bytes(out_dir / f"{stem}_pairs.csv", _csv_text(pair_rows).encode())
+    return summaries
 
+
+def summary_records(summaries: dict[str, list[dict]], table: str, scale: str, seed: int = 0) -> list:
+    """`Record`s (Acc@5/10/15 and AUC@5/10/20 with intervals, lower-case metric names
+    as in lfm3d.paper: "acc@10", "auc@10") of `summaries` (split -> rows from `summarize`), for
+    figures/results.json."""
     out = []
-    splits = {"LFM-3D NOCS (shoe)": "shoe", REFERENCE_3D: "shoe", "LFM-3D MDE (camera)": "camera",
-              "LFM-3D MDE (generic)": "unseen"}
-    for lfm, ref in LFM3D_REFERENCES.items():
-        split = splits[lfm]
-        d = _find(records, "table1", lfm, split, f"acc@15 - {ref}")
-        a, b = (_find(records, "table1", n, split, "acc@15") for n in (lfm, ref))
-        ours = f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}"
-        what = ("beyond the paper: LFM-3D with the rendered (exact) NOCS beats" if lfm == REFERENCE_3D
-                else f"Table 1: {lfm} beats") + f" {ref} on {split} 90–120° pairs (Acc@15)"
-        out.append((what, ours, FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"])))
-    for split, lfm, raw in (("shoe", "LFM-3D NOCS (shoe)", "SG + NOCS (shoe)"),
-                            ("camera", "LFM-3D MDE (camera)", "SG + MDE (camera)"),
-                            ("shoe", REFERENCE_3D, None)):
-        if raw is None:     # beyond the paper: the upper bound's recall gain only
-            gain = _find(records, "fig4", lfm, split, "recall_gain")
-            out.append(("beyond the paper: LFM-3D with the rendered NOCS raises the match recall (shoe, Fig. 4)",
-                        f"max-recall gain {_cell(gain)} points", verdict(gain and gain["ci_low"], gain and gain["ci_high"])))
-            continue
-        gain = _find(records, "fig4", lfm, split, "recall_gain")
-        prec = _find(records, "fig4", lfm, split, "precision_gain@baseline_max_recall")
-        ref = paper.FIG4.get(split, {})
-        paper_txt = (f" (paper: +{ref['recall_gain_over_finetuned']} recall, "
-                     f"+{ref['precision_gain_at_finetuned_max_recall']} precision)") if ref else ""
-        out.append((f"Fig. 4: LFM-3D raises the match recall over the finetuned 2D model ({split}){paper_txt}",
-                    f"max-recall gain {_cell(gain)} points",
-                    verdict(gain and gain["ci_low"], gain and gain["ci_high"])
-                    + _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
-        out.append((f"Fig. 4: LFM-3D is more precise at the finetuned model's maximum recall ({split})",
-                    f"precision gain {_cell(prec)} points",
-                    verdict(prec and prec["ci_low"], prec and prec["ci_high"])
-                    + _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
-        a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm, raw))
-        out.append((f"Fig. 4: the positional encoding helps: LFM-3D above +3D without PE ({split})",
-                    f"max recall {_cell(a)} vs {_cell(b)}", _separated(a, b)))
-    for split, ft in (("shoe", "SG-Finetuned (shoe)"), ("camera", "SG-Finetuned (camera)"),
-                      ("unseen", "SG-Finetuned (generic)")):
-        a, b = (_find(records, "table1", n, split, "acc@15") for n in (ft, PRETRAINED_2D))
-        out.append((f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
-                    f"Acc@15 {_cell(a)} vs {_cell(b)}", _separated(a, b)))
-    noisy = [r for r in records if r["table"] == "signal_noise" and r["metric"] == "precision"
-             and r["row"].startswith(f"{REFERENCE_3D}, fed rendered NOCS")]
-    net = _find(records, "signal_noise", f"{REFERENCE_3D}, fed the NOCS network", "shoe", "precision")
-    if noisy and net:
-        def cm(row):
-            r = _find(records, "signal_noise", row, "shoe", "nocs_cm")
-            return f"{r['value']:.1f} cm" if r else "?"
-        curve = ", ".join(f"{cm(r['row'])}: {r['value']:.1f}" for r in noisy)
-        out.append(("beyond the paper: LFM-3D's gain needs an accurate NOCS (match precision of the rendered-NOCS "
-                    "model as its input's NOCS error grows)",
-                    f"precision by input error {curve}; with the NOCS network ({cm(net['row'])}): {_cell(net)}",
-                    _separated(noisy[0], net)))
-    sift = [_find(records, "table1", "SIFT + MNN", s, "acc@15") for s in ("shoe", "camera", "unseen")]
-    if all(sift):
-        low = all(r["value"] < 15 for r in sift)
-        out.append(("Table 1: classical matching fails at 90–120° (SIFT + MNN Acc@15 ≤ 13.2 %)",
-                    "SIFT + MNN Acc@15 " + ", ".join(_cell(r) for r in sift) + " (shoe, camera, unseen)",
-                    SIGNIFICANT if low else REVERSED))
-    nocs = _find(records, "nocs", "nocs_net, unseen instances", "synthetic", "nocs_cm")
-    if nocs:
-        out.append((f"Sec. 4.2: the NOCS network reaches {paper.NOCS_ERROR_CM} cm on unseen shoes",
-                    f"{nocs['value']:.2f} cm on unseen shoe instances",
-                    SIGNIFICANT if nocs["value"] <= 1.5 * paper.NOCS_ERROR_CM else "not reproduced at this scale"))
+    for split, rows in summaries.items():
+        for r in rows:
+            for col in ACC_COLUMNS + AUC_COLUMNS:
+                out.append(Record(table, r["method"], split, col.lower(), float(r[col]), float(r[f"{col}_lo"]),
+                                  float(r[f"{col}_hi"]), scale, seed))
     return out
 
 
-def results_markdown(records: list[dict], header: str) -> str:
-    """figures/RESULTS.md: `header` (scale, seed, data, stand-ins), the claims, then every table
-    of `records` beside the paper's numbers (italic rows)."""
-    from . import evaluate, paper
-
-    recs = [Record(**r) for r in records]
-
-    def table(name):
-        return [r for r in recs if r.table == name and " - " not in r.metric]
-
-    def splits_of(rs):
-        present = list(dict.fromkeys(r.split for r in rs))
-        return tuple(sorted(present, key=lambda s: (SPLIT_ORDER.index(s) if s in SPLIT_ORDER else len(SPLIT_ORDER),
-                                                    present.index(s))))
-
-    parts = [header.rstrip() + "\n", "## Which of the paper's claims hold here\n",
-             "| claim | ours (95% interval) | verdict |", "| --- | --- | --- |"]
-    parts += [f"| {c} | {e} | {v} |" for c, e, v in claims(records)]
-    parts.append("")
-    row_maps = {"table1": {**evaluate.PAPER_ROWS, **evaluate.LEARNED_PAPER_ROWS},
-                "table2": evaluate.TABLE2_PAPER_ROWS, "table3": evaluate.LEARNED_PAPER_ROWS,
-                "table4": {**{f"SG-Finetuned ({n})": f"SP ({p}) + SG" for n, p in _table4_counts(recs)},
-                           **{f"LFM-3D ({n})": f"SP ({p}) + LFM-3D" for n, p in _table4_counts(recs)}}}
-    titles = {"table1": ("Table 1: relative pose, rendered 90–120° test pairs (rotation error Acc@N, %)", paper.TABLE1),
-              "table2": ("Table 2: NOCS filtering of the finetuned 2D matcher (shoe)", paper.TABLE2),
-              "table3": ("Table 3: per unseen category", paper.TABLE3),
-              "table4": ("Table 4: keypoints per view at test time, no retraining (shoe)", paper.TABLE4),
-              "temple": ("Real photographs: the Middlebury temple ring, by optical-axis angle", None),
-              "fig4": ("Fig. 4: match precision / recall against the finetuned 2D matcher (%)", None),
-              "signal_noise": ("Beyond the paper: LFM-3D against the error of its NOCS input (shoe)", None),
-              "nocs": ("NOCS network (Sec. 4.2; paper: 1.4 cm on unseen shoes)", None),
-              "depth": ("Inverse-depth network (scale/shift-aligned)", None)}
-    for name, (title, paper_table) in titles.items():
-        rs = table(name)
-        if not rs:
-            continue
-        metrics = tuple(sorted(dict.fromkeys(r.metric for r in rs), key=metric_order))
-        if name.startswith("table") or name == "temple":
-            metrics = paper.ACC           # the paper's columns; AUCs are in results.json and <table>.md
-        digits = {"depth": 3, "nocs": 2}.get(name, 1)
-        parts += [f"## {title}\n", markdown_table(rs, metrics, splits_of(rs), paper_table, row_maps.get(name), digits)]
-    diffs = [r for r in recs if " - " in r.metric]
-    if diffs:
-        parts += ["## LFM-3D minus the finetuned 2D matcher on the same pairs (paired bootstrap)\n",
-                  "| split | method | metric | difference [95% interval] | verdict |", "| --- | --- | --- | --- | --- |"]
-        parts += [f"| {r.split} | {r.row} | {r.metric} | {_fmt(r.value, r.ci_low, r.ci_high)} | "
-                  f"{verdict(r.ci_low, r.ci_high)} |" for r in diffs]
-        parts.append("")
-    return "\n".join(parts)
+def finite_or_none(v) -> float | None:
+    return float(v) if v is not None and np.isfinite(v) else None
 
 
-def _table4_counts(recs: list[Record]) -> list[tuple[int, int]]:
-    """Our Table-4 keypoint counts (from the row names) paired with the paper's 1024/2048/4096."""
-    counts = sorted({int(r.row.rsplit("(", 1)[1].rstrip(")")) for r in recs if r.table == "table4"})
-    return list(zip(counts, (1024, 2048, 4096)))
+def pr_records(rows: list[dict], table: str, split: str, scale: str, seed: int = 0) -> list:
+    """`report.Record`s of `pr_summary` rows (non-finite values are left out)."""
+    out = []
+    for r in rows:
+        for stat in FIG4_STATS:
+            if finite_or_none(r[stat]) is not None:
+                lo, hi = finite_or_none(r[f"{stat}_lo"]), finite_or_none(r[f"{stat}_hi"])
+                out.append(Record(table, r["method"], split, stat, float(r[stat]), lo if hi is not None else None,
+                                  hi if lo is not None else None, scale, seed))
+    return out
 
 
-def write_results_markdown(figures_dir: str | Path, header: str) -> Path:
-    """Write `figures_dir/RESULTS.md` from `figures_dir/results.json`."""
-    from .io import atomic_write_bytes
-
-    path = Path(figures_dir) / "RESULTS.md"
-    atomic_write_bytes(path, results_markdown(load_results(Path(figures_dir) / "results.json"), header).encode())
-    return path
-
-
-def results_header(scale, seed: int) -> str:
-    """RESULTS.md's opening: how it was made, the scale, seed, data sources and stand-ins."""
-    from .scales import get_scale
-    from .shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
-
-    S = get_scale(scale)
-    d, f, m, t = S.data, S.features, S.matcher, S.train
-    return f"""# Results at scale `{S.name}`, seed {seed}
-
-Written by `make figures` (`python -m lfm3d.nbrun --scale {S.name} --seed {seed}`) from
-`figures/results.json`; every number below is a record there. Intervals are 95% bootstrap
-intervals over test pairs (1000 resamples); italic rows are the paper's numbers. The paper
-evaluates on Objectron and GSO renders; our numbers are on different data, so compare the
-*orderings and gaps*, not the absolute values.
-
-**Data.** Procedural textured objects rendered with pyrender (EGL, {d.image_size} px longer
-side): seen categories {", ".join(SEEN_CATEGORIES)} ({d.train_instances} training instances
-each, {d.train_pairs} training pairs at {d.train_angle[0]:g}–{d.train_angle[1]:g}°), unseen
-categories {", ".join(UNSEEN_CATEGORIES)}; test pairs are {d.test_pairs} per category of
-{d.test_instances} held-out instances at {d.test_angle[0]:g}–{d.test_angle[1]:g}° between the
-optical axes. Real photographs: the Middlebury temple ring (`data/templeSparseRing`).
-
-**Stand-ins.** SuperPoint → pretrained ALIKED-n16 ({f.max_keypoints} keypoints per view at
-test, {t.max_keypoints} in training); SG-MegaDepth → the pretrained ALIKED LightGlue
-("2D matcher (pretrained)"); SuperGlue finetuning → its first {m.layers} layers finetuned
-for {t.stage2_steps} steps (batch {t.batch_size}); the paper's NOCS U-Net and DPT → small
-U-Nets trained on our renders (`lfm3d.signals`); Objectron → held-out renders and the temple.
-LoFTR and the official SuperPoint/SuperGlue weights are not available offline: those rows
-are absent.
-
-**Recipe deviations at `{S.name}`** (each chosen on held-out *training* pairs, never the test
-pairs): the 3D term is bounded (gate × LayerNorm, gate starting at 0:
-`signal_gate={m.signal_gate}`), gradients are clipped at {t.grad_clip:g}, stage-2 lr {t.lr:g} with
-the 3D branch at ×{t.signal_lr_factor:g}. "LFM-3D NOCS (shoe, rendered NOCS)" is beyond the paper:
-trained and tested with the exact rendered NOCS, the upper bound of what the 3D input adds.
-"""
+def difference_records(diffs: dict[str, list[dict]], table: str, scale: str, seed: int = 0) -> list:
+    """Records (metric `<col> difference vs <reference>`) of `statistics.paired_differences` rows per split."""
+    return [Record(table, d["method"], split, f"{d['metric'].lower()} - {d['reference']}", float(d["difference"]),
+                   float(d["lo"]), float(d["hi"]), scale, seed)
+            for split, ds in diffs.items() for d in ds if np.isfinite(d["difference"])]

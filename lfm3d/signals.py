@@ -31,7 +31,6 @@ Sources (`source.signal` is "nocs", V=3, or "inverse_depth", V=1):
 """
 from __future__ import annotations
 
-import time
 import zlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -43,8 +42,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .io import load_checkpoint, params_key, save_checkpoint, write_json
-from .scales import Scale, get_scale, run_dir
+from .io import load_checkpoint, save_checkpoint
+from tqdm.auto import tqdm
 
 NOCS_EXTENT_CM = 30.0  # objects are normalized to a 30 cm longest side (shapes.EXTENT)
 SIGNAL_DIMS = {"nocs": 3, "inverse_depth": 1}
@@ -510,8 +509,6 @@ def train_network(net: UNet, signal: str, data: dict[str, np.ndarray], cfg: Trai
     With `checkpoint`, saves {model, optimizer, step, rng, losses} every `checkpoint_every` steps
     and at the end, and resumes from it when it exists (an interrupted run continues exactly).
     `until` stops early at that step (a run split in parts). Returns the loss of every step so far."""
-    from tqdm.auto import tqdm
-
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng, gen = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
     step, losses = 0, []
@@ -589,112 +586,6 @@ def evaluate_source(source, views: Iterable, signal: str) -> dict[str, float]:
 # ----------------------------------------------------------------------------- cached nets
 
 
-def net_config(scale: str | Scale, signal: str) -> UNetConfig:
-    """The U-Net of a scale: `paper` is the paper's 28M-parameter class (NOCS, width 104)."""
-    sig = get_scale(scale).signals
-    return UNetConfig(out_channels=SIGNAL_DIMS[signal],
-                      width=sig.nocs_width if signal == "nocs" else sig.depth_width,
-                      mults=tuple(sig.mults), blocks=sig.blocks, heads=sig.heads,
-                      mask_head=sig.mask_head and signal == "nocs", mask_input=sig.mask_input)
-
-
-def train_config(scale: str | Scale) -> TrainConfig:
-    S = get_scale(scale)
-    sig = S.signals
-    return TrainConfig(steps=sig.steps, batch_size=sig.batch_size, lr=sig.lr, seed=S.seed,
-                       checkpoint_every=max(1, min(200, sig.steps)))
-
-
-def split_views(scale: str | Scale, split: str, categories: list[str], limit: int | None = None,
-                seed: int = 0) -> list[dict]:
-    """Views of the data engine's `split` pairs (`data.ensure_pairs`; two views a pair), a random
-    subset of at most `limit` of them (all categories mixed). Train and test instances are the
-    data engine's disjoint instance splits."""
-    from .data import ensure_pairs
-
-    pairs = ensure_pairs(get_scale(scale), split, list(categories))
-    order = np.random.default_rng(seed).permutation(2 * len(pairs))
-    if limit is not None:
-        order = order[:limit]
-    return [pair_views(pairs[int(i) // 2])[int(i) % 2] for i in order]
-
-
-def _cache_key(scale: str | Scale, signal: str, categories: list[str]) -> tuple[str, dict]:
-    S = get_scale(scale)
-    params = {"signal": signal, "categories": sorted(categories), "signals": asdict(S.signals),
-              "data": asdict(S.data), "seed": S.seed, "net": asdict(net_config(S, signal)),
-              "train": asdict(train_config(S))}
-    return f"{signal}-{'-'.join(sorted(categories)) if signal == 'nocs' else 'seen'}-{params_key(params)}", params
-
-
-def ensure_network(scale: str | Scale, signal: str, categories: list[str], progress: bool = True) -> NetworkSource:
-    """Train (resuming a partial run) or reuse the `signal` network of `scale` on the training
-    views of `categories`, cached under runs/<scale>/signals/<key>/: net.pt (checkpoint),
-    crops.npz (training crops), params.json, train.json (time, final loss)."""
-    from .io import load_npz, save_npz
-
-    S = get_scale(scale)
-    key, params = _cache_key(S, signal, categories)
-    folder = run_dir(S, "signals", key)
-    torch.manual_seed(S.seed)
-    net = UNet(net_config(S, signal))
-    cfg = train_config(S)
-    ckpt = folder / "net.pt"
-    done = ckpt.exists() and int(load_checkpoint(ckpt)["step"]) >= cfg.steps
-    if not done:
-        crops_path = folder / "crops.npz"
-        if crops_path.exists():
-            data = load_npz(crops_path)
-        else:
-            views = split_views(S, "train", categories, S.signals.train_views, S.seed)
-            data = training_crops(views, signal, S.signals.image_size)
-            save_npz(crops_path, data)
-        if signal == "nocs":  # for the mean-NOCS baseline
-            np.save(folder / "mean_target.npy", np.nanmean(data["target"][data["mask"]], axis=0).astype(np.float32))
-        write_json(folder / "params.json", params)
-        t0 = time.perf_counter()
-        losses = train_network(net, signal, data, cfg, ckpt, progress=progress)
-        write_json(folder / "train.json", {"seconds": time.perf_counter() - t0, "views": len(data["rgb"]),
-                                           "final_loss": float(np.mean(losses[-20:])), "steps": len(losses),
-                                           "parameters": count_parameters(net)})
-    else:
-        net.load_state_dict(load_checkpoint(ckpt)["model"])
-    source = NetworkSource(net, signal, S.signals.image_size)
-    source.folder = folder
-    return source
-
-
-def ensure_nocs_net(scale: str | Scale, category: str = "shoe", progress: bool = True) -> NetworkSource:
-    """The class-specific NOCS regressor of `category` (trained on its training instances)."""
-    return ensure_network(scale, "nocs", [category], progress)
-
-
-def ensure_depth_net(scale: str | Scale, progress: bool = True) -> NetworkSource:
-    """The class-agnostic inverse-depth network (trained on every SEEN category)."""
-    from .shapes import SEEN_CATEGORIES
-
-    return ensure_network(scale, "inverse_depth", list(SEEN_CATEGORIES), progress)
-
-
-def mean_nocs_baseline(source: NetworkSource) -> ConstantSource:
-    """The trivial NOCS baseline of a trained net: its training views' mean NOCS everywhere."""
-    return ConstantSource(tuple(float(v) for v in np.load(source.folder / "mean_target.npy")), "nocs")
-
-
-def make_source(spec: str, scale: str | Scale = "small", category: str = "shoe", **kwargs):
-    """A source by name: "oracle_nocs", "oracle_depth", "noisy_nocs", "noisy_depth" (kwargs:
-    sigma, outlier_fraction, seed), "nocs_net", "depth_net"."""
-    if spec in ("oracle_nocs", "oracle_depth"):
-        return Oracle("nocs" if spec.endswith("nocs") else "inverse_depth")
-    if spec in ("noisy_nocs", "noisy_depth"):
-        return NoisyOracle("nocs" if spec.endswith("nocs") else "inverse_depth", **kwargs)
-    if spec == "nocs_net":
-        return ensure_nocs_net(scale, category)
-    if spec == "depth_net":
-        return ensure_depth_net(scale)
-    raise ValueError(f"unknown signal source {spec!r}")
-
-
 # ----------------------------------------------------------------------------- reports
 
 
@@ -736,54 +627,3 @@ def example_maps(source, view, signal: str) -> dict[str, np.ndarray]:
     return out
 
 
-def evaluate_nocs(scale: str | Scale, category: str = "shoe", source=None) -> dict[str, dict]:
-    """NOCS error (cm) of the category's net on `eval_views` views of unseen (test) instances and
-    of training instances, beside the mean-NOCS baseline: {row name: metrics}."""
-    S = get_scale(scale)
-    source = source or ensure_nocs_net(S, category)
-    test = split_views(S, "test", [category], S.signals.eval_views, S.seed)
-    train = split_views(S, "train", [category], S.signals.eval_views, S.seed + 1)
-    return {"nocs_net, unseen instances": evaluate_source(source, test, "nocs"),
-            "nocs_net, training instances": evaluate_source(source, train, "nocs"),
-            "mean-NOCS baseline, unseen instances": evaluate_source(mean_nocs_baseline(source), test, "nocs")}
-
-
-def evaluate_depth(scale: str | Scale, source=None) -> dict[str, dict]:
-    """AbsRel and delta<1.25 of the depth net on unseen instances of the seen categories and on
-    the unseen categories, beside a constant inverse depth: {row name: metrics}."""
-    from .shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
-
-    S = get_scale(scale)
-    source = source or ensure_depth_net(S)
-    seen = split_views(S, "test", list(SEEN_CATEGORIES), S.signals.eval_views, S.seed)
-    unseen = split_views(S, "test", list(UNSEEN_CATEGORIES), S.signals.eval_views, S.seed)
-    const = ConstantSource((1.0,), "inverse_depth")
-    return {"depth_net, seen categories (unseen instances)": evaluate_source(source, seen, "inverse_depth"),
-            "depth_net, unseen categories": evaluate_source(source, unseen, "inverse_depth"),
-            "constant baseline, seen categories": evaluate_source(const, seen, "inverse_depth"),
-            "constant baseline, unseen categories": evaluate_source(const, unseen, "inverse_depth")}
-
-
-def metrics_markdown(rows: dict[str, dict], columns: dict[str, str]) -> str:
-    """A Markdown table: one row per entry of `rows`, `columns` = {metric key: header}."""
-    lines = ["| source | " + " | ".join(columns.values()) + " |",
-             "| --- |" + " --- |" * len(columns)]
-    for name, m in rows.items():
-        lines.append(f"| {name} | " + " | ".join(f"{m[k]:.3f}" if isinstance(m[k], float) else str(m[k])
-                                                 for k in columns) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def temple_views(n: int = 4) -> list[dict]:
-    """`n` evenly spaced real views of the Middlebury temple (`lfm3d.realdata`): rgb, the
-    brightness mask, K, cam_from_world, name. No depth or NOCS: qualitative use only."""
-    from . import realdata
-
-    views = realdata.load_temple_views()
-    picks = np.linspace(0, len(views) - 1, min(n, len(views))).round().astype(int)
-    out = []
-    for i in picks:
-        rgb = realdata.read_rgb(views[i].path)
-        out.append({"rgb": rgb, "mask": realdata.brightness_mask(rgb), "K": views[i].K,
-                    "cam_from_world": views[i].cam_from_world, "name": Path(views[i].name).stem})
-    return out

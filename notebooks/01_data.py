@@ -27,12 +27,13 @@ output_dir = "figures"   # relative paths are taken from the repository root
 gallery_instances = 6
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
 from lfm3d import data, plots, shapes
+from lfm3d.experiments import datasets
 
 print("seen (training) categories:", shapes.SEEN_CATEGORIES)
 print("unseen categories:", shapes.UNSEEN_CATEGORIES)
@@ -50,8 +51,8 @@ plots.save_figure(plots.gallery_figure(views), out / "01_gallery.png")
 # ## One evaluation pair (held-out instance, 90–120°): rgb, depth, mask and NOCS
 
 # %%
-test = data.ensure_pairs(S, "test", shapes.SEEN_CATEGORIES)
-train = data.ensure_pairs(S, "train", shapes.SEEN_CATEGORIES)
+test = datasets.ensure_pairs(S, "test", shapes.SEEN_CATEGORIES)
+train = datasets.ensure_pairs(S, "train", shapes.SEEN_CATEGORIES)
 pair = test[seed % len(test)]
 plots.save_figure(plots.pair_figure(pair), out / "01_pair.png")
 

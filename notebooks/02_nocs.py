@@ -27,7 +27,7 @@ output_dir = "figures"   # relative paths are taken from the repository root
 category = "shoe"
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
@@ -35,17 +35,19 @@ assert S.name == scale
 import json
 
 from lfm3d import plots, report, signals
+from lfm3d.experiments import datasets, estimators
 
-source = signals.ensure_nocs_net(S, category)
+source = estimators.ensure_nocs_net(S, category)
+log = estimators.network_artefact(S, "nocs", [category]).folder / "train.json"
 print("network:", source.net.cfg, f"{signals.count_parameters(source.net) / 1e6:.2f}M parameters")
-print("training:", json.loads((source.folder / "train.json").read_text()) if (source.folder / "train.json").exists() else "reused")
+print("training:", json.loads(log.read_text()))
 
 # %% [markdown]
 # ## NOCS error in cm (30 cm objects)
 
 # %%
-rows = signals.evaluate_nocs(S, category, source)
-table = signals.metrics_markdown(rows, {"nocs_cm": "NOCS error (cm)", "pixels": "pixels"})
+rows = estimators.evaluate_nocs(S, category, source)
+table = estimators.metrics_markdown(rows, {"nocs_cm": "NOCS error (cm)", "pixels": "pixels"})
 table += f"\nPaper (28M U-Net, GSO shoes, unseen models): 1.4 cm. Scale `{S.name}`: procedural {category} renders.\n"
 (out / f"02_nocs_error_{S.name}.md").write_text(table)
 print(table)
@@ -57,7 +59,7 @@ report.update_results(out / "results.json", [
 # ## Input / mask / predicted NOCS / error (like Fig. 3)
 
 # %%
-views = signals.split_views(S, "test", [category], 6, seed)
+views = datasets.split_views(S, "test", [category], 6, seed)
 examples = [signals.example_maps(source, v, "nocs") for v in views]
 fig = plots.signal_examples_figure(
     examples, [("rgb", "input"), ("mask", "mask"), ("pred", "predicted NOCS"), ("gt", "rendered NOCS"),

@@ -28,25 +28,28 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
 import json
 
-from lfm3d import plots, realdata, report, signals
+from lfm3d import plots, report, signals
+from lfm3d.experiments import datasets, estimators
+from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 
-source = signals.ensure_depth_net(S)
+source = estimators.ensure_depth_net(S)
+log = estimators.network_artefact(S, "inverse_depth", list(SEEN_CATEGORIES)).folder / "train.json"
 print("network:", source.net.cfg, f"{signals.count_parameters(source.net) / 1e6:.2f}M parameters")
-print("training:", json.loads((source.folder / "train.json").read_text()) if (source.folder / "train.json").exists() else "reused")
+print("training:", json.loads(log.read_text()))
 
 # %% [markdown]
 # ## AbsRel and δ<1.25 after scale-and-shift alignment
 
 # %%
-rows = signals.evaluate_depth(S, source)
-table = signals.metrics_markdown(rows, {"absrel": "AbsRel", "delta1": "δ<1.25", "views": "views"})
+rows = estimators.evaluate_depth(S, source)
+table = estimators.metrics_markdown(rows, {"absrel": "AbsRel", "delta1": "δ<1.25", "views": "views"})
 table += f"\nScale `{S.name}`: procedural renders; the paper used DPT (no depth metrics reported).\n"
 (out / f"03_depth_metrics_{S.name}.md").write_text(table)
 print(table)
@@ -59,10 +62,8 @@ report.update_results(out / "results.json", [
 # Predicted inverse depth is shown after alignment to the rendered one (same colour scale).
 
 # %%
-from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
-
-views = (signals.split_views(S, "test", list(SEEN_CATEGORIES), 3, seed)
-         + signals.split_views(S, "test", list(UNSEEN_CATEGORIES), 3, seed))
+views = (datasets.split_views(S, "test", list(SEEN_CATEGORIES), 3, seed)
+         + datasets.split_views(S, "test", list(UNSEEN_CATEGORIES), 3, seed))
 examples = [signals.example_maps(source, v, "inverse_depth") for v in views]
 fig = plots.signal_examples_figure(
     examples, [("rgb", "input"), ("pred", "predicted (aligned)"), ("gt", "rendered"), ("error", "error")],
@@ -76,7 +77,7 @@ plots.save_figure(fig, out / f"03_depth_examples_{S.name}.png")
 # normalized on it.
 
 # %%
-temple = signals.temple_views(4)
+temple = datasets.temple_views(4)
 examples = [signals.example_maps(source, v, "inverse_depth") for v in temple]
 fig = plots.signal_examples_figure(examples, [("rgb", "input"), ("mask", "mask"), ("pred", "predicted inverse depth")],
                                    column_titles=[v["name"] for v in temple])

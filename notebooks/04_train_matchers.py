@@ -24,16 +24,17 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-from lfm3d import io, plots, train
+from lfm3d import io, plots
+from lfm3d.experiments import matchers
 
-stage1 = train.ensure_stage1(S)
+stage1 = matchers.ensure_stage1(S)
 print("stage 1:", stage1 or f"pretrained {S.matcher.backbone} weights (no stage-1 training)")
-checkpoints = {v.name: train.ensure_variant(S, v) for v in train.all_variants()}
+checkpoints = {v.name: matchers.ensure_variant(S, v) for v in matchers.all_variants()}
 for name, path in checkpoints.items():
     print(f"{name:28s} {path.relative_to(path.parents[2])}")
 

@@ -25,20 +25,21 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-from lfm3d import evaluate, plots, report
+from lfm3d import plots, report
+from lfm3d.experiments import rows, tables
 
-fig4 = evaluate.fig4_experiment(S, seed=seed)
+fig4 = tables.fig4_experiment(S, seed=seed)
 plots.save_figure(plots.pr_curves_figure({split: r["curves"] for split, r in fig4.items()}), out / "fig4_pr_curves.png")
 
 # %%
-records = [rec for split, r in fig4.items() for rec in evaluate.pr_records(r["rows"], "fig4", split, S.name, seed)]
+records = [rec for split, r in fig4.items() for rec in report.pr_records(r["rows"], "fig4", split, S.name, seed)]
 report.update_results(out / "results.json", records)
 table = "# Fig. 4: match precision / recall statistics\n\n" + "\n".join(
-    f"## {split}\n\n" + evaluate.pr_markdown({split: r["rows"]}, evaluate.FIG4_SPLITS[split][0]) for split, r in fig4.items())
+    f"## {split}\n\n" + tables.pr_markdown({split: r["rows"]}, rows.FIG4_SPLITS[split][0]) for split, r in fig4.items())
 (out / "fig4.md").write_text(table)
 print(table)

@@ -30,22 +30,23 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-from lfm3d import evaluate, paper, report
+from lfm3d import report
+from lfm3d.experiments import paper, rows, tables
 
-summaries = evaluate.first_results_table(S, out, seed=seed, network_nocs=True)
+summaries = tables.first_results_table(S, out, seed=seed, network_nocs=True)
 
 # %% [markdown]
 # ## Rendered 90–120° pairs, beside the paper's Objectron numbers
 
 # %%
-records = evaluate.report_records(summaries["rendered"], "table1", S.name, seed)
+records = report.summary_records(summaries["rendered"], "table1", S.name, seed)
 report.update_results(out / "results.json", records)
-print(report.markdown_table(records, paper.ACC, ("shoe", "camera", "unseen"), paper.TABLE1, evaluate.PAPER_ROWS))
+print(report.records_table(records, paper.ACC, ("shoe", "camera", "unseen"), paper.TABLE1, rows.PAPER_ROWS))
 
 # %%
 print((out / "table1_rendered.md").read_text())
@@ -54,7 +55,7 @@ print((out / "table1_rendered.md").read_text())
 # ## Temple photographs by optical-axis band
 
 # %%
-report.update_results(out / "results.json", evaluate.report_records(summaries["temple"], "temple", S.name, seed))
+report.update_results(out / "results.json", report.summary_records(summaries["temple"], "temple", S.name, seed))
 print((out / "table1_temple.md").read_text())
 
 # %% [markdown]
@@ -66,12 +67,12 @@ print((out / "table1_temple.md").read_text())
 # Rows the project cannot produce are listed with why.
 
 # %%
-learned = evaluate.learned_tables(S, out, seed=seed)
-records = evaluate.report_records(learned["table1"], "table1", S.name, seed)
-report.update_results(out / "results.json", records + evaluate.difference_records(learned["differences"], "table1",
-                                                                                   S.name, seed))
-print(report.markdown_table(records, paper.ACC, ("shoe", "camera", "unseen"), paper.TABLE1, evaluate.LEARNED_PAPER_ROWS))
-for row, why in evaluate.UNAVAILABLE_ROWS.items():
+learned = tables.learned_tables(S, out, seed=seed)
+records = report.summary_records(learned["table1"], "table1", S.name, seed)
+report.update_results(out / "results.json", records + report.difference_records(learned["differences"], "table1",
+                                                                                 S.name, seed))
+print(report.records_table(records, paper.ACC, ("shoe", "camera", "unseen"), paper.TABLE1, rows.LEARNED_PAPER_ROWS))
+for row, why in rows.UNAVAILABLE_ROWS.items():
     print(f"not produced: {row}: {why}")
 
 # %% [markdown]
@@ -84,22 +85,22 @@ print((out / "table1_lfm3d_vs_2d.md").read_text())
 # ## Table 2: NOCS filtering of the finetuned 2D matcher's matches (shoe)
 
 # %%
-records = evaluate.report_records(learned["table2"], "table2", S.name, seed)
+records = report.summary_records(learned["table2"], "table2", S.name, seed)
 report.update_results(out / "results.json", records)
-print(report.markdown_table(records, paper.ACC, ("shoe",), paper.TABLE2, evaluate.TABLE2_PAPER_ROWS))
+print(report.records_table(records, paper.ACC, ("shoe",), paper.TABLE2, rows.TABLE2_PAPER_ROWS))
 print((out / "table2.md").read_text())
 
 # %% [markdown]
 # ## Table 3: per unseen category
 
 # %%
-records = evaluate.report_records(learned["table3"], "table3", S.name, seed)
+records = report.summary_records(learned["table3"], "table3", S.name, seed)
 report.update_results(out / "results.json", records)
-print(report.markdown_table(records, paper.ACC, tuple(learned["table3"]), paper.TABLE3, evaluate.LEARNED_PAPER_ROWS))
+print(report.records_table(records, paper.ACC, tuple(learned["table3"]), paper.TABLE3, rows.LEARNED_PAPER_ROWS))
 
 # %% [markdown]
 # ## The learned generic models on the temple photographs
 
 # %%
-report.update_results(out / "results.json", evaluate.report_records(learned["temple"], "temple", S.name, seed))
+report.update_results(out / "results.json", report.summary_records(learned["temple"], "temple", S.name, seed))
 print((out / "table1_temple_learned.md").read_text())

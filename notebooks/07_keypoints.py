@@ -22,18 +22,19 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-from lfm3d import evaluate, paper, report
+from lfm3d import report
+from lfm3d.experiments import paper, rows, tables
 
-print("keypoint counts:", evaluate.keypoint_counts(S))
-summaries = evaluate.keypoint_table(S, out, seed=seed)
+print("keypoint counts:", rows.keypoint_counts(S))
+summaries = tables.keypoint_table(S, out, seed=seed)
 
 # %%
-records = evaluate.report_records(summaries, "table4", S.name, seed)
+records = report.summary_records(summaries, "table4", S.name, seed)
 report.update_results(out / "results.json", records)
-print(report.markdown_table(records, paper.ACC, ("shoe",), paper.TABLE4, evaluate.table4_paper_rows(S)))
+print(report.records_table(records, paper.ACC, ("shoe",), paper.TABLE4, rows.table4_paper_rows(S)))
 print((out / "table4.md").read_text())

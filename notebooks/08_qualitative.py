@@ -24,36 +24,36 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-from lfm3d import evaluate, plots
+from lfm3d import plots
+from lfm3d.experiments import datasets, rows, tables
 
-splits = evaluate.rendered_test_splits(S)
-shoe_models = (evaluate.PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", evaluate.REFERENCE_3D)
-camera_models = (evaluate.PRETRAINED_2D, "SG-Finetuned (camera)", "LFM-3D MDE (camera)")
+shoe_models = (rows.PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", rows.REFERENCE_3D)
+camera_models = (rows.PRETRAINED_2D, "SG-Finetuned (camera)", "LFM-3D MDE (camera)")
+pairs = {split: datasets.test_pairs(S, split) for split in ("shoe", "camera")}
+stored = {split: datasets.test_features(S, split) for split in ("shoe", "camera")}
 for split, models in (("shoe", shoe_models), ("camera", camera_models)):
-    pair = splits[split][0]
-    plots.save_figure(plots.matches_figure(pair, evaluate.qualitative_matches(S, pair, models)),
-                      out / f"fig1_matches_{split}.png")
+    panels = tables.qualitative_matches(S, pairs[split][0], models, stored[split], k=0)
+    plots.save_figure(plots.matches_figure(pairs[split][0], panels), out / f"fig1_matches_{split}.png")
 
 # %% [markdown]
 # ## Failure cases of LFM-3D (shoe): the pairs with its largest rotation errors
 
 # %%
-for rank, k in enumerate(evaluate.failure_pairs(S, "LFM-3D NOCS (shoe)", "shoe", count=2)):
-    pair = splits["shoe"][k]
-    plots.save_figure(plots.matches_figure(pair, evaluate.qualitative_matches(S, pair, shoe_models)),
-                      out / f"fig5_failure_{rank}.png")
+for rank, k in enumerate(tables.failure_pairs(S, "LFM-3D NOCS (shoe)", "shoe", count=2)):
+    panels = tables.qualitative_matches(S, pairs["shoe"][k], shoe_models, stored["shoe"], k=k)
+    plots.save_figure(plots.matches_figure(pairs["shoe"][k], panels), out / f"fig5_failure_{rank}.png")
 
 # %% [markdown]
 # ## A temple photograph pair (90–120°), generic models
 
 # %%
-temple = evaluate.temple_evaluation_pairs(S, evaluate.TEMPLE_BANDS[0])
+temple = datasets.temple_evaluation_pairs(S, datasets.TEMPLE_BANDS[0])
 if temple:
-    models = (evaluate.PRETRAINED_2D, "SG-Finetuned (generic)", "LFM-3D MDE (generic)")
-    panels = evaluate.qualitative_matches(S, temple[0], models, S.features.real_max_keypoints)
+    models = (rows.PRETRAINED_2D, "SG-Finetuned (generic)", "LFM-3D MDE (generic)")
+    panels = tables.qualitative_matches(S, temple[0], models, max_keypoints=S.features.real_max_keypoints)
     plots.save_figure(plots.matches_figure(temple[0], panels), out / "fig1_matches_temple.png")

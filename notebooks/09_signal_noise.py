@@ -25,19 +25,20 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.nbrun import notebook_setup
+from lfm3d.experiments.nbrun import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-from lfm3d import evaluate, plots, report
+from lfm3d import plots, report
+from lfm3d.experiments import tables
 
-rows, baseline = evaluate.signal_noise_curve(S, seed=seed)
+rows, baseline = tables.signal_noise_curve(S, seed=seed)
 plots.save_figure(plots.noise_curve_figure(rows, baseline=baseline), out / "signal_noise.png")
 
 # %%
-table = evaluate.signal_noise_markdown(rows, baseline)
+table = tables.signal_noise_markdown(rows, baseline)
 (out / "signal_noise.md").write_text(table)
 print(table)
-records = evaluate.signal_noise_records(rows, S.name, seed)
+records = tables.signal_noise_records(rows, S.name, seed)
 report.update_results(out / "results.json", records)

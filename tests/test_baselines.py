@@ -99,7 +99,7 @@ def test_pretrained_lightglue_matches_a_homography_pair():
     torch.set_num_threads(1)
     from test_features import blob_image
 
-    model = baselines.load_pretrained_lightglue()
+    model = baselines.kornia_lightglue()
     assert not model.training and model.conf.input_dim == 128
     img0 = blob_image(192, seed=4, n=150)
     H = np.array([[0.95, 0.12, 8.0], [-0.1, 0.97, 12.0], [2e-4, 1e-4, 1.0]])

@@ -235,11 +235,12 @@ def test_independent_shard_writers_compose(tmp_path, boxes):
 
 
 def test_ensure_pairs_uses_scale_splits_and_caches(tmp_path, monkeypatch, boxes):
-    from lfm3d.scales import get_scale
+    from lfm3d.experiments import datasets
+    from lfm3d.experiments.scales import get_scale
 
     monkeypatch.setenv("LFM3D_RUNS", str(tmp_path))
     d = get_scale("smoke").data
-    test = D.ensure_pairs("smoke", "test", categories=("box",), progress=False)
+    test = datasets.ensure_pairs("smoke", "test", categories=("box",), progress=False)
     assert len(test) == d.test_pairs
     held_out = range(d.train_instances, d.train_instances + d.test_instances)
     for j in range(len(test)):
@@ -249,12 +250,12 @@ def test_ensure_pairs_uses_scale_splits_and_caches(tmp_path, monkeypatch, boxes)
         assert max(pair["depth0"].shape) == d.image_size
     assert test.root.parent == tmp_path / "smoke" / "pairs"
     mtimes = {p: p.stat().st_mtime_ns for p in test.root.iterdir()}
-    again = D.ensure_pairs("smoke", "test", categories=("box",), progress=False)
+    again = datasets.ensure_pairs("smoke", "test", categories=("box",), progress=False)
     assert again.root == test.root and {p: p.stat().st_mtime_ns for p in again.root.iterdir()} == mtimes
-    train_cfg = D.pair_config("smoke", "train", ("box",))
+    train_cfg = datasets.pair_config("smoke", "train", ("box",))
     assert train_cfg.instances == tuple(range(d.train_instances)) and train_cfg.angle_range == d.train_angle
     with pytest.raises(ValueError, match="split"):
-        D.pair_config("smoke", "val", ("box",))
+        datasets.pair_config("smoke", "val", ("box",))
 
 
 def test_homography_dataset_roundtrip(tmp_path):

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from lfm3d import geometry, metrics
+from lfm3d import evaluation, geometry, metrics, report, statistics
+from lfm3d.experiments import rows
 
 
 def test_precision_of_planted_outliers():
@@ -23,7 +24,8 @@ def test_pr_curve_sweeps_confidence():
     gt0 = np.array([0, 1, 2, 3, -1, -1])
     matches0 = np.array([0, 1, 3, 3, 4, -1])
     scores = np.array([0.9, 0.6, 0.8, 0.2, 0.5, 0.0])
-    c = metrics.pr_curve([(matches0, scores, gt0)], thresholds=[0.0, 0.55, 0.85, 0.95])
+    record = {"method": "m", "pair": 0, "matches0": matches0, "scores0": scores, "gt0": gt0}
+    c = statistics.pr_curve([record], thresholds=[0.0, 0.55, 0.85, 0.95])
     # t=0: 5 predicted (3 correct) ; t=.55: 0,1,2 (2 correct) ; t=.85: 0 ; t=.95: none
     np.testing.assert_allclose(c["precision"], [3 / 5, 2 / 3, 1.0, np.nan])
     np.testing.assert_allclose(c["recall"], [3 / 4, 2 / 4, 1 / 4, 0.0])
@@ -100,35 +102,34 @@ def test_pose_failures_and_bad_intrinsics():
 def test_evaluate_pipeline_on_planted_matches(tmp_path):
     """A callable matcher returning the planted correspondences: ~0 rotation error; a matcher
     returning nothing: a 180 deg failure; tables computed from the records."""
-    from lfm3d import evaluate
-
     rng = np.random.default_rng(5)
     K, cams, (uv0, uv1) = synthetic_scene(rng)
     pair = {"rgb0": np.zeros((240, 256, 3), np.uint8), "rgb1": np.zeros((240, 256, 3), np.uint8),
             "K0": K, "K1": K, "cam_from_world0": cams[0], "cam_from_world1": cams[1], "name": "planted"}
     perm = rng.permutation(len(uv1))
     feats = ({"keypoints": uv0.astype(np.float32)}, {"keypoints": uv1[perm].astype(np.float32)})
-    planted = evaluate.Method("planted", "none", lambda p, f0, f1: (np.argsort(perm), np.ones(len(perm))))
-    empty = evaluate.Method("empty", "none", lambda p, f0, f1: (np.full(len(perm), -1), np.zeros(len(perm))))
+    planted = evaluation.Method("planted", "none", lambda p, f0, f1: (np.argsort(perm), np.ones(len(perm))))
+    empty = evaluation.Method("empty", "none", lambda p, f0, f1: (np.full(len(perm), -1), np.zeros(len(perm))))
     labels = (np.argsort(perm), perm)
-    good = evaluate.evaluate_pair(pair, planted, feats, labels, keep_matches=True)
-    curve = metrics.pr_curve([(good["matches0"], good["scores0"], good["gt0"])], [0.5, 1.0])
+    good = evaluation.evaluate_pair(pair, planted, feats, labels, keep_matches=True)
+    curve = statistics.pr_curve([{**good, "pair": 0}], [0.5, 1.0])
     np.testing.assert_allclose(curve["precision"], [1.0, 1.0])
     good = {k: v for k, v in good.items() if k not in ("matches0", "scores0", "gt0")}
-    bad = evaluate.evaluate_pair(pair, empty, feats, labels)
+    bad = evaluation.evaluate_pair(pair, empty, feats, labels)
     assert good["rot_err"] < 0.05 and good["precision"] == 1.0 and good["recall"] == 1.0
     assert bad["rot_err"] == 180.0 and bad["n_matches"] == 0 and bad["recall"] == 0.0
+    assert np.isnan(bad["precision"])            # nothing predicted: precision undefined
 
     records = []
     for k, err in enumerate([1.0, 3.0, 10.0, 180.0]):
         records.append({**good, "pair": k, "method": "A", "rot_err": err})
         records.append({**good, "pair": k, "method": "B", "rot_err": err + 6.0})
-    rows = {r["method"]: r for r in evaluate.summarize(records, n_boot=200)}
+    rows = {r["method"]: r for r in statistics.summarize(records, n_boot=200)}
     assert rows["A"]["Acc@5"] == 50.0 and rows["B"]["Acc@5"] == 0.0 and rows["B"]["Acc@10"] == 50.0
     assert rows["A"]["AUC@5"] == pytest.approx(metrics.pose_auc([1, 3, 10, 180], 5))
-    (diff,) = evaluate.paired_differences(records, "A", "Acc@5", n_boot=200)
+    (diff,) = statistics.paired_differences(records, "A", "Acc@5", n_boot=200)
     assert diff["method"] == "B" and diff["difference"] == -50.0
-    evaluate.write_results({"planted": records}, tmp_path, "t", "planted", reference="A", n_boot=100)
+    report.write_results({"planted": records}, tmp_path, "t", "planted", reference="A", n_boot=100)
     md = (tmp_path / "t.md").read_text()
     assert "| A | 4 | 50.0 [" in md and (tmp_path / "t.csv").exists() and (tmp_path / "t_pairs.csv").exists()
 
@@ -138,8 +139,6 @@ def test_source_nocs_feeds_pnp_like_the_oracle():
     the oracle's pose, and it is called once per view even when several methods use it."""
     from scipy.spatial.transform import Rotation
     from test_groundtruth import two_view_sphere
-
-    from lfm3d import evaluate
 
     pair = two_view_sphere(100.0)
     S = np.eye(4)
@@ -156,11 +155,11 @@ def test_source_nocs_feeds_pnp_like_the_oracle():
         i = 0 if view["rgb"] is pair["rgb0"] else 1
         return np.nan_to_num(pair[f"nocs{i}"]), view["mask"]
 
-    maps = evaluate.source_nocs(source)
-    method = evaluate.nocs_methods("test")[1]
-    rec = evaluate.evaluate_pair(pair, method, None, nocs_maps=maps)
-    rec_again = evaluate.evaluate_pair(pair, method, None, nocs_maps=maps)
-    oracle = evaluate.evaluate_pair(pair, evaluate.DENSE_PNP, None)
+    maps = evaluation.source_nocs(source)
+    method = evaluation.nocs_methods("test")[1]
+    rec = evaluation.evaluate_pair(pair, method, None, nocs_maps=maps)
+    rec_again = evaluation.evaluate_pair(pair, method, None, nocs_maps=maps)
+    oracle = evaluation.evaluate_pair(pair, rows.DENSE_PNP, None)
     assert rec["rot_err"] == pytest.approx(oracle["rot_err"], abs=1e-6) and rec["rot_err"] < 0.1
     assert rec_again["rot_err"] == rec["rot_err"] and len(calls) == 2
 

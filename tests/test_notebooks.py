@@ -1,7 +1,7 @@
 """Every paper notebook runs at `smoke` scale with papermill, and each .py/.ipynb pair is in sync."""
 import pytest
 
-from lfm3d import nbrun
+from lfm3d.experiments import nbrun
 
 # Raise as notebooks land: fewer found than this means discovery broke.
 EXPECTED_AT_LEAST = 9

@@ -3,8 +3,8 @@ import re
 
 import pytest
 
-from lfm3d import paper
-from lfm3d.scales import REPO_ROOT
+from lfm3d.experiments import paper
+from lfm3d.experiments.cache import REPO_ROOT
 
 TEX = REPO_ROOT.parent / "shared" / "paper" / "lfm3d-paper.tex"
 

@@ -4,7 +4,8 @@ from dataclasses import asdict
 import pytest
 
 from lfm3d import report
-from lfm3d.report import Record, markdown_table, update_results
+from lfm3d.experiments import results
+from lfm3d.report import Record, records_table, update_results
 
 
 def rec(row, value, metric="acc@15", split="shoe", seed=0):
@@ -25,7 +26,7 @@ def test_non_finite_is_refused(tmp_path):
 
 
 def test_markdown_table_puts_paper_beside_ours():
-    text = markdown_table([rec("ours", 30.0)], ("acc@15",), ("shoe",),
+    text = records_table([rec("ours", 30.0)], ("acc@15",), ("shoe",),
                           paper={"Theirs": {"shoe": {"acc@15": 40.2}}}, paper_rows={"ours": "Theirs"})
     lines = text.splitlines()
     assert lines[2] == "| ours | 30.0 [29.0, 31.0] |"
@@ -37,10 +38,10 @@ def as_json(table, row, split, metric, value, lo, hi):
 
 
 def test_verdicts_follow_the_interval():
-    assert report.verdict(0.5, 3.0) == report.SIGNIFICANT
-    assert report.verdict(-3.0, -0.1) == report.REVERSED
-    assert report.verdict(-1.0, 2.0) == report.UNRESOLVED
-    assert report.verdict(None, None) == report.MISSING
+    assert results.verdict(0.5, 3.0) == results.SIGNIFICANT
+    assert results.verdict(-3.0, -0.1) == results.REVERSED
+    assert results.verdict(-1.0, 2.0) == results.UNRESOLVED
+    assert results.verdict(None, None) == results.MISSING
 
 
 def test_claims_read_paired_differences_and_separated_intervals():
@@ -55,30 +56,30 @@ def test_claims_read_paired_differences_and_separated_intervals():
                 as_json("signal_noise", f"{ref}, fed rendered NOCS + noise σ = 0", "shoe", "nocs_cm", 0.0, None, None),
                 as_json("signal_noise", f"{ref}, fed the NOCS network", "shoe", "precision", 1.0, 0.5, 2.0),
                 as_json("signal_noise", f"{ref}, fed the NOCS network", "shoe", "nocs_cm", 5.7, None, None)]
-    found = {c: (e, v) for c, e, v in report.claims(records)}
+    found = {c: (e, v) for c, e, v in results.claims(records)}
     shoe = found["Table 1: LFM-3D NOCS (shoe) beats SG-Finetuned (shoe) on shoe 90–120° pairs (Acc@15)"]
     assert shoe == ("Acc@15 30.0 [20.0, 40.0] vs 10.0 [5.0, 15.0]; paired difference 20.0 [8.0, 31.0]",
-                    report.SIGNIFICANT)
-    assert found["Fig. 4: LFM-3D raises the match recall over the finetuned 2D model (camera)"][1] == report.REVERSED
+                    results.SIGNIFICANT)
+    assert found["Fig. 4: LFM-3D raises the match recall over the finetuned 2D model (camera)"][1] == results.REVERSED
     # the paper's +6.2 recall gain lies above [-0.1, 0.8]
     shoe_gain = next(v for c, v in found.items() if c.startswith("Fig. 4: LFM-3D raises the match recall") and "(shoe)" in c)
-    assert shoe_gain[1] == report.UNRESOLVED + "; smaller than the paper's (+6.2 lies above the interval)"
+    assert shoe_gain[1] == results.UNRESOLVED + "; smaller than the paper's (+6.2 lies above the interval)"
     # finetuned 10 [5, 15] vs pretrained 12 [6, 18]: overlapping intervals are not a result
     assert found["Table 1: finetuning on object renders beats the pretrained 2D matcher (shoe)"][1].startswith(
         "not resolved")
     noise = next(v for c, v in found.items() if c.startswith("beyond the paper: LFM-3D's gain needs"))
     assert noise == ("precision by input error 0.0 cm: 40.0; with the NOCS network (5.7 cm): 1.0 [0.5, 2.0]",
-                     report.SIGNIFICANT)
+                     results.SIGNIFICANT)
     assert found["Table 1: LFM-3D MDE (camera) beats SG-Finetuned (camera) on camera 90–120° pairs (Acc@15)"][1] \
-        == report.MISSING
+        == results.MISSING
 
 
 def test_results_markdown_puts_every_table_beside_the_paper(tmp_path):
     records = [as_json("table1", "SIFT + MNN", s, "acc@15", 1.0, 0.0, 2.0) for s in ("unseen", "shoe")]
     records.append(as_json("table4", "LFM-3D (512)", "shoe", "acc@5", 3.0, 1.0, 5.0))
     report.write_json(tmp_path / "results.json", records)
-    text = report.write_results_markdown(tmp_path, "# header").read_text()
-    assert text.startswith("# header\n")
+    text = results.write_results_markdown(tmp_path).read_text()
+    assert text.startswith("# Results at scale `smoke`, seed 0\n")
     table1 = text[text.index("## Table 1"):]
     assert "| method | shoe acc@5 | shoe acc@10 | shoe acc@15 | unseen acc@5 |" in table1   # shoe first
     assert "| *paper: SIFT + MNN* | *4.0* | *7.8* | *11.8* | *4.8* | *9.2* | *12.9* |" in table1
@@ -88,13 +89,13 @@ def test_results_markdown_puts_every_table_beside_the_paper(tmp_path):
 def test_metric_order_and_decimals():
     assert sorted(["precision", "auc@10", "acc@15", "acc@5", "acc@10"], key=report.metric_order) == \
         ["acc@5", "acc@10", "acc@15", "auc@10", "precision"]
-    text = markdown_table([Record("depth", "net", "synthetic", "absrel", 0.0404, None, None, "smoke", 0)],
+    text = records_table([Record("depth", "net", "synthetic", "absrel", 0.0404, None, None, "smoke", 0)],
                           ("absrel",), ("synthetic",), digits=3)
     assert "| net | 0.040 |" in text
 
 
 def test_nbrun_results_rewrites_results_md(tmp_path):
-    from lfm3d import nbrun
+    from lfm3d.experiments import nbrun
 
     with pytest.raises(SystemExit, match="no results.json"):
         nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)])
@@ -102,3 +103,16 @@ def test_nbrun_results_rewrites_results_md(tmp_path):
     assert nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)]) == 0
     text = (tmp_path / "RESULTS.md").read_text()
     assert text.startswith("# Results at scale `smoke`, seed 0") and "| SIFT + MNN | – | – | 3.0 [2.0, 4.0] |" in text
+
+
+def test_results_header_comes_from_the_records_not_the_command_line(tmp_path):
+    """`nbrun --results --scale paper` over records made at `smoke` is headed `smoke`; records
+    of two scales are refused (defect: the header used to follow --scale)."""
+    from lfm3d.experiments import nbrun
+
+    update_results(tmp_path / "results.json", [rec("SIFT + MNN", 3.0)])
+    assert nbrun.main(["--scale", "paper", "--results", "--output-dir", str(tmp_path)]) == 0
+    assert (tmp_path / "RESULTS.md").read_text().startswith("# Results at scale `smoke`, seed 0")
+    update_results(tmp_path / "results.json", [Record("table1", "x", "shoe", "acc@5", 1.0, 0.0, 2.0, "small", 0)])
+    with pytest.raises(SystemExit, match="2 \\(scale, seed\\) combinations"):
+        nbrun.main(["--results", "--output-dir", str(tmp_path)])

@@ -9,11 +9,17 @@ import numpy as np
 import pytest
 import torch
 
-from lfm3d import io
+from lfm3d import data, io, metrics, shapes
+from lfm3d.experiments import estimators, matchers
+from lfm3d.experiments.scales import get_scale
+from lfm3d.featurepairs import (collate_pairs, feature_pair_from_homography, feature_pair_from_rendered,
+                                keypoint_signal, load_feature_pairs, save_feature_pairs, synthetic_pairs)
+from lfm3d.features import extract
+from lfm3d.groundtruth import homography_labels, warp_homography
 from lfm3d.matcher import Matcher, MatcherConfig
-from lfm3d.train import (CHECKPOINT, HISTORY, TrainConfig, assignment_nll, collate_pairs, evaluate,
-                         load_feature_pairs, load_trained, lr_factor, match_counts, precision_recall,
-                         save_feature_pairs, set_trainable, synthetic_pairs, train_matcher)
+from lfm3d.signals import Oracle, pair_views
+from lfm3d.train import (CHECKPOINT, HISTORY, TrainConfig, assignment_nll, load_trained, lr_factor, pair_matcher,
+                         set_trainable, train_matcher, validate)
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parent.parent
@@ -76,23 +82,27 @@ def test_feature_pairs_round_trip(tmp_path):
     assert len(back) == 2 and all(np.array_equal(back[i][k], pairs[i][k]) for i in range(2) for k in pairs[i])
 
 
-def test_precision_recall_counts():
-    m = torch.tensor([[1, -1, 0, 2, 3]])
-    gt = torch.tensor([[1, 2, 1, -2, -1]])
-    counts = match_counts(m, gt)   # predictions on labelled points: 1 (right), 0 (wrong), 3 (wrong)
-    assert counts == {"predicted": 3, "correct": 1, "true": 3}
-    assert precision_recall(counts) == (1 / 3, 1 / 3)
+def test_validation_counts_follow_the_metrics_convention():
+    m = np.array([1, -1, 0, 2, 3])
+    gt = np.array([1, 2, 1, -2, -1])
+    counts = metrics.match_counts(m, gt)   # predictions on labelled points: 1 (right), 0 (wrong), 3 (wrong)
+    assert counts == {"predicted": 3, "correct": 1, "gt": 3}
+    assert metrics.pooled_precision_recall(counts) == (1 / 3, 1 / 3)
+    ignored = {**synthetic_pairs(1, 8, 32, count_jitter=0)[0], "gt_matches0": np.full(8, -2),
+               "gt_matches1": np.full(8, -2)}
+    nothing = validate(tiny(), [ignored])          # every keypoint ignored: nothing counted as predicted
+    assert nothing["predicted"] == 0 and math.isnan(nothing["precision"]) and math.isnan(nothing["recall"])
 
 
 def test_tiny_model_overfits_a_handful_of_pairs(tmp_path):
     # descriptor noise 1.2: mutual nearest neighbours of the descriptors alone reach ~80% precision
     pairs = synthetic_pairs(4, 32, 32, seed=0, noise=1.2)
     model = tiny()
-    assert evaluate(model, pairs)["recall"] < 0.5
+    assert validate(model, pairs)["recall"] < 0.5
     history = train_matcher(model, pairs, tmp_path, TrainConfig(steps=80, batch_size=4, lr=3e-3, val_every=80,
                                                                  checkpoint_every=80), val_pairs=pairs,
                             device="cpu", progress=False)
-    final = evaluate(model, pairs)
+    final = validate(model, pairs)
     assert final["precision"] >= 0.95 and final["recall"] >= 0.95, final
     assert history["train"][-1]["loss"] < 0.2 * history["train"][0]["loss"]
     saved = json.loads((tmp_path / HISTORY).read_text())
@@ -112,7 +122,7 @@ def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
     h_resumed = train_matcher(resumed, pairs, tmp_path / "b", cfg, val, device="cpu", progress=False)
     for (name, a), b in zip(whole.state_dict().items(), resumed.state_dict().values()):
         assert torch.equal(a, b), name
-    assert h_whole == h_resumed
+    assert json.dumps(h_whole, sort_keys=True) == json.dumps(h_resumed, sort_keys=True)   # NaN-aware
     loaded = load_trained(tmp_path / "b" / CHECKPOINT)
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), whole.state_dict().values()))
 
@@ -153,8 +163,6 @@ def test_torchrun_ddp_world_size_one_matches_a_plain_run(tmp_path):
 # --- cached feature pairs ------------------------------------------------------------------
 
 def test_keypoint_signal_is_bilinear_inside_and_nearest_at_the_border():
-    from lfm3d.train import keypoint_signal
-
     nocs = np.zeros((4, 5, 3), np.float32)
     nocs[..., 0] = np.arange(5)[None] / 10.0          # x / 10
     nocs[..., 1] = np.arange(4)[:, None] / 10.0       # y / 10
@@ -170,30 +178,24 @@ def test_keypoint_signal_is_bilinear_inside_and_nearest_at_the_border():
     assert np.allclose(out[:, 0], [0.0, 0.5, 1.0])      # min-max normalized over the valid pixels
 
 
-def test_build_feature_pairs_from_a_rendered_and_a_homography_pair():
-    from lfm3d import data, shapes
-    from lfm3d.groundtruth import homography_labels, warp_homography
-    from lfm3d.signals import Oracle
-    from lfm3d.train import build_feature_pairs, build_homography_feature_pairs, with_signal
-
+def test_feature_pairs_from_a_rendered_and_a_homography_pair():
     obj = data.cached_object(shapes.SEEN_CATEGORIES[0], 0)
-    sources = {"nocs": Oracle("nocs"), "depth": Oracle("inverse_depth")}
     for seed in range(5):   # SIFT finds few points on the procedural textures: take a pair with matches
         pair = data.sample_pair(obj, np.random.default_rng(seed), (10, 30), image_size=256)
-        fp = build_feature_pairs([pair], "sift", sources, 256, progress=False)[0]
+        fp = feature_pair_from_rendered(pair, "sift", 256)
         gt0 = fp["gt_matches0"]
         i = np.flatnonzero(gt0 >= 0)
         if len(i) >= 3:
             break
     assert len(i) >= 3 and len(fp["keypoints0"]) <= 256
+    views = pair_views(pair)
+    nocs = [keypoint_signal(*Oracle("nocs")(v), fp[f"keypoints{s}"]) for s, v in zip("01", views)]
+    depth = keypoint_signal(*Oracle("inverse_depth")(views[0]), fp["keypoints0"])
     # a true match is the same surface point: its oracle NOCS agrees across the views
-    assert np.abs(fp["signal_nocs0"][i] - fp["signal_nocs1"][gt0[i]]).max() < 0.05
-    assert fp["signal_depth0"].shape == (len(fp["keypoints0"]), 1)
-    assert all(np.isfinite(fp[k]).all() for k in fp if k.startswith("signal"))
-    nocs_view = with_signal([fp], "nocs")[0]
-    assert nocs_view["signal1"] is fp["signal_nocs1"] and "signal_depth0" not in nocs_view
+    assert np.abs(nocs[0][i] - nocs[1][gt0[i]]).max() < 0.05
+    assert depth.shape == (len(fp["keypoints0"]), 1) and np.isfinite(depth).all() and np.isfinite(nocs[0]).all()
     item = data.homography_pair(data.background_photos()[0], np.random.default_rng(0), (128, 128))
-    hp = build_homography_feature_pairs([item], "sift", 128, progress=False)[0]
+    hp = feature_pair_from_homography(item, "sift", 128)
     j = np.flatnonzero(hp["gt_matches0"] >= 0)
     assert len(j) > 10
     warped = warp_homography(item["H"], hp["keypoints0"][j])
@@ -206,20 +208,15 @@ def test_build_feature_pairs_from_a_rendered_and_a_homography_pair():
 def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate(backbone):
     from dataclasses import replace
 
-    from lfm3d import data, signals
-    from lfm3d.features import extract
-    from lfm3d.matcher import matcher_config_from_scale
-    from lfm3d.scales import get_scale
-    from lfm3d.train import ensure_stage1, ensure_variant, pair_matcher, paper_variants
-
     smoke = get_scale("smoke")
     scale = replace(smoke, matcher=replace(smoke.matcher, backbone=backbone))
-    variant = paper_variants()[4]                                # LFM-3D, NOCS, shoe
+    variant = matchers.paper_variants()[4]                       # LFM-3D, NOCS, shoe
     assert variant.signal_encoding == "pe" and variant.source_spec == "nocs_net"
-    path = ensure_variant(scale, variant, progress=False)
-    stage1 = ensure_stage1(scale, progress=False)               # None: lightglue's pretrained weights
+    path = matchers.ensure_variant(scale, variant, progress=False)
+    stage1 = matchers.ensure_stage1(scale, progress=False)      # None: lightglue's pretrained weights
     assert (stage1 is None) == (backbone == "lightglue")
-    start = io.load_checkpoint(stage1)["model"] if stage1 else Matcher(matcher_config_from_scale(scale)).state_dict()
+    start = (io.load_checkpoint(stage1)["model"] if stage1
+             else Matcher(matchers.matcher_config_from_scale(scale)).state_dict())
     stage2 = io.load_checkpoint(path)
     steps, lr = stage2["history"]["train"][-1]["step"] + 1, stage2["history"]["train"][0]["lr"]
     for name, value in start.items():                           # started from stage 1: Adam moves
@@ -227,35 +224,10 @@ def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate(backbone):
             assert (stage2["model"][name] - value).abs().max() <= 1.5 * steps * lr, name
     model = load_trained(path)
     assert model.config.backbone == backbone and model.config.signal_encoding == "pe"
-    pair = data.ensure_pairs("smoke", "test", ["shoe"], progress=False)[0]
+    from lfm3d.experiments import datasets
+
+    pair = datasets.ensure_pairs("smoke", "test", ["shoe"], progress=False)[0]
     feats = [extract(pair[f"rgb{i}"], pair[f"mask{i}"], "sift", 64) for i in (0, 1)]
-    matches0, scores0 = pair_matcher(model, signals.make_source("oracle_nocs"))(pair, *feats)
+    matches0, scores0 = pair_matcher(model, estimators.make_source("oracle_nocs"))(pair, *feats)
     assert matches0.shape == scores0.shape == (len(feats[0]["keypoints"]),)
     assert ((matches0 >= -1) & (matches0 < len(feats[1]["keypoints"]))).all()
-
-
-def test_cached_training_features_follow_the_labelling_rule(monkeypatch):
-    """A changed ground-truth rule (its code fingerprint, `groundtruth.labels_params`) rebuilds the cached labelled features
-    instead of reusing labels made by the old rule."""
-    from lfm3d import groundtruth, train
-    from lfm3d.scales import run_dir
-    from lfm3d.train import category_features
-
-    before = category_features("smoke", "train", "shoe", progress=False)
-    cache = run_dir("smoke", "matcher", "features")
-    existing = set(cache.iterdir())
-    assert any((p["gt_matches0"] != -1).any() for p in before)
-
-    def everything_unmatched(kp0, kp1, pair, cfg=groundtruth.GTConfig()):
-        return np.full(len(kp0), -1, np.int64), np.full(len(kp1), -1, np.int64)
-
-    real = groundtruth.labels_params()
-    monkeypatch.setattr(train, "labels_params", lambda: {**real, "code": "a changed rule"})
-    monkeypatch.setattr(groundtruth, "match_labels", everything_unmatched)
-    after = category_features("smoke", "train", "shoe", progress=False)
-    for path in set(cache.iterdir()) - existing:      # the patched rule's cache: not for later runs
-        path.unlink()
-    assert len(after) == len(before)
-    assert all((p["gt_matches0"] == -1).all() and (p["gt_matches1"] == -1).all() for p in after)
-    for p, q in zip(before, after):                   # same features, new labels
-        assert np.array_equal(p["keypoints0"], q["keypoints0"])

@@ -1,6 +1,6 @@
 """Run the paper notebooks with papermill, and the helpers every notebook starts with.
 
-`python -m lfm3d.nbrun --scale small` (what `make figures` runs) executes every
+`python -m lfm3d.experiments.nbrun --scale small` (what `make figures` runs) executes every
 `notebooks/NN_name.py` in order; executed copies (with outputs) go to
 `runs/<scale>/notebooks/`, the committed `.py`/`.ipynb` pair is never written.
 """
@@ -13,18 +13,22 @@ import sys
 import time
 from pathlib import Path
 
+import jupytext
 import numpy as np
+import papermill as pm
+import torch
 
-from .scales import REPO_ROOT, Scale, get_scale, run_dir
+from .cache import REPO_ROOT, run_dir
+from .results import write_results_markdown
+from .scales import Scale, get_scale
 
 NOTEBOOK_DIR = REPO_ROOT / "notebooks"
 
 
 def notebook_setup(scale: str, output_dir: str | Path, seed: int = 0) -> tuple[Scale, Path]:
     """First call of every notebook: the validated preset, and the output folder (relative
-    paths are taken from the repository root), created. Seeds numpy, random and torch."""
-    import torch
-
+    paths are taken from the repository root), created. Seeds numpy, random and torch (the
+    notebook is the top of the program: the library itself never seeds global state)."""
     S = get_scale(scale)
     out = Path(output_dir)
     if not out.is_absolute():
@@ -48,8 +52,6 @@ def _cells(nb) -> list[tuple[str, str]]:
 
 def unpaired(notebook_dir: Path = NOTEBOOK_DIR) -> list[str]:
     """Problems with the .py/.ipynb pairs: a missing twin, or cells that differ."""
-    import jupytext
-
     problems = []
     for py in discover(notebook_dir):
         ipynb = py.with_suffix(".ipynb")
@@ -68,8 +70,6 @@ def unpaired(notebook_dir: Path = NOTEBOOK_DIR) -> list[str]:
 def write_pair(py: Path) -> Path:
     """Write the clean `.ipynb` twin of a jupytext `.py` (no outputs, no random cell ids:
     nbformat 4.4, so re-pairing an unchanged notebook leaves the file byte-identical)."""
-    import jupytext
-
     nb = jupytext.read(py)
     nb.nbformat_minor = 4
     for cell in nb.cells:
@@ -82,13 +82,10 @@ def write_pair(py: Path) -> Path:
 def execute(py: Path, scale: str, output_dir: str | Path, seed: int = 0,
             executed_dir: Path | None = None, timeout: int = 3600) -> Path:
     """Execute one notebook with papermill; returns the executed copy's path."""
-    import jupytext
-    import papermill as pm
-
     nb = jupytext.read(py)
     if not any("parameters" in c.metadata.get("tags", []) for c in nb.cells):
         raise ValueError(f"{py.name} has no cell tagged 'parameters': papermill would ignore the scale")
-    executed_dir = executed_dir or run_dir(scale, "notebooks")
+    executed_dir = executed_dir or run_dir(get_scale(scale).name, "notebooks")
     Path(executed_dir).mkdir(parents=True, exist_ok=True)
     target = Path(executed_dir) / py.with_suffix(".ipynb").name
     pm.execute_notebook(
@@ -106,7 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="", help="comma-separated notebook names or NN prefixes")
     ap.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
     ap.add_argument("--pair", action="store_true", help="only rewrite each .ipynb from its .py")
-    ap.add_argument("--results", action="store_true", help="only rewrite RESULTS.md from results.json")
+    ap.add_argument("--results", action="store_true",
+                    help="only rewrite RESULTS.md from results.json (headed by the records' own scale and seed)")
     args = ap.parse_args(argv)
     get_scale(args.scale)
     if args.results:
@@ -132,12 +130,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def write_results(args) -> int:
-    """RESULTS.md in the output folder from its results.json (lfm3d.report)."""
-    from .report import results_header, write_results_markdown
-
+    """RESULTS.md in the output folder from its results.json (lfm3d.experiments.results)."""
     if not (Path(args.output_dir) / "results.json").exists():
         raise SystemExit(f"no results.json in {args.output_dir}: run the notebooks first")
-    print("[nbrun] wrote", write_results_markdown(args.output_dir, results_header(args.scale, args.seed)))
+    try:
+        print("[nbrun] wrote", write_results_markdown(args.output_dir))
+    except ValueError as e:
+        raise SystemExit(f"nbrun --results: {e}")
     return 0
 
 

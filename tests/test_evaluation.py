@@ -1,8 +1,12 @@
-"""lfm3d.evaluate's Fig. 4 statistics, paired differences and helpers, on hand-built cases."""
+"""The evaluation layer on hand-built cases: Fig. 4 statistics, paired differences, records, the
+row catalogue and the memoized matcher (lfm3d.statistics, lfm3d.report, lfm3d.evaluation,
+lfm3d.experiments.rows / tables / matchers)."""
 import numpy as np
 import pytest
 
-from lfm3d import evaluate, metrics
+from lfm3d import baselines, evaluation, metrics, report, statistics
+from lfm3d.experiments import matchers, paper, rows, tables
+from lfm3d.experiments.scales import get_scale
 
 GT0 = np.array([0, 1, 2, -1])        # keypoints 0..2 have ground-truth matches, 3 has none
 
@@ -21,18 +25,22 @@ OTHER = ([0, 1, 5, 2], [0.5, 0.3, 0.9, 0.8])
 def test_pr_counts_pool_to_the_metrics_curve():
     recs = [_record("a", 0, *OTHER), _record("a", 1, *REF)]
     t = np.linspace(0, 1, 11)
-    counts = evaluate.pr_counts(recs, t)
-    precision, recall = evaluate._curve(counts)
-    ref = metrics.pr_curve([(r["matches0"], r["scores0"], r["gt0"]) for r in recs], t)
-    np.testing.assert_allclose(precision, ref["precision"])
-    np.testing.assert_allclose(recall, ref["recall"])
+    counts = statistics.pr_counts(recs, t)
+    precision, recall = statistics._curve(counts)
+    # the pooled curve by its definition, one threshold at a time
+    for k, thr in enumerate(t):
+        kept = [(r["matches0"][r["scores0"] >= thr], r["gt0"][r["scores0"] >= thr]) for r in recs]
+        predicted = sum(int(((m >= 0) & (g != -2)).sum()) for m, g in kept)
+        correct = sum(int(((m >= 0) & (m == g)).sum()) for m, g in kept)
+        assert recall[k] == pytest.approx(correct / 6)
+        assert (np.isnan(precision[k]) and predicted == 0) or precision[k] == pytest.approx(correct / predicted)
     # by hand, pair 0 at threshold 0.4: only keypoints 0 (correct), 2 and 3 (wrong) are kept
     assert counts["predicted"][0, 4] == 3 and counts["correct"][0, 4] == 1 and counts["gt"][0] == 3
 
 
 def test_fig4_statistics_on_a_hand_built_case():
     recs = [_record(m, p, *x) for p in (0, 1) for m, x in (("finetuned", REF), ("lfm3d", OTHER))]
-    out = evaluate.pr_summary(recs, "finetuned", n_boot=50)
+    out = statistics.pr_summary(recs, "finetuned", n_boot=50)
     rows = {r["method"]: r for r in out["rows"]}
     lfm = rows["lfm3d"]
     # recall at threshold 0: 2 of 3 vs 1 of 3; the best precision with recall >= 1/3 is 2/4 (threshold
@@ -43,7 +51,7 @@ def test_fig4_statistics_on_a_hand_built_case():
     assert lfm["precision_gain@baseline_max_recall"] == pytest.approx(-50.0)
     assert rows["finetuned"]["recall_gain"] == pytest.approx(0.0)
     # the two pairs are identical: every bootstrap resample pools to the same numbers
-    for stat in evaluate.FIG4_STATS:
+    for stat in statistics.FIG4_STATS:
         assert lfm[f"{stat}_lo"] == pytest.approx(lfm[stat]) and lfm[f"{stat}_hi"] == pytest.approx(lfm[stat])
     assert set(out["curves"]) == {"finetuned", "lfm3d"}
 
@@ -57,36 +65,36 @@ def test_bootstrap_interval_over_pairs_brackets_the_pooled_value():
             correct = rng.random(30) < p_correct
             matches = np.where(correct, gt, (gt + 1) % 30)
             recs.append(_record(m, p, matches, rng.random(30), gt))
-    row = {r["method"]: r for r in evaluate.pr_summary(recs, "ref", n_boot=200)["rows"]}["new"]
+    row = {r["method"]: r for r in statistics.pr_summary(recs, "ref", n_boot=200)["rows"]}["new"]
     assert row["recall_gain_lo"] < row["recall_gain"] < row["recall_gain_hi"]
     assert row["recall_gain_lo"] > 0          # 0.6 vs 0.3 correct over 600 matches: clearly positive
 
 
 def test_precision_at_unreachable_recall_is_nan_and_records_skip_it():
-    assert np.isnan(evaluate.precision_at_recall(np.array([1.0, np.nan]), np.array([0.2, 0.0]), 0.5))
-    assert evaluate.precision_at_recall(np.array([0.5, 1.0]), np.array([0.6, 0.2]), 0.5) == 0.5
+    assert np.isnan(statistics.precision_at_recall(np.array([1.0, np.nan]), np.array([0.2, 0.0]), 0.5))
+    assert statistics.precision_at_recall(np.array([0.5, 1.0]), np.array([0.6, 0.2]), 0.5) == 0.5
     row = {"method": "m", "max_recall": 10.0, "max_recall_lo": 5.0, "max_recall_hi": 15.0}
-    for stat in evaluate.FIG4_STATS[1:]:
+    for stat in statistics.FIG4_STATS[1:]:
         row.update({stat: np.nan, f"{stat}_lo": np.nan, f"{stat}_hi": np.nan})
-    recs = evaluate.pr_records([row], "fig4", "shoe", "smoke")
+    recs = report.pr_records([row], "fig4", "shoe", "smoke")
     assert [(r.metric, r.value, r.ci_low, r.ci_high) for r in recs] == [("max_recall", 10.0, 5.0, 15.0)]
 
 
 def test_records_without_matches_are_refused():
     with pytest.raises(ValueError, match="keep_matches"):
-        evaluate.pr_counts([{"method": "m", "pair": 0}], np.linspace(0, 1, 3))
+        statistics.pr_counts([{"method": "m", "pair": 0}], np.linspace(0, 1, 3))
     with pytest.raises(ValueError, match="reference"):
-        evaluate.pr_summary([_record("a", 0, *REF)], "missing")
+        statistics.pr_summary([_record("a", 0, *REF)], "missing")
 
 
 def test_lfm3d_differences_pair_each_lfm3d_row_with_its_2d_reference():
     errs = {"LFM-3D NOCS (shoe)": [1.0, 1.0, 20.0, 20.0], "SG-Finetuned (shoe)": [1.0, 20.0, 20.0, 20.0]}
     recs = [{"method": m, "pair": p, "rot_err": e} for m, es in errs.items() for p, e in enumerate(es)]
-    diffs = {d["metric"]: d for d in evaluate.lfm3d_differences(recs, n_boot=100)}
+    diffs = {d["metric"]: d for d in tables.lfm3d_differences(recs, n_boot=100)}
     assert set(diffs) == {"Acc@5", "Acc@10", "Acc@15", "AUC@10"}
     assert diffs["Acc@5"]["difference"] == pytest.approx(25.0)     # 2 of 4 vs 1 of 4 pairs
     assert diffs["Acc@5"]["reference"] == "SG-Finetuned (shoe)" and diffs["Acc@5"]["pairs"] == 4
-    records = evaluate.difference_records({"shoe": list(diffs.values())}, "table1", "smoke")
+    records = report.difference_records({"shoe": list(diffs.values())}, "table1", "smoke")
     assert {r.metric for r in records} == {"acc@5 - SG-Finetuned (shoe)", "acc@10 - SG-Finetuned (shoe)",
                                            "acc@15 - SG-Finetuned (shoe)", "auc@10 - SG-Finetuned (shoe)"}
 
@@ -98,7 +106,7 @@ def test_memoized_matcher_calls_once_per_pair():
         calls.append(1)
         return np.array([len(calls)]), np.array([1.0])
 
-    cached = evaluate.memoized_matcher(match)
+    cached = evaluation.memoized_matcher(match)
     pair, other = {"rgb0": np.zeros(1), "rgb1": np.zeros(1)}, {"rgb0": np.zeros(1), "rgb1": np.zeros(1)}
     f0, f1 = {}, {}
     assert cached(pair, f0, f1)[0][0] == 1 and cached(pair, f0, f1)[0][0] == 1
@@ -106,40 +114,33 @@ def test_memoized_matcher_calls_once_per_pair():
 
 
 def test_keypoint_counts_keep_the_paper_ratio():
-    from lfm3d.scales import get_scale
-
     n = get_scale("smoke").train.max_keypoints
-    assert evaluate.keypoint_counts("smoke") == (n, 2 * n, 4 * n)
-    rows = evaluate.table4_paper_rows("smoke")
-    assert rows[f"LFM-3D ({4 * n})"] == "SP (4096) + LFM-3D" and rows[f"SG-Finetuned ({n})"] == "SP (1024) + SG"
-    from lfm3d import paper
-
-    assert set(rows.values()) == set(paper.TABLE4)
+    assert rows.keypoint_counts("smoke") == (n, 2 * n, 4 * n)
+    ours_to_paper = rows.table4_paper_rows("smoke")
+    assert ours_to_paper[f"LFM-3D ({4 * n})"] == "SP (4096) + LFM-3D"
+    assert ours_to_paper[f"SG-Finetuned ({n})"] == "SP (1024) + SG"
+    assert set(ours_to_paper.values()) == set(paper.TABLE4)
 
 
 def test_every_learned_row_names_a_paper_variant_and_a_paper_row():
-    from lfm3d import paper, train
-
-    names = {v.name for v in train.all_variants()}
-    for table in (evaluate.TABLE1_LEARNED, evaluate.FIG4_SPLITS):
+    names = {v.name for v in matchers.all_variants()}
+    for table in (rows.TABLE1_LEARNED, rows.FIG4_SPLITS):
         assert {n for ns in table.values() for n in ns} <= names
-    assert set(evaluate.LEARNED_PAPER_ROWS.values()) <= set(paper.TABLE1)
+    assert set(rows.LEARNED_PAPER_ROWS.values()) <= set(paper.TABLE1)
     with pytest.raises(KeyError, match="no paper variant"):
-        evaluate.variant_by_name("nope")
+        matchers.variant_by_name("nope")
 
 
 def test_table2_rows_name_the_papers():
-    from lfm3d import paper
-
-    assert set(evaluate.TABLE2_PAPER_ROWS.values()) <= set(paper.TABLE2)
-    assert len(evaluate.TABLE2_PAPER_ROWS) == 2 + len(evaluate.baselines.NOCS_FILTER_DISTANCES)
+    assert set(rows.TABLE2_PAPER_ROWS.values()) <= set(paper.TABLE2)
+    assert len(rows.TABLE2_PAPER_ROWS) == 2 + len(baselines.NOCS_FILTER_DISTANCES)
 
 
 def test_report_records_carry_accuracy_and_auc_with_intervals():
     errs = np.array([1.0, 3.0, 8.0, 12.0, 30.0, 180.0])
     recs = [{"method": "m", "pair": p, "rot_err": e, "n_matches": 10, "predicted": np.nan, "correct": np.nan,
              "gt": np.nan} for p, e in enumerate(errs)]
-    records = evaluate.report_records({"shoe": evaluate.summarize(recs, n_boot=50)}, "table1", "smoke")
+    records = report.summary_records({"shoe": statistics.summarize(recs, n_boot=50)}, "table1", "smoke")
     by = {r.metric: r for r in records}
     assert set(by) == {"acc@5", "acc@10", "acc@15", "auc@5", "auc@10", "auc@20"}
     assert by["acc@10"].value == pytest.approx(100 * 3 / 6)       # 1, 3 and 8 degrees
@@ -147,18 +148,16 @@ def test_report_records_carry_accuracy_and_auc_with_intervals():
 
 
 def test_signal_noise_table_and_records_from_hand_built_rows():
-    from lfm3d import evaluate
-
     row = {"method": "oracle σ=0.05", "sigma": 0.05, "nocs_cm": 1.5}
-    for col in evaluate.ACC_COLUMNS + ("precision",):
+    for col in statistics.ACC_COLUMNS + ("precision",):
         row.update({col: 20.0, f"{col}_lo": 10.0, f"{col}_hi": 30.0})
     base = {**row, "method": "2D"}
-    lines = evaluate.signal_noise_markdown([row], base).splitlines()
+    lines = tables.signal_noise_markdown([row], base).splitlines()
     assert lines[2] == "| oracle σ=0.05 | 0.05 | 1.50 | 20.0 [10.0, 30.0] | 20.0 [10.0, 30.0] |"
     assert lines[3].startswith("| 2D | nan | nan |")
     for col in ("recall",):
         row.update({col: 20.0, f"{col}_lo": 10.0, f"{col}_hi": 30.0})
-    records = evaluate.signal_noise_records([row], "smoke", 0)
-    assert [r.metric for r in records] == [c.lower() for c in evaluate.ACC_COLUMNS] + ["precision", "recall", "nocs_cm"]
+    records = tables.signal_noise_records([row], "smoke", 0)
+    assert [r.metric for r in records] == [c.lower() for c in statistics.ACC_COLUMNS] + ["precision", "recall", "nocs_cm"]
     assert all((r.value, r.ci_low, r.ci_high) == (20.0, 10.0, 30.0) for r in records[:-1])
     assert (records[-1].value, records[-1].ci_low) == (1.5, None)

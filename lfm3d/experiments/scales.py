@@ -1,16 +1,12 @@
-"""Scale presets read by every stage: `smoke` (tests), `small` (default, `make figures` on a
+"""Scale presets of the experiments: `smoke` (tests), `small` (default, `make figures` on a
 2-core CPU), `paper` (the paper's sizes, for a GPU).
 
-Each stage reads its own frozen section (`scale.data`, `scale.features`, ...). Generated
-artefacts go under `runs/<scale>/` (git ignores it); `LFM3D_RUNS` moves that root.
+Each experiment step reads its own frozen section (`scale.data`, `scale.features`, ...); the
+library modules never see a preset. Artefacts go under `runs/<scale>/` (lfm3d.experiments.cache).
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
-
-REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
 @dataclass(frozen=True)
@@ -143,14 +139,3 @@ def get_scale(name: str | Scale) -> Scale:
     return SCALES[name]
 
 
-def runs_root() -> Path:
-    return Path(os.environ.get("LFM3D_RUNS", REPO_ROOT / "runs"))
-
-
-def run_dir(scale: str | Scale, *parts: str) -> Path:
-    """`runs/<scale>/<parts...>`, created."""
-    path = runs_root() / get_scale(scale).name
-    for part in parts:
-        path = path / part
-    path.mkdir(parents=True, exist_ok=True)
-    return path

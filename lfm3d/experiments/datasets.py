@@ -1,0 +1,195 @@
+"""The experiments' data: rendered pair sets and homography pairs of a scale preset, their
+features and labels stored once per view (extractor, keypoint count), the paper's test splits,
+the signal networks' views, and the temple photographs at the scale's settings. Every cached
+thing is an `Artefact` (lfm3d.experiments.cache).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from lfm3d import featurepairs, realdata
+from lfm3d.data import (HomographySetConfig, PairDataset, PairSetConfig, ShardDataset, write_homography_pairs,
+                        write_pairs)
+from lfm3d.evaluation import PairFeatures
+from lfm3d.groundtruth import GTConfig
+from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
+from lfm3d.signals import pair_views
+
+from .cache import Artefact, cached_file
+from .scales import Scale, get_scale
+
+PAIR_CODE = ("geometry", "shapes", "textures", "render", "data")
+FEATURE_CODE = ("features", "groundtruth", "featurepairs", "experiments.datasets")
+TEMPLE_BANDS = ((90.0, 120.0), (60.0, 90.0), (30.0, 60.0), (0.0, 30.0))
+
+
+# ------------------------------------------------------------------------------- pair sets
+def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | list[str]) -> PairSetConfig:
+    """The pair dataset of a scale preset: split "train" uses instances [0, train_instances)
+    and `train_angle`; "test" the held-out [train_instances, train_instances + test_instances)
+    and `test_angle`. Pairs per category come from `train_pairs` / `test_pairs`."""
+    S = get_scale(scale)
+    d = S.data
+    if split == "train":
+        instances, angle, per_cat, seed = range(d.train_instances), d.train_angle, d.train_pairs, S.seed
+    elif split == "test":
+        instances = range(d.train_instances, d.train_instances + d.test_instances)
+        angle, per_cat, seed = d.test_angle, d.test_pairs, S.seed + 1
+    else:
+        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    categories = tuple(categories)
+    return PairSetConfig(categories=categories, instances=tuple(instances), n_pairs=per_cat * len(categories),
+                         angle_range=tuple(angle), image_size=d.image_size, seed=seed,
+                         pairs_per_shard=d.pairs_per_shard)
+
+
+def pairs_artefact(scale: str | Scale, split: str, categories=None) -> Artefact:
+    """The rendered pair set of `split` and `categories` (default: the seen categories)."""
+    categories = tuple(SEEN_CATEGORIES if categories is None else categories)
+    config = pair_config(scale, split, categories)
+    return Artefact(get_scale(scale).name, "pairs", f"{split}-{'-'.join(categories)}", config.params(),
+                    code=PAIR_CODE)
+
+
+def ensure_pairs(scale: str | Scale, split: str, categories=None, shard: tuple[int, int] | None = None,
+                 progress: bool = True) -> PairDataset:
+    """The pair dataset of `pairs_artefact`, rendered on first use (resumable, shardable)."""
+    categories = tuple(SEEN_CATEGORIES if categories is None else categories)
+    artefact = pairs_artefact(scale, split, categories)
+    return PairDataset(write_pairs(artefact.folder, pair_config(scale, split, categories), shard, progress))
+
+
+def homography_artefact(scale: str | Scale) -> tuple[Artefact, HomographySetConfig]:
+    S = get_scale(scale)
+    config = HomographySetConfig(n_pairs=S.data.homography_pairs, image_size=S.data.image_size, seed=S.seed,
+                                 pairs_per_shard=S.data.pairs_per_shard)
+    return Artefact(S.name, "homography", "photos", config.params(), code=PAIR_CODE), config
+
+
+def ensure_homography_pairs(scale: str | Scale, shard: tuple[int, int] | None = None,
+                            progress: bool = True) -> ShardDataset:
+    """The scale's homography pairs: items image0, image1 (H,W,3) uint8 and H (3,3)."""
+    artefact, config = homography_artefact(scale)
+    return ShardDataset(write_homography_pairs(artefact.folder, config, shard=shard, progress=progress))
+
+
+# ------------------------------------------------------------------------ stored features
+def features_artefact(pairs: Artefact, extractor: str, max_keypoints: int,
+                      indices: tuple[int, ...] | None = None) -> Artefact:
+    """Features (inside each view's mask) and ground-truth labels of the pairs `indices` (None:
+    all) of a pair set or of homography pairs, `max_keypoints` per view."""
+    params = {"extractor": extractor, "max_keypoints": int(max_keypoints), "labels": asdict(GTConfig()),
+              "indices": None if indices is None else [int(i) for i in indices]}
+    name = f"{pairs.name}-{extractor}-{max_keypoints}" + ("" if indices is None else f"-{len(indices)}-pairs")
+    return Artefact(pairs.scale, "features", name, params, (pairs,), FEATURE_CODE)
+
+
+def ensure_features(pairs: Artefact, dataset, extractor: str, max_keypoints: int,
+                    indices: tuple[int, ...] | None = None, progress: bool = True) -> list[dict]:
+    """The feature pairs of `features_artefact` (lfm3d.featurepairs: keypoints0, scores0,
+    descriptors0, image_size0, gt_matches0 and the same with 1), extracted once and stored.
+    `dataset` is the pair set `pairs` names (`ensure_pairs` / `ensure_homography_pairs`)."""
+    artefact = features_artefact(pairs, extractor, max_keypoints, indices)
+    picked = range(len(dataset)) if indices is None else indices
+    make = (featurepairs.feature_pair_from_homography if pairs.kind == "homography"
+            else featurepairs.feature_pair_from_rendered)
+
+    def build():
+        return [make(dataset[int(i)], extractor, max_keypoints)
+                for i in tqdm(picked, desc=f"features {artefact.name}", disable=not progress, leave=False)]
+
+    return cached_file(artefact.folder / "pairs.npz", build, featurepairs.save_feature_pairs,
+                       featurepairs.load_feature_pairs)
+
+
+def stored_features(feature_pairs: list[dict]):
+    """An `evaluation.evaluate_pairs` feature provider over stored feature pairs (pair k of the
+    evaluated list is feature pair k)."""
+    def features_of(k: int, pair: dict, extractor: str) -> PairFeatures:
+        fp = feature_pairs[k]
+        f0, f1 = ({name: fp[name + side] for name in ("keypoints", "scores", "descriptors")} for side in "01")
+        return f0, f1, (fp["gt_matches0"], fp["gt_matches1"])
+
+    return features_of
+
+
+# --------------------------------------------------------------------------- test splits
+def test_split(scale: str | Scale, split: str) -> tuple[Artefact, PairDataset, tuple[int, ...]]:
+    """One of the paper's Table-1 column groups on rendered 90-120 deg test pairs: "shoe",
+    "camera" (from the seen-category test set) or "unseen" (the unseen categories pooled),
+    capped at the scale's `features.eval_pairs_per_split`: (pair-set artefact, dataset,
+    indices of the split's pairs in it)."""
+    S = get_scale(scale)
+    cap = S.features.eval_pairs_per_split or None
+    categories = UNSEEN_CATEGORIES if split == "unseen" else SEEN_CATEGORIES
+    if split not in ("unseen",) + tuple(SEEN_CATEGORIES):
+        raise ValueError(f"unknown test split {split!r}; choose 'unseen' or one of {SEEN_CATEGORIES}")
+    artefact = pairs_artefact(S, "test", categories)
+    dataset = ensure_pairs(S, "test", categories, progress=False)
+    category = dataset.column("category")
+    indices = np.arange(len(dataset)) if split == "unseen" else np.flatnonzero(category == split)
+    return artefact, dataset, tuple(int(i) for i in indices[:cap])
+
+
+TEST_SPLITS = ("shoe", "camera", "unseen")
+
+
+def test_pairs(scale: str | Scale, split: str) -> list[dict]:
+    """The pair dicts of `test_split`."""
+    _, dataset, indices = test_split(scale, split)
+    return [dataset[i] for i in indices]
+
+
+def test_features(scale: str | Scale, split: str, max_keypoints: int | None = None, progress: bool = False):
+    """An `evaluate_pairs` feature provider over the stored features of `test_split` (any
+    extractor, each loaded on first use; default keypoint count: the scale's)."""
+    S = get_scale(scale)
+    artefact, dataset, indices = test_split(S, split)
+    n = max_keypoints or S.features.max_keypoints
+    providers: dict = {}
+
+    def features_of(k: int, pair: dict, extractor: str) -> PairFeatures:
+        if extractor not in providers:
+            providers[extractor] = stored_features(ensure_features(artefact, dataset, extractor, n, indices, progress))
+        return providers[extractor](k, pair, extractor)
+
+    return features_of
+
+
+# ------------------------------------------------------------------------------ views
+def split_views(scale: str | Scale, split: str, categories: list[str], limit: int | None = None,
+                seed: int = 0) -> list[dict]:
+    """Views of the `split` pairs of `categories` (`ensure_pairs`; two views a pair), a random
+    subset of at most `limit` of them (all categories mixed). Train and test instances are
+    disjoint."""
+    pairs = ensure_pairs(scale, split, list(categories))
+    order = np.random.default_rng(seed).permutation(2 * len(pairs))
+    if limit is not None:
+        order = order[:limit]
+    return [pair_views(pairs[int(i) // 2])[int(i) % 2] for i in order]
+
+
+def temple_views(n: int = 4) -> list[dict]:
+    """`n` evenly spaced real views of the Middlebury temple (`lfm3d.realdata`): rgb, the
+    brightness mask, K, cam_from_world, name. No depth or NOCS: qualitative use only."""
+    views = realdata.load_temple_views()
+    picks = np.linspace(0, len(views) - 1, min(n, len(views))).round().astype(int)
+    out = []
+    for i in picks:
+        rgb = realdata.read_rgb(views[i].path)
+        out.append({"rgb": rgb, "mask": realdata.brightness_mask(rgb), "K": views[i].K,
+                    "cam_from_world": views[i].cam_from_world, "name": Path(views[i].name).stem})
+    return out
+
+
+def temple_evaluation_pairs(scale: str | Scale, band: tuple[float, float]) -> list[dict]:
+    """Temple pairs in `band` at the scale's real-image settings (resize, pairs per band)."""
+    F = get_scale(scale).features
+    pairs = realdata.temple_pairs(band)
+    if F.real_pairs_per_band:
+        pairs = pairs[: F.real_pairs_per_band]
+    return [realdata.resize_pair(p, F.real_image_scale) for p in pairs]

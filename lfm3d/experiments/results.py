@@ -1,0 +1,234 @@
+"""figures/RESULTS.md: the paper's claims checked against the records of
+figures/results.json (paired-bootstrap differences or separated intervals), then every table
+beside the paper's numbers, headed by the scale, seed, data and stand-ins the records came from.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from lfm3d.io import atomic_write_bytes
+from lfm3d.report import Record, format_value, load_results, metric_order, records_table
+from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
+
+from . import paper
+from .rows import (LEARNED_PAPER_ROWS, LFM3D_REFERENCES, LFM3D_SPLITS, PAPER_ROWS, PRETRAINED_2D, REFERENCE_3D,
+                   TABLE2_PAPER_ROWS)
+from .scales import get_scale
+
+SPLIT_ORDER = ("shoe", "camera", "unseen")
+SIGNIFICANT = "holds here"
+REVERSED = "reversed here"
+UNRESOLVED = "not resolved here (the interval contains 0)"
+MISSING = "not measured"
+FLOOR = "not measurable here (both at 0)"
+
+
+def verdict(low: float | None, high: float | None) -> str:
+    """A paired difference's 95% interval: above 0 holds, below 0 reversed, else unresolved."""
+    if low is None or high is None:
+        return MISSING
+    return SIGNIFICANT if low > 0 else REVERSED if high < 0 else UNRESOLVED
+
+
+def _find(records: list[dict], table: str, row: str, split: str, metric: str) -> dict | None:
+    return next((r for r in records if (r["table"], r["row"], r["split"], r["metric"]) == (table, row, split, metric)),
+                None)
+
+
+def _cell(r: dict | None) -> str:
+    return "–" if r is None else format_value(r["value"], r["ci_low"], r["ci_high"])
+
+
+def _both_zero(a: dict | None, b: dict | None) -> bool:
+    return a is not None and b is not None and a["ci_high"] == 0 and b["ci_high"] == 0
+
+
+def _separated(a: dict | None, b: dict | None) -> str:
+    """Two unpaired estimates: a above b when their intervals do not overlap."""
+    if a is None or b is None:
+        return MISSING
+    if _both_zero(a, b):
+        return FLOOR
+    if a["ci_low"] > b["ci_high"]:
+        return SIGNIFICANT
+    if a["ci_high"] < b["ci_low"]:
+        return REVERSED
+    return "not resolved here (the intervals overlap)"
+
+
+def _below_paper(r: dict | None, paper_value: float | None) -> str:
+    """'; smaller than the paper's' when the paper's number lies above our 95% interval."""
+    if r is None or paper_value is None or r["ci_high"] is None or r["ci_high"] >= paper_value:
+        return ""
+    return f"; smaller than the paper's (+{paper_value:g} lies above the interval)"
+
+
+def claims(records: list[dict]) -> list[tuple[str, str, str]]:
+    """The paper's claims checked against our records: (claim, our evidence, verdict). LFM-3D
+    against the finetuned 2D matcher uses the paired-bootstrap differences of Table 1 and
+    Fig. 4 (same pairs); other comparisons need non-overlapping intervals."""
+    out = []
+    for lfm, ref in LFM3D_REFERENCES.items():
+        split = LFM3D_SPLITS[lfm]
+        d = _find(records, "table1", lfm, split, f"acc@15 - {ref}")
+        a, b = (_find(records, "table1", n, split, "acc@15") for n in (lfm, ref))
+        ours = f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}"
+        what = ("beyond the paper: LFM-3D with the rendered (exact) NOCS beats" if lfm == REFERENCE_3D
+                else f"Table 1: {lfm} beats") + f" {ref} on {split} 90–120° pairs (Acc@15)"
+        out.append((what, ours, FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"])))
+    for split, lfm, raw in (("shoe", "LFM-3D NOCS (shoe)", "SG + NOCS (shoe)"),
+                            ("camera", "LFM-3D MDE (camera)", "SG + MDE (camera)"),
+                            ("shoe", REFERENCE_3D, None)):
+        if raw is None:     # beyond the paper: the upper bound's recall gain only
+            gain = _find(records, "fig4", lfm, split, "recall_gain")
+            out.append(("beyond the paper: LFM-3D with the rendered NOCS raises the match recall (shoe, Fig. 4)",
+                        f"max-recall gain {_cell(gain)} points", verdict(gain and gain["ci_low"], gain and gain["ci_high"])))
+            continue
+        gain = _find(records, "fig4", lfm, split, "recall_gain")
+        prec = _find(records, "fig4", lfm, split, "precision_gain@baseline_max_recall")
+        ref = paper.FIG4.get(split, {})
+        paper_txt = (f" (paper: +{ref['recall_gain_over_finetuned']} recall, "
+                     f"+{ref['precision_gain_at_finetuned_max_recall']} precision)") if ref else ""
+        out.append((f"Fig. 4: LFM-3D raises the match recall over the finetuned 2D model ({split}){paper_txt}",
+                    f"max-recall gain {_cell(gain)} points",
+                    verdict(gain and gain["ci_low"], gain and gain["ci_high"])
+                    + _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
+        out.append((f"Fig. 4: LFM-3D is more precise at the finetuned model's maximum recall ({split})",
+                    f"precision gain {_cell(prec)} points",
+                    verdict(prec and prec["ci_low"], prec and prec["ci_high"])
+                    + _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
+        a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm, raw))
+        out.append((f"Fig. 4: the positional encoding helps: LFM-3D above +3D without PE ({split})",
+                    f"max recall {_cell(a)} vs {_cell(b)}", _separated(a, b)))
+    for split, ft in (("shoe", "SG-Finetuned (shoe)"), ("camera", "SG-Finetuned (camera)"),
+                      ("unseen", "SG-Finetuned (generic)")):
+        a, b = (_find(records, "table1", n, split, "acc@15") for n in (ft, PRETRAINED_2D))
+        out.append((f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
+                    f"Acc@15 {_cell(a)} vs {_cell(b)}", _separated(a, b)))
+    noisy = [r for r in records if r["table"] == "signal_noise" and r["metric"] == "precision"
+             and r["row"].startswith(f"{REFERENCE_3D}, fed rendered NOCS")]
+    net = _find(records, "signal_noise", f"{REFERENCE_3D}, fed the NOCS network", "shoe", "precision")
+    if noisy and net:
+        def cm(row):
+            r = _find(records, "signal_noise", row, "shoe", "nocs_cm")
+            return f"{r['value']:.1f} cm" if r else "?"
+        curve = ", ".join(f"{cm(r['row'])}: {r['value']:.1f}" for r in noisy)
+        out.append(("beyond the paper: LFM-3D's gain needs an accurate NOCS (match precision of the rendered-NOCS "
+                    "model as its input's NOCS error grows)",
+                    f"precision by input error {curve}; with the NOCS network ({cm(net['row'])}): {_cell(net)}",
+                    _separated(noisy[0], net)))
+    sift = [_find(records, "table1", "SIFT + MNN", s, "acc@15") for s in ("shoe", "camera", "unseen")]
+    if all(sift):
+        low = all(r["value"] < 15 for r in sift)
+        out.append(("Table 1: classical matching fails at 90–120° (SIFT + MNN Acc@15 ≤ 13.2 %)",
+                    "SIFT + MNN Acc@15 " + ", ".join(_cell(r) for r in sift) + " (shoe, camera, unseen)",
+                    SIGNIFICANT if low else REVERSED))
+    nocs = _find(records, "nocs", "nocs_net, unseen instances", "synthetic", "nocs_cm")
+    if nocs:
+        out.append((f"Sec. 4.2: the NOCS network reaches {paper.NOCS_ERROR_CM} cm on unseen shoes",
+                    f"{nocs['value']:.2f} cm on unseen shoe instances",
+                    SIGNIFICANT if nocs["value"] <= 1.5 * paper.NOCS_ERROR_CM else "not reproduced at this scale"))
+    return out
+
+
+def results_markdown(records: list[dict], header: str) -> str:
+    """figures/RESULTS.md: `header` (scale, seed, data, stand-ins), the claims, then every table
+    of `records` beside the paper's numbers (italic rows)."""
+    recs = [Record(**r) for r in records]
+
+    def table(name):
+        return [r for r in recs if r.table == name and " - " not in r.metric]
+
+    def splits_of(rs):
+        present = list(dict.fromkeys(r.split for r in rs))
+        return tuple(sorted(present, key=lambda s: (SPLIT_ORDER.index(s) if s in SPLIT_ORDER else len(SPLIT_ORDER),
+                                                    present.index(s))))
+
+    parts = [header.rstrip() + "\n", "## Which of the paper's claims hold here\n",
+             "| claim | ours (95% interval) | verdict |", "| --- | --- | --- |"]
+    parts += [f"| {c} | {e} | {v} |" for c, e, v in claims(records)]
+    parts.append("")
+    row_maps = {"table1": {**PAPER_ROWS, **LEARNED_PAPER_ROWS}, "table2": TABLE2_PAPER_ROWS, "table3": LEARNED_PAPER_ROWS,
+                "table4": {**{f"SG-Finetuned ({n})": f"SP ({p}) + SG" for n, p in _table4_counts(recs)},
+                           **{f"LFM-3D ({n})": f"SP ({p}) + LFM-3D" for n, p in _table4_counts(recs)}}}
+    titles = {"table1": ("Table 1: relative pose, rendered 90–120° test pairs (rotation error Acc@N, %)", paper.TABLE1),
+              "table2": ("Table 2: NOCS filtering of the finetuned 2D matcher (shoe)", paper.TABLE2),
+              "table3": ("Table 3: per unseen category", paper.TABLE3),
+              "table4": ("Table 4: keypoints per view at test time, no retraining (shoe)", paper.TABLE4),
+              "temple": ("Real photographs: the Middlebury temple ring, by optical-axis angle", None),
+              "fig4": ("Fig. 4: match precision / recall against the finetuned 2D matcher (%)", None),
+              "signal_noise": ("Beyond the paper: LFM-3D against the error of its NOCS input (shoe)", None),
+              "nocs": ("NOCS network (Sec. 4.2; paper: 1.4 cm on unseen shoes)", None),
+              "depth": ("Inverse-depth network (scale/shift-aligned)", None)}
+    for name, (title, paper_table) in titles.items():
+        rs = table(name)
+        if not rs:
+            continue
+        metrics = tuple(sorted(dict.fromkeys(r.metric for r in rs), key=metric_order))
+        if name.startswith("table") or name == "temple":
+            metrics = paper.ACC           # the paper's columns; AUCs are in results.json and <table>.md
+        digits = {"depth": 3, "nocs": 2}.get(name, 1)
+        parts += [f"## {title}\n", records_table(rs, metrics, splits_of(rs), paper_table, row_maps.get(name), digits)]
+    diffs = [r for r in recs if " - " in r.metric]
+    if diffs:
+        parts += ["## LFM-3D minus the finetuned 2D matcher on the same pairs (paired bootstrap)\n",
+                  "| split | method | metric | difference [95% interval] | verdict |", "| --- | --- | --- | --- | --- |"]
+        parts += [f"| {r.split} | {r.row} | {r.metric} | {format_value(r.value, r.ci_low, r.ci_high)} | "
+                  f"{verdict(r.ci_low, r.ci_high)} |" for r in diffs]
+        parts.append("")
+    return "\n".join(parts)
+
+
+def _table4_counts(recs: list[Record]) -> list[tuple[int, int]]:
+    """Our Table-4 keypoint counts (from the row names) paired with the paper's 1024/2048/4096."""
+    counts = sorted({int(r.row.rsplit("(", 1)[1].rstrip(")")) for r in recs if r.table == "table4"})
+    return list(zip(counts, (1024, 2048, 4096)))
+
+
+def write_results_markdown(figures_dir: str | Path) -> Path:
+    """Write `figures_dir/RESULTS.md` from `figures_dir/results.json`, headed by the scale and
+    seed the records were made at (records of several scales or seeds are refused)."""
+    records = load_results(Path(figures_dir) / "results.json")
+    made_at = sorted({(r["scale"], r["seed"]) for r in records})
+    if len(made_at) != 1:
+        raise ValueError(f"{Path(figures_dir) / 'results.json'} holds records of {len(made_at)} (scale, seed) "
+                         f"combinations {made_at}: one RESULTS.md describes one")
+    scale, seed = made_at[0]
+    path = Path(figures_dir) / "RESULTS.md"
+    atomic_write_bytes(path, results_markdown(records, results_header(scale, seed)).encode())
+    return path
+
+
+def results_header(scale, seed: int) -> str:
+    """RESULTS.md's opening: how it was made, the scale, seed, data sources and stand-ins."""
+    S = get_scale(scale)
+    d, f, m, t = S.data, S.features, S.matcher, S.train
+    return f"""# Results at scale `{S.name}`, seed {seed}
+
+Written by `make figures` (`python -m lfm3d.experiments.nbrun --scale {S.name} --seed {seed}`) from
+`figures/results.json`; every number below is a record there. Intervals are 95% bootstrap
+intervals over test pairs (1000 resamples); italic rows are the paper's numbers. The paper
+evaluates on Objectron and GSO renders; our numbers are on different data, so compare the
+*orderings and gaps*, not the absolute values.
+
+**Data.** Procedural textured objects rendered with pyrender (EGL, {d.image_size} px longer
+side): seen categories {", ".join(SEEN_CATEGORIES)} ({d.train_instances} training instances
+each, {d.train_pairs} training pairs at {d.train_angle[0]:g}–{d.train_angle[1]:g}°), unseen
+categories {", ".join(UNSEEN_CATEGORIES)}; test pairs are {d.test_pairs} per category of
+{d.test_instances} held-out instances at {d.test_angle[0]:g}–{d.test_angle[1]:g}° between the
+optical axes. Real photographs: the Middlebury temple ring (`data/templeSparseRing`).
+
+**Stand-ins.** SuperPoint → pretrained ALIKED-n16 ({f.max_keypoints} keypoints per view at
+test, {t.max_keypoints} in training); SG-MegaDepth → the pretrained ALIKED LightGlue
+("2D matcher (pretrained)"); SuperGlue finetuning → its first {m.layers} layers finetuned
+for {t.stage2_steps} steps (batch {t.batch_size}); the paper's NOCS U-Net and DPT → small
+U-Nets trained on our renders (`lfm3d.signals`); Objectron → held-out renders and the temple.
+LoFTR and the official SuperPoint/SuperGlue weights are not available offline: those rows
+are absent.
+
+**Recipe deviations at `{S.name}`** (each chosen on held-out *training* pairs, never the test
+pairs): the 3D term is bounded (gate × LayerNorm, gate starting at 0:
+`signal_gate={m.signal_gate}`), gradients are clipped at {t.grad_clip:g}, stage-2 lr {t.lr:g} with
+the 3D branch at ×{t.signal_lr_factor:g}. "LFM-3D NOCS (shoe, rendered NOCS)" is beyond the paper:
+trained and tested with the exact rendered NOCS, the upper bound of what the 3D input adds.
+"""

@@ -1,0 +1,176 @@
+"""Per-pair records (`lfm3d.evaluation`) -> table rows: Acc@N / AUC with bootstrap intervals
+over pairs, pooled match precision / recall, paired differences between two methods on the
+same pairs, and the precision / recall curves of Fig. 4 with its two statistics.
+
+Precision with nothing predicted is undefined: NaN (the convention of `lfm3d.metrics`), in a
+pair's record, in a pooled row and on a curve.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import metrics
+
+ACC_COLUMNS = tuple(f"Acc@{t:g}" for t in metrics.ACC_THRESHOLDS)
+
+
+AUC_COLUMNS = tuple(f"AUC@{t:g}" for t in metrics.AUC_THRESHOLDS)
+
+
+def _pooled(rows: np.ndarray) -> float:
+    """correct / predicted of stacked (predicted, correct, gt) rows."""
+    return float(rows[:, 1].sum() / rows[:, 0].sum()) if rows[:, 0].sum() else float("nan")
+
+
+def _pooled_recall(rows: np.ndarray) -> float:
+    return float(rows[:, 1].sum() / rows[:, 2].sum()) if rows[:, 2].sum() else float("nan")
+
+
+def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[dict]:
+    """One row per method (in order of appearance): pairs, Acc@5/10/15 and AUC@5/10/20 of the
+    rotation error with 95% bootstrap intervals (`<col>_lo`, `<col>_hi`), median rotation error,
+    mean matches, pooled match precision / recall with intervals (rendered pairs)."""
+    rows = []
+    for name in dict.fromkeys(r["method"] for r in records):
+        rs = [r for r in records if r["method"] == name]
+        err = np.array([r["rot_err"] for r in rs])
+        row = {"method": name, "pairs": len(rs)}
+        for col, (v, lo, hi) in metrics.pose_summary(err, n_boot, seed).items():
+            row[col], row[f"{col}_lo"], row[f"{col}_hi"] = v, lo, hi
+        row["median_rot_err"] = float(np.median(err))
+        n = np.array([r["n_matches"] for r in rs], float)
+        row["matches"] = float(np.nanmean(n)) if np.isfinite(n).any() else float("nan")
+        counts = np.array([[r["predicted"], r["correct"], r["gt"]] for r in rs], float)
+        for col, stat in (("precision", _pooled), ("recall", _pooled_recall)):
+            if np.isfinite(counts).all() and len(counts):
+                v, lo, hi = metrics.bootstrap_ci(counts, stat, n_boot, seed)
+                row[col], row[f"{col}_lo"], row[f"{col}_hi"] = 100 * v, 100 * lo, 100 * hi
+            else:
+                row[col] = row[f"{col}_lo"] = row[f"{col}_hi"] = float("nan")
+        rows.append(row)
+    return rows
+
+
+def paired_differences(records: list[dict], reference: str, column: str = "Acc@10", n_boot: int = 1000,
+                       seed: int = 0) -> list[dict]:
+    """For each method other than `reference`: its `column` minus the reference's, on the same
+    pairs, with a 95% paired-bootstrap interval."""
+    thresholds = {f"Acc@{t:g}": (metrics.accuracy_at, t) for t in metrics.ACC_THRESHOLDS}
+    thresholds.update({f"AUC@{t:g}": (metrics.pose_auc, t) for t in metrics.AUC_THRESHOLDS})
+    fn, t = thresholds[column]
+    by = {}
+    for r in records:
+        by.setdefault(r["method"], {})[r["pair"]] = r["rot_err"]
+    if reference not in by:
+        return []
+    out = []
+    for name, errs in by.items():
+        if name == reference:
+            continue
+        common = sorted(set(errs) & set(by[reference]))
+        a = np.array([errs[p] for p in common])
+        b = np.array([by[reference][p] for p in common])
+        d, lo, hi = metrics.paired_bootstrap_diff(a, b, lambda e: fn(e, t), n_boot, seed)
+        out.append({"method": name, "reference": reference, "metric": column, "pairs": len(common),
+                    "difference": d, "lo": lo, "hi": hi})
+    return out
+
+
+def pr_counts(records: list[dict], thresholds: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-pair counts behind the pooled precision / recall curve of records kept with `keep_matches`: pair (P,),
+    predicted (P, T) and correct (P, T) matches with score >= threshold (ignored keypoints
+    excluded), gt (P,) ground-truth matches. Pooled sums give the pooled curve."""
+    t = np.asarray(thresholds, float)
+    pred, corr, gt, pair = [], [], [], []
+    for r in records:
+        if "matches0" not in r:
+            raise ValueError(f"record of {r['method']!r} (pair {r.get('pair')}) has no matches: evaluate with keep_matches=True")
+        m, s, g = np.asarray(r["matches0"]), np.asarray(r["scores0"]), np.asarray(r["gt0"])
+        kept = s[None, :] >= t[:, None]
+        predicted = (m >= 0) & (g != -2)
+        pred.append((kept & predicted).sum(1))
+        corr.append((kept & predicted & (m == g)).sum(1))
+        gt.append(int((g >= 0).sum()))
+        pair.append(r["pair"])
+    return {"pair": np.array(pair), "predicted": np.array(pred, float).reshape(-1, len(t)),
+            "correct": np.array(corr, float).reshape(-1, len(t)), "gt": np.array(gt, float)}
+
+
+def _curve(counts: dict, rows: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    """Pooled (precision (T,), recall (T,)) of the counts' `rows`."""
+    pred, corr, gt = counts["predicted"][rows].sum(0), counts["correct"][rows].sum(0), counts["gt"][rows].sum()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(pred > 0, corr / pred, np.nan)
+    return precision, (corr / gt if gt else np.full(len(pred), np.nan))
+
+
+def pr_curve(records: list[dict], thresholds: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The pooled precision / recall curve of records kept with `keep_matches` while the
+    confidence threshold sweeps [0, 1] (paper Fig. 4): thresholds (T,), precision (T,) (NaN
+    where nothing is kept), recall (T,)."""
+    t = np.linspace(0.0, 1.0, 101) if thresholds is None else np.asarray(thresholds, float)
+    precision, recall = _curve(pr_counts(records, t))
+    return {"thresholds": t, "precision": precision, "recall": recall}
+
+
+def max_recall(recall: np.ndarray) -> float:
+    """The highest recall a curve reaches (at its lowest threshold)."""
+    return float(np.nanmax(recall)) if np.isfinite(recall).any() else float("nan")
+
+
+def precision_at_recall(precision: np.ndarray, recall: np.ndarray, target: float) -> float:
+    """Interpolated precision at recall `target`: the best precision among the thresholds whose
+    recall is >= target (NaN if the curve never reaches it)."""
+    ok = np.isfinite(precision) & (recall >= target - 1e-12)
+    return float(precision[ok].max()) if ok.any() else float("nan")
+
+
+def fig4_statistics(precision: np.ndarray, recall: np.ndarray, ref_precision: np.ndarray,
+                    ref_recall: np.ndarray) -> dict[str, float]:
+    """The two numbers of the paper's Fig. 4 text for one curve against the reference (the 2D
+    finetuned model), in percent: max recall, its gain over the reference's max recall, the
+    precision at the reference's max recall, and its gain over the reference's precision there."""
+    r_ref = max_recall(ref_recall)
+    p = precision_at_recall(precision, recall, r_ref)
+    p_ref = precision_at_recall(ref_precision, ref_recall, r_ref)
+    r = max_recall(recall)
+    return {"max_recall": 100 * r, "recall_gain": 100 * (r - r_ref),
+            "precision@baseline_max_recall": 100 * p, "precision_gain@baseline_max_recall": 100 * (p - p_ref)}
+
+
+def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: int = 0,
+               thresholds: np.ndarray | None = None) -> dict:
+    """Pooled PR curves per method (records from `evaluation.evaluate_pairs(..., keep_matches=True)`) and the Fig. 4
+    statistics of each against `reference`, with 95% bootstrap intervals over pairs (the same
+    resampled pairs for a method and the reference). Returns {"curves": {method: {thresholds,
+    precision, recall}}, "rows": [{method, <stat>, <stat>_lo, <stat>_hi, ...}]}."""
+    t = np.linspace(0.0, 1.0, 101) if thresholds is None else np.asarray(thresholds, float)
+    names = list(dict.fromkeys(r["method"] for r in records))
+    if reference not in names:
+        raise ValueError(f"reference {reference!r} not among the methods {names}")
+    counts = {n: pr_counts([r for r in records if r["method"] == n], t) for n in names}
+    curves = {n: dict(zip(("precision", "recall"), _curve(c)), thresholds=t) for n, c in counts.items()}
+    ref = counts[reference]
+    rng = np.random.default_rng(seed)
+    rows = []
+    for n in names:
+        c = counts[n]
+        common = np.intersect1d(c["pair"], ref["pair"])
+        ia = np.array([list(c["pair"]).index(p) for p in common], int)      # rows of the common pairs
+        ib = np.array([list(ref["pair"]).index(p) for p in common], int)
+        row = {"method": n, "pairs": len(common)}
+        point = fig4_statistics(*_curve(c, ia), *_curve(ref, ib))
+        boots = []
+        for _ in range(n_boot):
+            k = rng.integers(0, len(common), len(common))
+            boots.append(fig4_statistics(*_curve(c, ia[k]), *_curve(ref, ib[k])))
+        for stat, v in point.items():
+            vals = np.array([b[stat] for b in boots])
+            vals = vals[np.isfinite(vals)]
+            lo, hi = (np.percentile(vals, [2.5, 97.5]) if len(vals) else (np.nan, np.nan))
+            row[stat], row[f"{stat}_lo"], row[f"{stat}_hi"] = v, float(lo), float(hi)
+        rows.append(row)
+    return {"curves": curves, "rows": rows}
+
+
+FIG4_STATS = ("max_recall", "recall_gain", "precision@baseline_max_recall", "precision_gain@baseline_max_recall")

@@ -1,0 +1,76 @@
+"""The one cache rule (lfm3d.experiments.cache): an artefact's key follows its parameters, the
+artefacts it was made from and the code that makes it, so a changed input retrains and an
+unchanged recipe reuses."""
+from dataclasses import replace
+
+import pytest
+
+from lfm3d import io, train
+from lfm3d.experiments import cache, datasets, matchers
+from lfm3d.experiments.scales import get_scale
+
+SMOKE = get_scale("smoke")
+LFM3D_NOCS = matchers.variant_by_name("LFM-3D NOCS (shoe)")
+
+
+def key(scale, variant=LFM3D_NOCS) -> str:
+    return matchers.variant_artefact(scale, variant).key
+
+
+def test_key_follows_params_inputs_and_code(monkeypatch):
+    a = cache.Artefact("smoke", "things", "a", {"x": 1}, code=("metrics",))
+    assert a.key == cache.Artefact("smoke", "things", "a", {"x": 1}, code=("metrics",)).key
+    assert a.key != cache.Artefact("smoke", "things", "a", {"x": 2}, code=("metrics",)).key
+    parent = cache.Artefact("smoke", "inputs", "p", {"y": 1})
+    child = cache.Artefact("smoke", "things", "a", {"x": 1}, (parent,), ("metrics",))
+    other_parent = cache.Artefact("smoke", "inputs", "p", {"y": 2})
+    assert child.key != cache.Artefact("smoke", "things", "a", {"x": 1}, (other_parent,), ("metrics",)).key
+    real = io.source_fingerprint
+    monkeypatch.setattr(io, "source_fingerprint", lambda *m: "edited" if m == ("metrics",) else real(*m))
+    assert cache.Artefact("smoke", "things", "a", {"x": 1}, code=("metrics",)).key != a.key
+    with pytest.raises(ValueError, match="no module"):
+        real("no_such_module")
+
+
+@pytest.mark.parametrize("change", [
+    lambda S: replace(S, data=replace(S.data, train_pairs=S.data.train_pairs + 2)),       # the training pairs
+    lambda S: replace(S, data=replace(S.data, image_size=S.data.image_size + 32)),        # the renders
+    lambda S: replace(S, features=replace(S.features, extractor="aliked")),               # the extractor
+    lambda S: replace(S, train=replace(S.train, max_keypoints=S.train.max_keypoints // 2)),  # the keypoint count
+    lambda S: replace(S, signals=replace(S.signals, steps=S.signals.steps + 1)),          # the NOCS network
+    lambda S: replace(S, train=replace(S.train, stage2_steps=S.train.stage2_steps + 1)),  # the schedule
+], ids=["pairs", "renders", "extractor", "keypoints", "nocs-network", "schedule"])
+def test_every_input_of_a_matcher_changes_its_key(change):
+    assert key(change(SMOKE)) != key(SMOKE)
+    assert key(replace(SMOKE)) == key(SMOKE)            # an equal recipe: the same model
+
+
+def test_the_labelling_code_changes_the_features_key(monkeypatch):
+    pairs = datasets.pairs_artefact(SMOKE, "train", ["shoe"])
+    before = datasets.features_artefact(pairs, "sift", 64).key
+    real = io.source_fingerprint
+    monkeypatch.setattr(io, "source_fingerprint", lambda *m: "new rule" if m == ("groundtruth",) else real(*m))
+    assert datasets.features_artefact(pairs, "sift", 64).key != before
+    monkeypatch.undo()
+    assert datasets.features_artefact(pairs, "sift", 64).key == before
+
+
+def test_an_unchanged_recipe_reuses_the_model_and_a_changed_one_retrains(monkeypatch, tmp_path):
+    """Real smoke training in a fresh runs/ folder: the same recipe is not trained twice; fewer
+    training keypoints (new features, new signals at them) train a new model in a new folder."""
+    monkeypatch.setenv("LFM3D_RUNS", str(tmp_path))
+    first = matchers.ensure_variant(SMOKE, LFM3D_NOCS, progress=False)
+    calls = []
+    real = train.train_matcher
+
+    def counting(*args, **kwargs):
+        calls.append(args[2])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train, "train_matcher", counting)
+    assert matchers.ensure_variant(SMOKE, LFM3D_NOCS, progress=False) == first and calls == []
+    fewer = replace(SMOKE, train=replace(SMOKE.train, max_keypoints=SMOKE.train.max_keypoints // 2))
+    second = matchers.ensure_variant(fewer, LFM3D_NOCS, progress=False)
+    assert len(calls) == 1 and second != first and second.parent == calls[0]
+    assert all(len(p["keypoints0"]) <= fewer.train.max_keypoints
+               for p in matchers.variant_pairs(fewer, LFM3D_NOCS, progress=False))
