@@ -127,17 +127,28 @@ def translation_angle_deg(t_gt: np.ndarray, t_est: np.ndarray | None) -> float:
 
 
 # ------------------------------------------------------------------------------- aggregates
+def failures_as_180(errors: np.ndarray) -> np.ndarray:
+    """Errors (degrees) as floats with every non-finite one (NaN, inf: a pose that could not be
+    scored) set to `FAILED_DEG`, the project's rule for a pose failure: it counts as an error of
+    180 deg, so it never makes an Acc or AUC NaN."""
+    errors = np.array(errors, float)
+    errors[~np.isfinite(errors)] = FAILED_DEG
+    return errors
+
+
 def accuracy_at(errors: np.ndarray, threshold_deg: float) -> float:
-    """Acc@N (paper Table 1): percentage of pairs with error below N degrees."""
-    errors = np.asarray(errors, float)
+    """Acc@N (paper Table 1): percentage of pairs with error below N degrees (a non-finite error
+    is a failure, 180 deg)."""
+    errors = failures_as_180(errors)
     return 100.0 * float(np.mean(errors < threshold_deg)) if len(errors) else float("nan")
 
 
 def pose_auc(errors: np.ndarray, threshold_deg: float) -> float:
     """Area under the cumulative error curve up to `threshold_deg`, normalized to [0,1] and
     reported in percent (SuperGlue's evaluation: trapezoidal integral through the points
-    (0,0), (e_k, k/n) of the sorted errors, closed at the threshold)."""
-    errors = np.sort(np.asarray(errors, float))
+    (0,0), (e_k, k/n) of the sorted errors, closed at the threshold). A non-finite error is a
+    failure (180 deg)."""
+    errors = np.sort(failures_as_180(errors))
     if len(errors) == 0:
         return float("nan")
     recall = np.r_[0.0, np.arange(1, len(errors) + 1) / len(errors)]
@@ -190,8 +201,9 @@ AUC_THRESHOLDS = (5.0, 10.0, 20.0)
 
 def pose_auc_rows(errors: np.ndarray, threshold_deg: float) -> np.ndarray:
     """`pose_auc` of every row of errors (B,n) at once -> (B,): with the m errors below the
-    threshold sorted, area = sum_k (e_k - e_(k-1)) (2k-1)/(2n) + (t - e_m) m/n."""
-    E = np.sort(np.asarray(errors, float), axis=1)
+    threshold sorted, area = sum_k (e_k - e_(k-1)) (2k-1)/(2n) + (t - e_m) m/n. A non-finite
+    error is a failure (180 deg)."""
+    E = np.sort(failures_as_180(errors), axis=1)
     n = E.shape[1]
     below = E < threshold_deg
     widths = np.diff(np.concatenate([np.zeros((len(E), 1)), E], 1), axis=1) * below
@@ -204,8 +216,9 @@ def pose_auc_rows(errors: np.ndarray, threshold_deg: float) -> np.ndarray:
 def pose_summary(errors: np.ndarray, n_boot: int = 1000, seed: int = 0, level: float = 0.95
                  ) -> dict[str, tuple[float, float, float]]:
     """Acc@5/10/15 and AUC@5/10/20 of per-pair errors (degrees), each (value, low, high), with
-    the percentile bootstrap of `bootstrap_ci` (same resampled pairs, vectorized)."""
-    errors = np.asarray(errors, float)
+    the percentile bootstrap of `bootstrap_ci` (same resampled pairs, vectorized). A non-finite
+    error (NaN, inf) is a pose failure and counts as 180 deg (`failures_as_180`)."""
+    errors = failures_as_180(errors)
     stats = {f"Acc@{t:g}": (lambda e, t=t: 100.0 * np.mean(e < t, axis=-1)) for t in ACC_THRESHOLDS}
     stats.update({f"AUC@{t:g}": (lambda e, t=t: pose_auc_rows(np.atleast_2d(e), t)) for t in AUC_THRESHOLDS})
     if len(errors) == 0:

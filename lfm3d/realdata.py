@@ -147,7 +147,10 @@ def resize_pair(pair: dict, factor: float) -> dict:
 
 # ------------------------------------------------------------------------------- pairs file
 def _matrix(value, shape, where: str) -> np.ndarray:
-    a = np.array(value.split() if isinstance(value, str) else value, np.float64)
+    try:
+        a = np.array(value.split() if isinstance(value, str) else value, np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: expected {int(np.prod(shape))} numbers, got {value!r}") from e
     if a.size != int(np.prod(shape)):
         raise ValueError(f"{where}: expected {int(np.prod(shape))} numbers, got {a.size}")
     return a.reshape(shape)
@@ -162,32 +165,64 @@ def check_principal_point(K: np.ndarray, shape: tuple[int, int], where: str) -> 
                          f"{w}x{h} image: intrinsics for another image size?")
 
 
+REQUIRED_FIELDS = ("image0", "image1", "K0", "K1", "R_1_0", "t_1_0")
+
+
 def load_pairs_file(path: str | Path) -> list[dict]:
     """Real pair dicts from a JSON or CSV pairs file (format in the module docstring). View 0 is
-    the world frame: cam_from_world0 = I, cam_from_world1 = [R_1_0 | t_1_0]."""
+    the world frame: cam_from_world0 = I, cam_from_world1 = [R_1_0 | t_1_0]. Every entry's
+    fields are checked before any image is read: the layout (a list of objects / a CSV with its
+    header, at least one pair), intrinsics, a rotation, a finite non-zero translation (a zero
+    one has no direction: the pose error is undefined)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such pairs file: {path}")
     if path.suffix.lower() == ".csv":
         with open(path, newline="") as f:
-            entries = list(csv.DictReader(f))
+            reader = csv.DictReader(f)
+            entries = list(reader)
+            header = reader.fieldnames or []
+        absent = [c for c in REQUIRED_FIELDS if c not in header]
+        if absent:
+            raise ValueError(f"{path}: the first line must be the header {','.join(REQUIRED_FIELDS)}"
+                             f"[,mask0,mask1]; it lacks {absent} (no header, or an empty file?)")
     else:
-        entries = json.loads(path.read_text())
-    pairs = []
+        try:
+            entries = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from e
+        if not isinstance(entries, list):
+            raise ValueError(f"{path}: a JSON pairs file holds a list of pair objects, got a {type(entries).__name__}")
+        for k, e in enumerate(entries):
+            if not isinstance(e, dict):
+                raise ValueError(f"{path} entry {k}: a pair is an object with fields {list(REQUIRED_FIELDS)}, "
+                                 f"got a {type(e).__name__}")
+    if not entries:
+        raise ValueError(f"{path}: holds no pairs")
+    cameras = []
     for k, e in enumerate(entries):
         where = f"{path} entry {k}"
-        missing = [f for f in ("image0", "image1", "K0", "K1", "R_1_0", "t_1_0") if not e.get(f)]
+        missing = [f for f in REQUIRED_FIELDS if not e.get(f)]
         if missing:
             raise ValueError(f"{where}: missing fields {missing}")
-        rgb = [read_rgb(path.parent / e[f"image{i}"]) for i in (0, 1)]
         K = [check_intrinsics(_matrix(e[f"K{i}"], (3, 3), f"{where} K{i}"), f"{where} K{i}") for i in (0, 1)]
-        for i in (0, 1):
-            check_principal_point(K[i], rgb[i].shape[:2], f"{where} K{i}")
         R = _matrix(e["R_1_0"], (3, 3), f"{where} R_1_0")
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
             raise ValueError(f"{where}: R_1_0 is not a rotation")
+        t = _matrix(e["t_1_0"], (3,), f"{where} t_1_0")
+        if not np.isfinite(t).all():
+            raise ValueError(f"{where}: t_1_0 = {t.tolist()} is not finite")
+        if np.linalg.norm(t) < 1e-12:
+            raise ValueError(f"{where}: t_1_0 is zero (no baseline: the translation direction is undefined)")
         T1 = np.eye(4)
-        T1[:3, :3], T1[:3, 3] = R, _matrix(e["t_1_0"], (3,), f"{where} t_1_0")
+        T1[:3, :3], T1[:3, 3] = R, t
+        cameras.append((K, T1))
+    pairs = []
+    for k, (e, (K, T1)) in enumerate(zip(entries, cameras)):
+        where = f"{path} entry {k}"
+        rgb = [read_rgb(path.parent / e[f"image{i}"]) for i in (0, 1)]
+        for i in (0, 1):
+            check_principal_point(K[i], rgb[i].shape[:2], f"{where} K{i}")
         masks = [read_mask(path.parent / e[f"mask{i}"], rgb[i].shape[:2]) if e.get(f"mask{i}") else None
                  for i in (0, 1)]
         pairs.append({"rgb0": rgb[0], "rgb1": rgb[1], "mask0": masks[0], "mask1": masks[1],

@@ -177,3 +177,15 @@ def test_vectorized_summary_matches_the_scalar_definitions():
             metrics.bootstrap_ci(errors, lambda e: metrics.accuracy_at(e, t), n_boot=300, seed=2))
         assert summary[f"AUC@{t:g}"] == pytest.approx(
             metrics.bootstrap_ci(errors, lambda e: metrics.pose_auc(e, t), n_boot=300, seed=2))
+
+
+def test_non_finite_errors_count_as_pose_failures():
+    """A NaN or inf error is a failure (180 deg): never a NaN Acc / AUC."""
+    errors = [1.0, 2.0, 3.0, float("nan")]
+    summary = metrics.pose_summary(errors, n_boot=100)
+    failed = metrics.pose_summary([1.0, 2.0, 3.0, 180.0], n_boot=100)
+    assert all(np.isfinite(v).all() for v in summary.values())
+    assert summary == failed
+    assert metrics.pose_summary([float("inf"), -float("inf")], n_boot=50)["AUC@5"] == (0.0, 0.0, 0.0)
+    assert metrics.pose_auc(errors, 5.0) == metrics.pose_auc([1.0, 2.0, 3.0, 180.0], 5.0)
+    assert metrics.accuracy_at(errors, 5.0) == 75.0

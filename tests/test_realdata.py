@@ -127,3 +127,25 @@ def test_resize_pair_scales_images_and_intrinsics_together():
     (us, vs), = geometry.project(small["K0"], small["cam_from_world0"], X)[0]
     assert (us, vs) == pytest.approx((0.5 * (u + 0.5) - 0.5, 0.5 * (v + 0.5) - 0.5))
     assert realdata.resize_pair(pair, 1.0) is pair
+
+
+def test_pairs_file_bad_translation_and_bad_layout(tmp_path):
+    write_images(tmp_path)
+    R = np.eye(3)
+    for name, t in (("nan", [float("nan"), 0, 0]), ("inf", [0, float("inf"), 0]), ("zero", [0.0, 0.0, 0.0])):
+        path = tmp_path / f"t_{name}.json"
+        path.write_text(json.dumps([entry(R, [1.0, 0, 0]), entry(R, t)]))   # json writes NaN / Infinity
+        with pytest.raises(ValueError, match=rf"t_{name}.json entry 1.*t_1_0"):
+            realdata.load_pairs_file(path)
+    row = {k: " ".join(map(str, np.ravel(v))) if k in ("K0", "K1", "R_1_0", "t_1_0") else v
+           for k, v in entry(R, [float("nan"), 0, 0]).items()}
+    (tmp_path / "nan.csv").write_text(",".join(row) + "\n" + ",".join(row.values()) + "\n")
+    with pytest.raises(ValueError, match=r"nan.csv entry 0.*t_1_0"):
+        realdata.load_pairs_file(tmp_path / "nan.csv")
+    layouts = {"one.json": json.dumps(entry(R, [1.0, 0, 0])), "number.json": "3",
+               "header_only.csv": ",".join(row) + "\n", "no_header.csv": ",".join(row.values()) + "\n",
+               "empty.csv": ""}
+    for name, text in layouts.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ValueError, match=name.replace(".", r"\.")):
+            realdata.load_pairs_file(tmp_path / name)
