@@ -70,6 +70,10 @@ def nocs_filter(matches0: np.ndarray, scores0: np.ndarray, nocs0: np.ndarray, no
     NaN where unknown) are within distance d; a match with an unknown NOCS value is dropped."""
     matches0 = np.asarray(matches0, np.int64).copy()
     scores0 = np.asarray(scores0, np.float32).copy()
+    nocs0 = geometry.check_points(nocs0, "nocs0", 3, finite=False)
+    nocs1 = geometry.check_points(nocs1, "nocs1", 3, finite=False)
+    if len(nocs0) != len(matches0):
+        raise ValueError(f"nocs0 ({len(nocs0)}) must hold one value per keypoint of matches0 ({len(matches0)})")
     m = np.flatnonzero(matches0 >= 0)
     with np.errstate(invalid="ignore"):
         far = ~(np.linalg.norm(nocs0[m] - nocs1[matches0[m]], axis=1) < d)
@@ -89,12 +93,17 @@ class PnPConfig:
 
 def pnp_pose(pixels: np.ndarray, nocs: np.ndarray, K: np.ndarray, cfg: PnPConfig = PnPConfig()
              ) -> np.ndarray | None:
-    """cam_from_nocs (4,4) from 2D pixels (N,2) <-> NOCS points (N,3) with RANSAC PnP, or None.
+    """cam_from_nocs (4,4) from 2D pixels (N,2) <-> NOCS points (N,3) with RANSAC PnP, or None
+    (rows with an unknown, non-finite NOCS value are dropped; other shapes are a ValueError).
     NOCS points relate to the object by an unknown similarity; perspective projection is blind
     to its scale, so the rotation is exact and the translation is known up to that scale."""
     K = check_intrinsics(K)
-    ok = np.isfinite(pixels).all(1) & np.isfinite(nocs).all(1)
-    pixels, nocs = np.asarray(pixels, np.float64)[ok], np.asarray(nocs, np.float64)[ok]
+    pixels = geometry.check_points(pixels, "pixels")
+    nocs = geometry.check_points(nocs, "nocs", 3, finite=False)
+    if len(pixels) != len(nocs):
+        raise ValueError(f"pixels ({len(pixels)}) and nocs ({len(nocs)}) must be matched point lists")
+    ok = np.isfinite(nocs).all(1)
+    pixels, nocs = pixels[ok], nocs[ok]
     if len(pixels) < cfg.min_points:
         return None
     try:
@@ -174,6 +183,8 @@ def lightglue_match(feats0: dict, feats1: dict, image_size0: tuple[int, int], im
                     model=None) -> tuple[np.ndarray, np.ndarray]:
     """Pretrained LightGlue on two ALIKED feature dicts; image sizes (width, height).
     Returns matches0 (N0,) and matching_scores0 (N0,)."""
+    for name, f in (("feats0", feats0), ("feats1", feats1)):
+        geometry.check_points(f["keypoints"], f"{name}['keypoints']")
     n0, n1 = len(feats0["keypoints"]), len(feats1["keypoints"])
     if n0 == 0 or n1 == 0:
         return _no_matches(n0)

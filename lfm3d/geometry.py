@@ -16,6 +16,21 @@ from scipy.spatial.transform import Rotation
 GL_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+def check_points(points, name: str = "points", dim: int = 2, finite: bool = True) -> np.ndarray:
+    """`points` as a float64 (N, dim) array (an empty input is (0, dim)), else ValueError naming
+    `name` and the shape (never reshaped: (N,3) keypoints are not N*3/2 points); with `finite`,
+    a NaN or inf coordinate is an error naming the first such point."""
+    a = np.asarray(points, np.float64)
+    if a.size == 0:
+        return a.reshape(0, dim)
+    if a.ndim != 2 or a.shape[1] != dim:
+        raise ValueError(f"{name} must be finite (N, {dim}) points, got shape {a.shape}")
+    if finite and not np.isfinite(a).all():
+        i = int(np.flatnonzero(~np.isfinite(a).all(1))[0])
+        raise ValueError(f"{name} must be finite (N, {dim}) points: {name}[{i}] = {a[i].tolist()}")
+    return a
+
+
 def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """K (3,3) float64."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])

@@ -100,9 +100,8 @@ def match_labels(kp0: np.ndarray, kp1: np.ndarray, pair: dict, cfg: GTConfig = G
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth labels gt0 (N0,) and gt1 (N1,) int64 of keypoints kp0 (N0,2), kp1 (N1,2)
     of a rendered pair (the project's pair dict: depth0/1, mask0/1, K0/1, cam_from_world0/1).
-    gt0[i] = j >= 0 iff gt1[j] = i."""
-    kp0 = np.asarray(kp0, np.float64).reshape(-1, 2)
-    kp1 = np.asarray(kp1, np.float64).reshape(-1, 2)
+    gt0[i] = j >= 0 iff gt1[j] = i. Keypoints that are not finite (N,2) arrays are a ValueError."""
+    kp0, kp1 = geometry.check_points(kp0, "kp0"), geometry.check_points(kp1, "kp1")
     m0 = pair.get("mask0", pair["depth0"] > 0)
     m1 = pair.get("mask1", pair["depth1"] > 0)
     uv01, has0, in0, vis0, occ0 = _reproject(kp0, pair["depth0"], m0, pair["K0"], pair["cam_from_world0"],
@@ -116,6 +115,7 @@ def match_labels(kp0: np.ndarray, kp1: np.ndarray, pair: dict, cfg: GTConfig = G
 
 def warp_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """pts (N,2) mapped by the 3x3 homography H (x' ~ H x)."""
+    pts = geometry.check_points(pts, "pts")
     p = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ np.asarray(H, np.float64).T
     with np.errstate(divide="ignore", invalid="ignore"):
         return p[:, :2] / p[:, 2:]
@@ -127,8 +127,7 @@ def homography_labels(kp0: np.ndarray, kp1: np.ndarray, H: np.ndarray, image_siz
     """Labels of a homography pair: H (3,3) maps image-0 pixels to image-1 pixels; image sizes are
     (width, height) as in the matcher's `image_size` (image_size0 None: view-1 keypoints are
     never out of view 0). A point warped outside the other image is unmatched (-1)."""
-    kp0 = np.asarray(kp0, np.float64).reshape(-1, 2)
-    kp1 = np.asarray(kp1, np.float64).reshape(-1, 2)
+    kp0, kp1 = geometry.check_points(kp0, "kp0"), geometry.check_points(kp1, "kp1")
 
     def inside(uv, size):
         if size is None:

@@ -79,6 +79,7 @@ def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
 
 def normalize_points(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (N,2) -> normalized image coordinates (N,2) = K^-1 [u v 1]."""
+    pts = geometry.check_points(pts, "pts")
     p = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ np.linalg.inv(K).T
     return p[:, :2] / p[:, 2:]
 
@@ -88,9 +89,9 @@ def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K
     """cam1_from_cam0 rotation R (3,3), unit translation t (3,) and inlier mask (N,) from
     matched pixels pts0, pts1 (N,2): essential matrix with OpenCV USAC_MAGSAC on normalized
     coordinates, then the cheirality check of recoverPose. None when fewer than
-    `min_matches` or no estimate."""
+    `min_matches` or no estimate. Points that are not finite (N,2) arrays are a ValueError."""
     K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
-    pts0, pts1 = np.asarray(pts0, np.float64).reshape(-1, 2), np.asarray(pts1, np.float64).reshape(-1, 2)
+    pts0, pts1 = geometry.check_points(pts0, "pts0"), geometry.check_points(pts1, "pts1")
     if len(pts0) != len(pts1):
         raise ValueError(f"pts0 ({len(pts0)}) and pts1 ({len(pts1)}) must be matched point lists")
     if len(pts0) < cfg.min_matches:

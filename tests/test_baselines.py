@@ -133,3 +133,20 @@ def test_lightglue_agrees_with_homography_labels_of_the_data_engine_pairs():
     gt0, gt1 = groundtruth.homography_labels(f0["keypoints"], f1["keypoints"], hp["H"], (192, 160), (192, 160))
     p, r = metrics.precision_recall(m, gt0)
     assert (gt0 >= 0).sum() > 20 and p > 0.8 and r > 0.3
+
+
+def test_points_of_another_shape_are_rejected():
+    rng = np.random.default_rng(5)
+    nocs, S, K, cams, (uv0, uv1) = object_scene(rng, 40)
+    with pytest.raises(ValueError, match=r"pixels must be .*\(N, 2\).*\(40, 3\)"):
+        baselines.pnp_pose(nocs, nocs, K)
+    with pytest.raises(ValueError, match=r"nocs must be .*\(N, 3\).*\(40, 2\)"):
+        baselines.pnp_pose(uv0, uv0, K)
+    with pytest.raises(ValueError, match=r"pixels \(40\) and nocs \(39\)"):
+        baselines.pnp_pose(uv0, nocs[:39], K)
+    with pytest.raises(ValueError, match=r"nocs0 must be .*\(4, 2\)"):
+        baselines.nocs_filter(np.zeros(4, int), np.zeros(4), np.zeros((4, 2)), np.zeros((4, 3)), 0.1)
+    f = {"keypoints": np.zeros((5, 3), np.float32), "descriptors": np.zeros((5, 128), np.float32)}
+    g = {"keypoints": np.zeros((5, 2), np.float32), "descriptors": np.zeros((5, 128), np.float32)}
+    with pytest.raises(ValueError, match=r"feats0\['keypoints'\] must be .*\(5, 3\)"):
+        baselines.lightglue_match(f, g, (64, 64), (64, 64), model=object())

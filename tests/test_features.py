@@ -155,3 +155,10 @@ def test_sample_map_rejects_keypoints_outside_the_image():
         features.sample_map(np.zeros((8, 10, 1)), np.array([[np.nan, 1.0]]))
     values, valid = features.sample_map(np.zeros((8, 10, 2)), np.zeros((0, 2)))
     assert values.shape == (0, 2) and valid.shape == (0,)
+
+
+def test_sample_map_rejects_keypoints_of_another_shape():
+    with pytest.raises(ValueError, match=r"keypoints must be .*\(N, 2\).*\(2, 3\)"):
+        features.sample_map(np.zeros((8, 10, 1)), np.ones((2, 3)))
+    with pytest.raises(ValueError, match=r"kp must be .*\(6,\)"):
+        features.check_keypoints(np.ones(6), 8, 10, "kp")

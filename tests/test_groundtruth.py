@@ -165,3 +165,18 @@ def test_occluded_point_is_unmatched_even_next_to_a_keypoint():
     gt0, gt1 = groundtruth.match_labels(kp0, kp1, pair)
     assert gt0[0] == -1
     assert gt1[0] == -1, "no view-0 keypoint is its correspondence"
+
+
+def test_keypoints_of_another_shape_are_rejected_not_reshaped():
+    pair = two_view_sphere()
+    good = np.array([[160.0, 120.0], [150.0, 110.0]])
+    bad = np.array([[160.0, 120.0, 1.0], [150.0, 110.0, 1.0]])          # (2,3): once read as (3,2)
+    for args, name in (((bad, good), "kp0"), ((good, bad), "kp1")):
+        with pytest.raises(ValueError, match=rf"{name} must be .*\(N, 2\).*\(2, 3\)"):
+            groundtruth.match_labels(*args, pair)
+        with pytest.raises(ValueError, match=rf"{name} must be .*\(2, 3\)"):
+            groundtruth.homography_labels(*args, np.eye(3), (320, 240))
+    with pytest.raises(ValueError, match=r"kp1 must be .*finite"):
+        groundtruth.homography_labels(good, np.array([[np.nan, 1.0]]), np.eye(3), (320, 240))
+    with pytest.raises(ValueError, match=r"pts must be .*\(4,\)"):
+        groundtruth.warp_homography(np.eye(3), np.zeros(4))

@@ -189,3 +189,19 @@ def test_non_finite_errors_count_as_pose_failures():
     assert metrics.pose_summary([float("inf"), -float("inf")], n_boot=50)["AUC@5"] == (0.0, 0.0, 0.0)
     assert metrics.pose_auc(errors, 5.0) == metrics.pose_auc([1.0, 2.0, 3.0, 180.0], 5.0)
     assert metrics.accuracy_at(errors, 5.0) == 75.0
+
+
+def test_points_of_another_shape_are_rejected_not_reshaped():
+    rng = np.random.default_rng(7)
+    K, cams, (uv0, uv1) = synthetic_scene(rng, n=30)
+    pts3 = np.concatenate([uv0, np.ones((30, 1))], 1)                       # (30,3): once read as (45,2)
+    with pytest.raises(ValueError, match=r"pts0 must be .*\(N, 2\).*\(30, 3\)"):
+        metrics.estimate_relative_pose(pts3, np.concatenate([uv1, uv1[:15]]), K, K)
+    with pytest.raises(ValueError, match=r"pts1 must be .*\(60,\)"):
+        metrics.estimate_relative_pose(uv0, uv1.ravel(), K, K)
+    bad = uv1.copy()
+    bad[3, 0] = np.inf
+    with pytest.raises(ValueError, match=r"pts1 must be .*finite"):
+        metrics.estimate_relative_pose(uv0, bad, K, K)
+    with pytest.raises(ValueError, match=r"pts must be .*\(30, 3\)"):
+        metrics.normalize_points(pts3, K)
