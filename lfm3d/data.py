@@ -12,12 +12,13 @@ kept when at least `min_covisible` (10 %) of view 0's object pixels are co-visib
 and of view 1's in view 0.
 
 Datasets are folders of shards `shard-00000.npz` (written with `lfm3d.io.save_npz`: atomic and
-byte-deterministic) plus `manifest.json` holding every parameter. Shard k's content depends
-only on the parameters and k (its random generator is seeded with (seed, k)), so shards can be
-written in any order, by independent processes (`shard=(k, n)`), and a rerun after a crash
-skips the complete shards and redoes the others (a truncated shard cannot appear: writes are
-atomic; one damaged later is redone when its zip directory is unreadable, and otherwise
-raises `CorruptFileError` naming it when read).
+byte-deterministic) plus `manifest.json` holding every parameter and the items' schema (key ->
+dtype kind and shape). Shard k's content depends only on the parameters and k (its random
+generator is seeded with (seed, k)), so shards can be written in any order, by independent
+processes (`shard=(k, n)`), and a rerun after a crash skips the complete shards and redoes the
+others (a truncated shard cannot appear: writes are atomic; one damaged later is redone when
+its zip directory is unreadable or its items do not fit the schema, and otherwise raises
+`CorruptFileError` naming it when read).
 
 API: `sample_pair(obj, rng, angle_range, renderer)` -> pair; `ensure_pairs(scale, split,
 categories)` -> `PairDataset` (cached under runs/<scale>/pairs/<key>/); `write_pairs(root,
@@ -41,6 +42,13 @@ from lfm3d.render import (Camera, CameraDistribution, Renderer, View, bounding_s
 from lfm3d.shapes import ObjectMesh
 
 PAIR_KEYS = ("rgb", "depth", "mask", "nocs", "K", "cam_from_world")
+# What a pair shard item holds (`write_shards` schema): dtype kind, shape (None: varies with the
+# view's aspect ratio).
+PAIR_SCHEMA = {**{f"{key}{i}": spec for i in (0, 1) for key, spec in (
+    ("rgb", ("u", (None, None, 3))), ("depth", ("f", (None, None))), ("mask", ("b", (None, None))),
+    ("nocs", ("f", (None, None, 3))), ("K", ("f", (3, 3))), ("cam_from_world", ("f", (4, 4))))},
+    "world_from_nocs": ("f", (4, 4)), "category": ("U", ()), "instance": ("i", ()), "angle": ("f", ())}
+HOMOGRAPHY_SCHEMA = {"image0": ("u", (None, None, 3)), "image1": ("u", (None, None, 3)), "H": ("f", (3, 3))}
 MANIFEST = "manifest.json"
 
 
@@ -168,41 +176,110 @@ def _unpack(arrays: dict[str, np.ndarray], i: int) -> dict:
     return item
 
 
-def _shard_ok(path: Path, count: int) -> bool:
-    """True if `path` is a complete shard holding `count` items. Cheap: reads the zip directory
-    (at the end of the file, so a truncated file fails) and the item count, not the images."""
+def item_schema(items: list[dict]) -> dict[str, dict]:
+    """The schema inferred from made items (the first one): key -> {"kind": numpy dtype kind,
+    "shape": [None] * ndim} (every size free: which are fixed is for the writer to declare)."""
+    return {key: {"kind": np.asarray(value).dtype.kind, "shape": [None] * np.asarray(value).ndim}
+            for key, value in items[0].items()} if items else {}
+
+
+def _schema_json(schema: dict) -> dict[str, dict]:
+    """A declared schema, key -> (kind, shape with None for a free size) or {"kind", "shape"},
+    in the manifest's form {"kind": "u", "shape": [None, None, 3]}."""
+    out = {}
+    for key, spec in schema.items():
+        kind, shape = (spec["kind"], spec["shape"]) if isinstance(spec, dict) else spec
+        out[key] = {"kind": str(kind), "shape": [None if n is None else int(n) for n in shape]}
+    return out
+
+
+def _npz_headers(path: Path) -> dict[str, tuple[np.dtype, tuple]]:
+    """name -> (dtype, shape) of every array of an .npz from the .npy headers alone (the data,
+    images included, is not decompressed)."""
+    import zipfile
+
+    out = {}
+    with zipfile.ZipFile(path) as zf:
+        for info in zf.infolist():
+            with zf.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read(f)
+            out[info.filename.removesuffix(".npy")] = (dtype, tuple(shape))
+    return out
+
+
+def _schema_problem(headers: dict[str, tuple[np.dtype, tuple]], count: int, schema: dict | None) -> str | None:
+    """What makes a shard's arrays (name -> (dtype, shape)) differ from `count` items of
+    `schema` (the first difference, naming the item and key), or None."""
+    if schema is None:
+        return None
+    for i in range(count):
+        prefix = f"{i:04d}_"
+        keys = {name[len(prefix):] for name in headers if name.startswith(prefix)}
+        missing, unexpected = sorted(set(schema) - keys), sorted(keys - set(schema))
+        if missing:
+            return f"item {i} lacks key {missing[0]!r} (unexpected keys: {unexpected})"
+        if unexpected:
+            return f"item {i} has the unexpected key {unexpected[0]!r}"
+        for key, spec in schema.items():
+            dtype, shape = headers[prefix + key]
+            want = spec["shape"]
+            if dtype.kind != spec["kind"] or len(shape) != len(want) or any(
+                    n is not None and n != m for n, m in zip(want, shape)):
+                return (f"item {i} key {key!r} is {dtype} {shape}, the schema says kind {spec['kind']!r} "
+                        f"shape {tuple(want)} (None: any size)")
+    return None
+
+
+def _shard_ok(path: Path, count: int, schema: dict | None = None) -> bool:
+    """True if `path` is a complete shard holding `count` items of `schema` (keys, dtype kinds,
+    shapes). Cheap: reads the zip directory (at the end of the file, so a truncated file
+    fails), the item count and the arrays' headers, not the images."""
     if not path.exists():
         return False
     try:
         with np.load(path, allow_pickle=False) as z:
-            return int(z["count"]) == count
+            if int(z["count"]) != count:
+                return False
+        return _schema_problem(_npz_headers(path), count, schema) is None
     except Exception:  # not a zip, truncated, or no count: redo it
         return False
 
 
 def write_shards(root: str | Path, kind: str, params: dict, n_items: int, items_per_shard: int,
                  make_items: Callable[[np.random.Generator, range], list[dict]],
-                 shard: tuple[int, int] | None = None, progress: bool = True) -> Path:
+                 shard: tuple[int, int] | None = None, progress: bool = True, schema: dict | None = None) -> Path:
     """Write the shards of a dataset (shared by pairs and homography pairs).
 
     make_items(rng, item_indices) -> list of item dicts; called once per shard with that
     shard's generator, seeded with (params["seed"], shard index). shard=(k, n) writes only the
     shards k, k+n, k+2n, ... Complete shards are skipped; leftover temporary files of this
-    process's shards are removed. Returns `root`."""
+    process's shards are removed.
+
+    `schema` (key -> (dtype kind, shape), None for a size that varies, e.g. {"rgb0": ("u",
+    (None, None, 3)), "K0": ("f", (3, 3))}) is recorded in the manifest; without one, the kinds
+    and ranks of the first items made are (`item_schema`). A shard whose items do not fit it
+    (a renamed key, a string angle) is not complete: it is written again; items made that do
+    not fit are a ValueError naming the shard and the key. Returns `root`."""
     import tqdm
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     n_shards = -(-n_items // items_per_shard)
     manifest = {"kind": kind, "params": params, "n_items": n_items, "items_per_shard": items_per_shard,
-                "n_shards": n_shards, "shards": [shard_name(k) for k in range(n_shards)]}
+                "n_shards": n_shards, "shards": [shard_name(k) for k in range(n_shards)],
+                "schema": None if schema is None else _schema_json(schema)}
     manifest = json.loads(json.dumps(manifest, sort_keys=True, default=str))  # tuples -> lists
     mpath = root / MANIFEST
     if mpath.exists():
         existing = json.loads(mpath.read_text())
+        if schema is None:   # inferred: the recorded one
+            manifest["schema"] = existing.get("schema")
         if existing != manifest:
             raise ValueError(f"{root} holds a different dataset (its {MANIFEST} has other parameters)")
-    else:
+    elif schema is not None:
         io.write_json(mpath, manifest)
     k0, step = shard or (0, 1)
     if not (0 <= k0 < step):
@@ -213,10 +290,19 @@ def write_shards(root: str | Path, kind: str, params: dict, n_items: int, items_
         for tmp in root.glob(f".{path.name}.*.tmp"):
             tmp.unlink(missing_ok=True)
         indices = range(k * items_per_shard, min(n_items, (k + 1) * items_per_shard))
-        if _shard_ok(path, len(indices)):
+        if manifest["schema"] is not None and _shard_ok(path, len(indices), manifest["schema"]):
             continue
         rng = np.random.default_rng([int(params["seed"]), k])
-        io.save_npz(path, _pack(make_items(rng, indices)))
+        items = make_items(rng, indices)
+        if manifest["schema"] is None:   # inferred from the first items made, then recorded
+            manifest["schema"] = item_schema(items)
+            io.write_json(mpath, manifest)
+        arrays = _pack(items)
+        problem = _schema_problem({n: (a.dtype, a.shape) for n, a in arrays.items()}, len(indices),
+                                  manifest["schema"])
+        if problem:
+            raise ValueError(f"make_items made {path.name} of {root} unlike its schema: {problem}")
+        io.save_npz(path, arrays)
     return root
 
 
@@ -247,7 +333,16 @@ class ShardDataset:
             path = self.root / self.manifest["shards"][k]
             if not path.exists():
                 raise FileNotFoundError(f"missing shard {path}: rerun the writer to complete the dataset")
-            self._cached = (k, io.load_npz(path))
+            arrays = io.load_npz(path)
+            try:
+                count = int(arrays["count"])
+            except (KeyError, TypeError, ValueError) as e:
+                raise io.CorruptFileError(f"corrupt shard {path}: no item count ({e})") from e
+            problem = _schema_problem({n: (a.dtype, a.shape) for n, a in arrays.items()}, count,
+                                      self.manifest.get("schema"))
+            if problem:
+                raise io.CorruptFileError(f"corrupt shard {path}: {problem}; rerun the writer to redo it")
+            self._cached = (k, arrays)
         return self._cached[1]
 
     def column(self, key: str) -> np.ndarray:
@@ -259,9 +354,14 @@ class ShardDataset:
                 raise FileNotFoundError(f"missing shard {path}: rerun the writer to complete the dataset")
             try:
                 with np.load(path, allow_pickle=False) as z:
-                    values += [z[f"{i:04d}_{key}"].item() for i in range(int(z["count"]))]
+                    count = int(z["count"])
+                    problem = _schema_problem(_npz_headers(path), count, self.manifest.get("schema"))
+                    if not problem:
+                        values += [z[f"{i:04d}_{key}"].item() for i in range(count)]
             except Exception as e:  # zip, header or missing-key errors of a damaged shard
                 raise io.CorruptFileError(f"corrupt or truncated file {path}: {e}") from e
+            if problem:
+                raise io.CorruptFileError(f"corrupt shard {path}: {problem}; rerun the writer to redo it")
         return np.array(values)
 
     def __getitem__(self, index: int) -> dict:
@@ -355,7 +455,7 @@ def write_pairs(root: str | Path, config: PairSetConfig, shard: tuple[int, int] 
                     for j in indices]
 
     return write_shards(root, "pairs", config.params(), config.n_pairs, config.pairs_per_shard, make_items,
-                        shard, progress)
+                        shard, progress, schema=PAIR_SCHEMA)
 
 
 def pair_config(scale, split: str, categories: tuple[str, ...] | list[str]) -> PairSetConfig:
@@ -502,7 +602,7 @@ def write_homography_pairs(root: str | Path, config: HomographySetConfig, photos
         return [homography_pair(photos[j % len(photos)], rng, size) for j in indices]
 
     return write_shards(root, "homography", config.params(), config.n_pairs, config.pairs_per_shard, make_items,
-                        shard, progress)
+                        shard, progress, schema=HOMOGRAPHY_SCHEMA)
 
 
 def ensure_homography_pairs(scale, shard: tuple[int, int] | None = None, progress: bool = True) -> ShardDataset:

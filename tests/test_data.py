@@ -338,3 +338,74 @@ def test_killed_writer_leaves_no_truncated_shard_and_rerun_completes(tmp_path, b
     D.write_pairs(tmp_path / "ref", cfg, progress=False)
     D.write_pairs(root, cfg, progress=False)
     assert shard_bytes(root) == shard_bytes(tmp_path / "ref")
+
+
+def tiny_items(rng, indices):
+    """Items of varying image size (like the views' aspect ratios), a scalar and a string."""
+    return [{"image": rng.integers(0, 256, (8 + j % 3, 10, 3), dtype=np.uint8), "angle": float(j) + 0.5,
+             "H": np.eye(3) * j, "name": f"item{j}"} for j in indices]
+
+
+def rewrite_shard(path, change):
+    arrays = io.load_npz(path)
+    change(arrays)
+    io.save_npz(path, arrays)
+
+
+def test_shard_schema_is_recorded_checked_on_read_and_repaired_on_write(tmp_path):
+    ref, root = tmp_path / "ref", tmp_path / "run"
+    schema = {"image": ("u", (None, None, 3)), "angle": ("f", ()), "H": ("f", (3, 3)), "name": ("U", ())}
+    for folder in (ref, root):
+        D.write_shards(folder, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False, schema=schema)
+    manifest = D.ShardDataset(root).manifest
+    assert manifest["schema"]["image"] == {"kind": "u", "shape": [None, None, 3]}
+    assert manifest["schema"]["H"] == {"kind": "f", "shape": [3, 3]}
+
+    def renamed(a):
+        a["0001_angel"] = a.pop("0001_angle")
+
+    def string_angle(a):
+        a["0000_angle"] = np.asarray("2.5")
+
+    def wrong_shape(a):
+        a["0000_H"] = np.eye(4)
+
+    for shard, change, key in ((1, renamed, "angle"), (0, string_angle, "angle"), (2, wrong_shape, "H")):
+        name = f"shard-{shard:05d}.npz"
+        rewrite_shard(root / name, change)
+        with pytest.raises(io.CorruptFileError, match=rf"{name}.*'{key}'"):
+            D.ShardDataset(root)[2 * shard]
+        if key == "angle":
+            with pytest.raises(io.CorruptFileError, match=rf"{name}.*'{key}'"):
+                D.ShardDataset(root).column("angle")
+        untouched = {p.name: p.stat().st_mtime_ns for p in root.glob("shard-*.npz") if p.name != name}
+        D.write_shards(root, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False, schema=schema)
+        assert shard_bytes(root) == shard_bytes(ref), f"{name} repaired"
+        assert {p: (root / p).stat().st_mtime_ns for p in untouched} == untouched
+    # without a declared schema, dtype kinds and ranks are inferred from the items and checked too
+    inferred = tmp_path / "inferred"
+    D.write_shards(inferred, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False)
+    assert D.ShardDataset(inferred).manifest["schema"]["image"] == {"kind": "u", "shape": [None, None, None]}
+    rewrite_shard(inferred / "shard-00001.npz", renamed)
+    with pytest.raises(io.CorruptFileError, match=r"shard-00001.npz.*'angle'"):
+        D.ShardDataset(inferred)[3]
+    D.write_shards(inferred, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False)
+    assert D.ShardDataset(inferred)[3]["angle"] == 3.5
+    bad = lambda rng, indices: [{**item, "angle": "x"} for item in tiny_items(rng, indices)]
+    with pytest.raises(ValueError, match=r"shard-00000.npz.*'angle'"):
+        D.write_shards(tmp_path / "bad", "tiny", {"seed": 0}, 5, 2, bad, progress=False, schema=schema)
+
+
+def test_cli_write_pairs_repairs_a_shard_of_the_wrong_schema(tmp_path, boxes, monkeypatch):
+    from lfm3d.__main__ import main
+
+    monkeypatch.setenv("LFM3D_RUNS", str(tmp_path))
+    args = ["write-pairs", "--scale", "smoke", "--split", "test", "--categories", "box", "--shard", "0/2"]
+    assert main(args) == 0
+    root = next((tmp_path / "smoke" / "pairs").iterdir())
+    good = (root / "shard-00000.npz").read_bytes()
+    rewrite_shard(root / "shard-00000.npz", lambda a: a.update({"0000_angle": np.asarray("100.0")}))
+    with pytest.raises(io.CorruptFileError, match=r"shard-00000.npz.*'angle'"):
+        D.PairDataset(root)[0]
+    assert main(args) == 0
+    assert (root / "shard-00000.npz").read_bytes() == good
