@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -50,6 +51,7 @@ PAIR_SCHEMA = {**{f"{key}{i}": spec for i in (0, 1) for key, spec in (
     "world_from_nocs": ("f", (4, 4)), "category": ("U", ()), "instance": ("i", ()), "angle": ("f", ())}
 HOMOGRAPHY_SCHEMA = {"image0": ("u", (None, None, 3)), "image1": ("u", (None, None, 3)), "H": ("f", (3, 3))}
 MANIFEST = "manifest.json"
+STALE_TMP_SECONDS = 3600.0   # a shard's temporary file older than this is a dead writer's
 
 
 # --------------------------------------------------------------------------- co-visibility
@@ -255,8 +257,12 @@ def write_shards(root: str | Path, kind: str, params: dict, n_items: int, items_
 
     make_items(rng, item_indices) -> list of item dicts; called once per shard with that
     shard's generator, seeded with (params["seed"], shard index). shard=(k, n) writes only the
-    shards k, k+n, k+2n, ... Complete shards are skipped; leftover temporary files of this
-    process's shards are removed.
+    shards k, k+n, k+2n, ... Complete shards are skipped. Several writers may write the same
+    folder at once (independent processes, even of the same shards): each writes its own
+    temporary file and renames it into place, with the same bytes. A temporary file is
+    therefore only removed once stale, older than `STALE_TMP_SECONDS` (1 h; a shard is
+    written in seconds), when its shard is started: a dead writer's leftover stays until then
+    (a hidden `.shard-*.tmp` file that readers ignore).
 
     `schema` (key -> (dtype kind, shape), None for a size that varies, e.g. {"rgb0": ("u",
     (None, None, 3)), "K0": ("f", (3, 3))}) is recorded in the manifest; without one, the kinds
@@ -287,8 +293,12 @@ def write_shards(root: str | Path, kind: str, params: dict, n_items: int, items_
     mine = range(k0, n_shards, step)
     for k in tqdm.tqdm(mine, desc=f"{kind} {root.name}", disable=not progress, unit="shard"):
         path = root / shard_name(k)
-        for tmp in root.glob(f".{path.name}.*.tmp"):
-            tmp.unlink(missing_ok=True)
+        for tmp in root.glob(f".{path.name}.*.tmp"):   # another writer's may be in progress
+            try:
+                if time.time() - tmp.stat().st_mtime > STALE_TMP_SECONDS:
+                    tmp.unlink(missing_ok=True)
+            except FileNotFoundError:   # renamed or removed by its writer meanwhile
+                pass
         indices = range(k * items_per_shard, min(n_items, (k + 1) * items_per_shard))
         if manifest["schema"] is not None and _shard_ok(path, len(indices), manifest["schema"]):
             continue

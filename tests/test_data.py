@@ -212,6 +212,9 @@ def test_resume_after_interruption_redoes_only_broken_shards(tmp_path, boxes):
     (root / "shard-00001.npz").write_bytes(data[: len(data) // 2])
     (root / "shard-00002.npz").unlink()
     (root / ".shard-00002.npz.abc123.tmp").write_bytes(b"partial")
+    stale = os.path.getmtime(root / ".shard-00002.npz.abc123.tmp") - D.STALE_TMP_SECONDS - 1
+    os.utime(root / ".shard-00002.npz.abc123.tmp", (stale, stale))       # a dead writer's
+    (root / ".shard-00001.npz.def456.tmp").write_bytes(b"in progress")  # a live writer's: kept
     untouched = (root / "shard-00000.npz").stat().st_mtime_ns
     with pytest.raises(io.CorruptFileError, match="shard-00001.npz"):
         D.PairDataset(root)[2]
@@ -219,7 +222,9 @@ def test_resume_after_interruption_redoes_only_broken_shards(tmp_path, boxes):
         D.PairDataset(root)[4]
     D.write_pairs(root, cfg, progress=False)
     assert (root / "shard-00000.npz").stat().st_mtime_ns == untouched
-    assert shard_bytes(root) == shard_bytes(ref)  # also: no temporary file left
+    assert (root / ".shard-00001.npz.def456.tmp").read_bytes() == b"in progress"
+    (root / ".shard-00001.npz.def456.tmp").unlink()
+    assert shard_bytes(root) == shard_bytes(ref)  # also: the stale temporary file was removed
 
 
 def test_independent_shard_writers_compose(tmp_path, boxes):
@@ -409,3 +414,46 @@ def test_cli_write_pairs_repairs_a_shard_of_the_wrong_schema(tmp_path, boxes, mo
         D.PairDataset(root)[0]
     assert main(args) == 0
     assert (root / "shard-00000.npz").read_bytes() == good
+
+
+TINY_SCHEMA = {"image": ("u", (None, None, 3)), "angle": ("f", ()), "H": ("f", (3, 3)), "name": ("U", ())}
+
+
+def sleepy_items(rng, indices):
+    import time
+
+    time.sleep(0.05)
+    return tiny_items(rng, indices)
+
+
+def concurrent_writer(root, barrier, delay):
+    """One of two processes writing the same dataset; storage is slow (fsync 0.3 s), so each
+    writer's temporary file lives a while, and the other starts its shard meanwhile."""
+    import time
+
+    fsync = os.fsync
+
+    def slow_fsync(fd):
+        time.sleep(0.3)
+        fsync(fd)
+
+    os.fsync = slow_fsync
+    barrier.wait()
+    time.sleep(delay)
+    D.write_shards(root, "tiny", {"seed": 0}, 4, 1, sleepy_items, progress=False, schema=TINY_SCHEMA)
+
+
+def test_two_writers_of_one_folder_both_succeed(tmp_path):
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    barrier = ctx.Barrier(2)
+    root = tmp_path / "shared"
+    writers = [ctx.Process(target=concurrent_writer, args=(str(root), barrier, delay)) for delay in (0.0, 0.15)]
+    for w in writers:
+        w.start()
+    for w in writers:
+        w.join(120)
+    assert [w.exitcode for w in writers] == [0, 0]
+    D.write_shards(tmp_path / "ref", "tiny", {"seed": 0}, 4, 1, tiny_items, progress=False, schema=TINY_SCHEMA)
+    assert shard_bytes(root) == shard_bytes(tmp_path / "ref")   # and no temporary file left
