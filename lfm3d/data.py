@@ -51,6 +51,7 @@ PAIR_SCHEMA = {**{f"{key}{i}": spec for i in (0, 1) for key, spec in (
     "world_from_nocs": ("f", (4, 4)), "category": ("U", ()), "instance": ("i", ()), "angle": ("f", ())}
 HOMOGRAPHY_SCHEMA = {"image0": ("u", (None, None, 3)), "image1": ("u", (None, None, 3)), "H": ("f", (3, 3))}
 MANIFEST = "manifest.json"
+MANIFEST_KEYS = ("kind", "params", "n_items", "items_per_shard", "n_shards", "shards")
 STALE_TMP_SECONDS = 3600.0   # a shard's temporary file older than this is a dead writer's
 
 
@@ -280,7 +281,7 @@ def write_shards(root: str | Path, kind: str, params: dict, n_items: int, items_
     manifest = json.loads(json.dumps(manifest, sort_keys=True, default=str))  # tuples -> lists
     mpath = root / MANIFEST
     if mpath.exists():
-        existing = json.loads(mpath.read_text())
+        existing = io.read_json(mpath, MANIFEST_KEYS)
         if schema is None:   # inferred: the recorded one
             manifest["schema"] = existing.get("schema")
         if existing != manifest:
@@ -328,7 +329,7 @@ class ShardDataset:
         mpath = self.root / MANIFEST
         if not mpath.exists():
             raise FileNotFoundError(f"no {MANIFEST} in {self.root}: write the dataset first")
-        self.manifest = json.loads(mpath.read_text())
+        self.manifest = io.read_json(mpath, MANIFEST_KEYS)
         self.params = self.manifest["params"]
         self._cached: tuple[int, dict] | None = None
 

@@ -79,17 +79,42 @@ def save_checkpoint(path: str | Path, state: dict[str, Any]) -> Path:
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a checkpoint safely (`weights_only=True`: no arbitrary code), on the CPU."""
+def load_checkpoint(path: str | Path, required: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Load a checkpoint safely (`weights_only=True`: no arbitrary code), on the CPU. It must be
+    a dict holding the `required` keys (e.g. "matcher_config"), else CorruptFileError naming
+    the file and the first missing key."""
     import torch
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such checkpoint: {path}")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated / foreign files
         raise CorruptFileError(f"cannot read checkpoint {path}: {e}") from e
+    if required and not isinstance(state, dict):
+        raise CorruptFileError(f"checkpoint {path} holds a {type(state).__name__}, not a dict with {list(required)}")
+    missing = [k for k in required if k not in state]
+    if missing:
+        raise CorruptFileError(f"checkpoint {path} lacks the key {missing[0]!r} (missing {missing}; "
+                               f"it holds {sorted(map(str, state))[:10]}): not a checkpoint of this kind")
+    return state
+
+
+def read_json(path: str | Path, required: tuple[str, ...] = ()) -> Any:
+    """A JSON file written by `write_json`; invalid JSON (a truncated or foreign file), or not
+    an object with the `required` keys, is a CorruptFileError naming the file."""
+    path = Path(path)
+    try:
+        value = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CorruptFileError(f"corrupt {path}: not valid JSON ({e})") from e
+    if required and not isinstance(value, dict):
+        raise CorruptFileError(f"corrupt {path}: a JSON {type(value).__name__}, not an object with {list(required)}")
+    missing = [k for k in required if k not in value]
+    if missing:
+        raise CorruptFileError(f"corrupt {path}: lacks the key {missing[0]!r} (missing {missing})")
+    return value
 
 
 def params_key(params: dict[str, Any], length: int = 10) -> str:

@@ -36,6 +36,8 @@ from .matcher import Matcher, MaskedBatchNorm1d, MatcherConfig, config_from_dict
 PAIR_FIELDS = ("keypoints", "scores", "descriptors", "signal", "image_size", "gt_matches")
 TRAINABLE = ("all", "3d_top")
 CHECKPOINT = "checkpoint.pt"
+# what `train_matcher` needs of a checkpoint to resume it
+RESUME_KEYS = ("matcher_config", "train_config", "model", "optimizer", "scheduler", "step", "rng", "history")
 HISTORY = "history.json"
 
 
@@ -472,7 +474,7 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     step = 0
     checkpoint_path = out_dir / CHECKPOINT
     if resume and checkpoint_path.exists():
-        state = io.load_checkpoint(checkpoint_path)
+        state = io.load_checkpoint(checkpoint_path, RESUME_KEYS)
         load_matcher_state(model, state["model"], source=str(checkpoint_path), source_config=state["matcher_config"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -527,7 +529,7 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
 def load_trained(path: str | Path, allow_2d_into_3d: bool = False, config: MatcherConfig | None = None) -> Matcher:
     """A matcher from a checkpoint written by `train_matcher` (its own config unless `config`
     names another variant to load it into)."""
-    state = io.load_checkpoint(path)
+    state = io.load_checkpoint(path, ("matcher_config", "model"))
     saved = config_from_dict(state["matcher_config"])
     model = Matcher(config or saved, pretrained=False)
     load_matcher_state(model, state["model"], allow_2d_into_3d=allow_2d_into_3d, source=str(path),
@@ -663,7 +665,7 @@ def _train_cached(scale, name: str, config: MatcherConfig, train_config: TrainCo
     torch.manual_seed(train_config.seed)
     model = Matcher(config)
     if init is not None:
-        state = io.load_checkpoint(init)
+        state = io.load_checkpoint(init, ("matcher_config", "model"))
         load_matcher_state(model, state["model"], allow_2d_into_3d=True, source=str(init),
                            source_config=state["matcher_config"])
     train, val = holdout(pairs, seed=train_config.seed)
@@ -782,9 +784,9 @@ def main(argv: list[str] | None = None) -> None:
         torch.manual_seed(train_config.seed)        # the same initial weights on every rank
         model = Matcher(matcher_config)
         if args.init:
-            state = io.load_checkpoint(args.init)
+            state = io.load_checkpoint(args.init, ("matcher_config", "model"))
             load_matcher_state(model, state["model"], allow_2d_into_3d=True, source=args.init,
-                               source_config=state.get("matcher_config"))
+                               source_config=state["matcher_config"])
         val = load_feature_pairs(args.val_pairs) if args.val_pairs else None
         train_matcher(model, load_feature_pairs(args.pairs), args.out, train_config, val, device=device,
                       progress=not distributed)

@@ -1,4 +1,5 @@
 """Pairs and datasets against geometric truth, determinism, resume, sharding, homographies."""
+import json
 import os
 import shutil
 
@@ -457,3 +458,15 @@ def test_two_writers_of_one_folder_both_succeed(tmp_path):
     assert [w.exitcode for w in writers] == [0, 0]
     D.write_shards(tmp_path / "ref", "tiny", {"seed": 0}, 4, 1, tiny_items, progress=False, schema=TINY_SCHEMA)
     assert shard_bytes(root) == shard_bytes(tmp_path / "ref")   # and no temporary file left
+
+
+def test_damaged_manifest_is_a_clear_error_naming_it(tmp_path):
+    root = tmp_path / "ds"
+    D.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)
+    text = (root / "manifest.json").read_text()
+    for damaged in (text[: len(text) // 2], "[1, 2]", json.dumps({"kind": "tiny"})):
+        (root / "manifest.json").write_text(damaged)
+        with pytest.raises(io.CorruptFileError, match=r"ds/manifest\.json"):
+            D.ShardDataset(root)
+        with pytest.raises(io.CorruptFileError, match=r"ds/manifest\.json"):
+            D.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)

@@ -259,3 +259,22 @@ def test_cached_training_features_follow_the_labelling_rule(monkeypatch):
     assert all((p["gt_matches0"] == -1).all() and (p["gt_matches1"] == -1).all() for p in after)
     for p, q in zip(before, after):                   # same features, new labels
         assert np.array_equal(p["keypoints0"], q["keypoints0"])
+
+
+def test_checkpoint_without_its_config_is_a_clear_error(tmp_path):
+    model = tiny()
+    bare = tmp_path / "bare.pt"
+    io.save_checkpoint(bare, {"model": model.state_dict()})            # no matcher_config
+    with pytest.raises(io.CorruptFileError, match=r"bare\.pt.*'matcher_config'"):
+        load_trained(bare)
+    from lfm3d.train import main
+
+    save_feature_pairs(tmp_path / "pairs.npz", synthetic_pairs(2, 16, 32))
+    with pytest.raises(io.CorruptFileError, match=r"bare\.pt.*'matcher_config'"):
+        main(["--pairs", str(tmp_path / "pairs.npz"), "--out", str(tmp_path / "out"), "--init", str(bare),
+              "--matcher", json.dumps({**TINY, "keypoint_encoder": [16, 32]}), "--device", "cpu"])
+    assert not (tmp_path / "out").exists()
+    io.save_checkpoint(tmp_path / "out" / CHECKPOINT, {"model": model.state_dict(), "step": 1})
+    with pytest.raises(io.CorruptFileError, match=r"checkpoint\.pt.*'matcher_config'"):
+        train_matcher(tiny(), synthetic_pairs(2, 16, 32), tmp_path / "out", TrainConfig(steps=2, batch_size=2),
+                      device="cpu", progress=False)
