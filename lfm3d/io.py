@@ -117,6 +117,20 @@ def read_json(path: str | Path, required: tuple[str, ...] = ()) -> Any:
     return value
 
 
+def check_same_config(path: str | Path, saved: dict, current: dict, what: str = "config") -> None:
+    """Resuming the checkpoint `path` (written with `saved`) under `current` (dataclass dicts)
+    must not silently mix two runs: any field that differs is a ValueError naming them all,
+    checkpoint value vs current value."""
+    norm = lambda d: json.loads(json.dumps(d, sort_keys=True, default=str))   # tuples -> lists
+    saved, current = norm(saved or {}), norm(current)
+    absent = "<absent>"
+    diffs = [f"{k}: {saved.get(k, absent)} (checkpoint) vs {current.get(k, absent)} (now)"
+             for k in sorted(set(saved) | set(current)) if saved.get(k, absent) != current.get(k, absent)]
+    if diffs:
+        raise ValueError(f"{path} was written with another {what}; {'; '.join(diffs)}: resume with the same "
+                         f"{what}, or write to another folder")
+
+
 def params_key(params: dict[str, Any], length: int = 10) -> str:
     """A short stable hash of JSON-able parameters: names cache folders under runs/<scale>/."""
     text = json.dumps(params, sort_keys=True, default=str)

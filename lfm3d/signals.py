@@ -43,7 +43,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .io import load_checkpoint, params_key, save_checkpoint, write_json
+from .io import check_same_config, load_checkpoint, params_key, save_checkpoint, write_json
 from .scales import Scale, get_scale, run_dir
 
 NOCS_EXTENT_CM = 30.0  # objects are normalized to a 30 cm longest side (shapes.EXTENT)
@@ -508,7 +508,8 @@ def train_network(net: UNet, signal: str, data: dict[str, np.ndarray], cfg: Trai
                   until: int | None = None) -> list[float]:
     """Train `net` on `data` (from `training_crops`) for `cfg.steps` AdamW steps of random batches.
     With `checkpoint`, saves {model, optimizer, step, rng, losses} every `checkpoint_every` steps
-    and at the end, and resumes from it when it exists (an interrupted run continues exactly).
+    and at the end, and resumes from it when it exists (an interrupted run continues exactly;
+    a checkpoint written with another `cfg` is a ValueError naming the fields that differ).
     `until` stops early at that step (a run split in parts). Returns the loss of every step so far."""
     from tqdm.auto import tqdm
 
@@ -516,7 +517,8 @@ def train_network(net: UNet, signal: str, data: dict[str, np.ndarray], cfg: Trai
     rng, gen = np.random.default_rng(cfg.seed), torch.Generator().manual_seed(cfg.seed)
     step, losses = 0, []
     if checkpoint is not None and Path(checkpoint).exists():
-        state = load_checkpoint(checkpoint)
+        state = load_checkpoint(checkpoint, ("model", "optimizer", "step", "losses", "rng", "config"))
+        check_same_config(checkpoint, state["config"], asdict(cfg), "train config")
         net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         step, losses = int(state["step"]), list(state["losses"])

@@ -453,8 +453,9 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     resume exactly: model, optimizer, scheduler, step, RNG states, history) every
     `checkpoint_every` steps and at the end, `out_dir/history.json` (train loss and lr per step,
     validation loss / precision / recall every `val_every` steps) for plotting. An existing
-    checkpoint is resumed. `stop_at` ends the run early at that step (an interruption).
-    Returns the history."""
+    checkpoint is resumed, if it was written with the same `config` and matcher config (else
+    ValueError naming the fields that differ: another run needs another `out_dir`). `stop_at`
+    ends the run early at that step (an interruption). Returns the history."""
     from tqdm.auto import tqdm
 
     out_dir = Path(out_dir)
@@ -475,6 +476,8 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     checkpoint_path = out_dir / CHECKPOINT
     if resume and checkpoint_path.exists():
         state = io.load_checkpoint(checkpoint_path, RESUME_KEYS)
+        io.check_same_config(checkpoint_path, state["train_config"], asdict(config), "train config")
+        io.check_same_config(checkpoint_path, state["matcher_config"], asdict(model.config), "matcher config")
         load_matcher_state(model, state["model"], source=str(checkpoint_path), source_config=state["matcher_config"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])

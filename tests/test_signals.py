@@ -184,3 +184,15 @@ def test_oracle_reproduces_rendered_view_exactly():
     depth = np.where(valid_d, 1 / np.maximum(inv[..., 0], 1e-9), 0)
     n = geometry.transform(obj.nocs_from_world, geometry.unproject_depth(view.K, view.cam_from_world, depth)[valid_d])
     assert np.abs(n - nocs[valid]).max() < 0.02
+
+
+def test_resuming_with_another_config_is_refused(tmp_path):
+    data = sg.training_crops([synthetic_view(s) for s in range(2)], "nocs", 16)
+    cfg = sg.TrainConfig(steps=6, batch_size=2, checkpoint_every=3)
+    torch.manual_seed(0)
+    net = sg.UNet(sg.UNetConfig(3, width=4))
+    sg.train_network(net, "nocs", data, cfg, tmp_path / "n.pt", progress=False, until=3)
+    other = sg.TrainConfig(steps=6, batch_size=2, checkpoint_every=3, lr=1e-3)
+    with pytest.raises(ValueError, match=r"n\.pt.*lr: 0\.002 \(checkpoint\) vs 0\.001 \(now\)"):
+        sg.train_network(net, "nocs", data, other, tmp_path / "n.pt", progress=False)
+    assert len(sg.train_network(net, "nocs", data, cfg, tmp_path / "n.pt", progress=False)) == 6

@@ -278,3 +278,25 @@ def test_checkpoint_without_its_config_is_a_clear_error(tmp_path):
     with pytest.raises(io.CorruptFileError, match=r"checkpoint\.pt.*'matcher_config'"):
         train_matcher(tiny(), synthetic_pairs(2, 16, 32), tmp_path / "out", TrainConfig(steps=2, batch_size=2),
                       device="cpu", progress=False)
+
+
+def test_resuming_with_another_config_is_refused(tmp_path):
+    pairs = synthetic_pairs(4, 24, 32, seed=3)
+    cfg = TrainConfig(steps=6, batch_size=2, lr=1e-3, checkpoint_every=2)
+    train_matcher(tiny(), pairs, tmp_path, cfg, device="cpu", progress=False, stop_at=2)
+    differ = r"checkpoint\.pt.*lr: 0\.001 \(checkpoint\) vs 0\.002 \(now\); steps: 6 \(checkpoint\) vs 8"
+    with pytest.raises(ValueError, match=differ):
+        train_matcher(tiny(), pairs, tmp_path, TrainConfig(steps=8, batch_size=2, lr=2e-3, checkpoint_every=2),
+                      device="cpu", progress=False)
+    with pytest.raises(ValueError, match=r"sinkhorn_iterations: 20 \(checkpoint\) vs 5 \(now\)"):
+        train_matcher(tiny(sinkhorn_iterations=5), pairs, tmp_path, cfg, device="cpu", progress=False)
+    assert io.load_checkpoint(tmp_path / CHECKPOINT)["step"] == 2      # untouched
+    from lfm3d.train import main
+
+    save_feature_pairs(tmp_path / "pairs.npz", pairs)
+    with pytest.raises(ValueError, match=r"steps: 6 \(checkpoint\) vs 7 \(now\)"):
+        main(["--pairs", str(tmp_path / "pairs.npz"), "--out", str(tmp_path), "--device", "cpu",
+              "--matcher", json.dumps({**TINY, "keypoint_encoder": [16, 32]}),
+              "--train", json.dumps({"steps": 7, "batch_size": 2, "lr": 1e-3, "checkpoint_every": 2})])
+    history = train_matcher(tiny(), pairs, tmp_path, cfg, device="cpu", progress=False)   # the same: resumes
+    assert len(history["train"]) == 6
