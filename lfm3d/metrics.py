@@ -61,10 +61,18 @@ def pr_curve(pairs: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
 # ------------------------------------------------------------------------------ relative pose
 @dataclass(frozen=True)
 class PoseConfig:
+    """Essential-matrix RANSAC settings, and when its answer is trusted: at least `min_inliers`
+    inliers (noise-free scenes with 5-7 matches give 15-150 deg errors, the 5-point solver's
+    solutions being ambiguous; from 8 on they are exact: 10 leaves a margin), spread in both
+    images by at least `min_spread` (`inlier_spread`, in normalized coordinates, i.e. units of
+    the focal length: 0.01 is 3 px at f = 300 px; collinear points give a confident wrong pose).
+    Otherwise the estimate is a pose failure (None, an error of 180 deg)."""
     threshold_px: float = 1.0     # inlier threshold in pixels (converted with the mean focal)
     confidence: float = 0.99999
     max_iters: int = 10000
     min_matches: int = 5
+    min_inliers: int = 10
+    min_spread: float = 0.01
 
 
 def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
@@ -84,17 +92,28 @@ def normalize_points(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
     return p[:, :2] / p[:, 2:]
 
 
+def inlier_spread(points: np.ndarray) -> float:
+    """How far points (N,2) are from lying on a line: the smaller singular value of the centred
+    points over sqrt(N), their RMS distance to the best-fitting line (0 for N < 3)."""
+    points = geometry.check_points(points, "points")
+    if len(points) < 3:
+        return 0.0
+    return float(np.linalg.svd(points - points.mean(0), compute_uv=False)[-1] / np.sqrt(len(points)))
+
+
 def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
                            cfg: PoseConfig = PoseConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """cam1_from_cam0 rotation R (3,3), unit translation t (3,) and inlier mask (N,) from
     matched pixels pts0, pts1 (N,2): essential matrix with OpenCV USAC_MAGSAC on normalized
-    coordinates, then the cheirality check of recoverPose. None when fewer than
-    `min_matches` or no estimate. Points that are not finite (N,2) arrays are a ValueError."""
+    coordinates, then the cheirality check of recoverPose. None (a pose failure) when fewer than
+    `min_matches`, no estimate, fewer than `min_inliers` inliers, or inliers spread less than
+    `min_spread` in either image (see `PoseConfig`). Points that are not finite (N,2) arrays
+    are a ValueError."""
     K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
     pts0, pts1 = geometry.check_points(pts0, "pts0"), geometry.check_points(pts1, "pts1")
     if len(pts0) != len(pts1):
         raise ValueError(f"pts0 ({len(pts0)}) and pts1 ({len(pts1)}) must be matched point lists")
-    if len(pts0) < cfg.min_matches:
+    if len(pts0) < max(cfg.min_matches, cfg.min_inliers):
         return None
     n0, n1 = normalize_points(pts0, K0), normalize_points(pts1, K1)
     f = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
@@ -110,9 +129,12 @@ def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K
         n_in, R, t, m = cv2.recoverPose(Ei, n0, n1, np.eye(3), mask=mask.copy())
         if best is None or n_in > best[0]:
             best = (n_in, R, t[:, 0], m.ravel() > 0)
-    if best is None or best[0] == 0:
+    if best is None or best[0] < max(cfg.min_inliers, 1):
         return None
-    return best[1], best[2], best[3]
+    inliers = best[3]
+    if min(inlier_spread(n0[inliers]), inlier_spread(n1[inliers])) < cfg.min_spread:
+        return None   # (nearly) collinear inliers in an image: the pose is not determined
+    return best[1], best[2], inliers
 
 
 def translation_angle_deg(t_gt: np.ndarray, t_est: np.ndarray | None) -> float:

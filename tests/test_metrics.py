@@ -87,7 +87,7 @@ def test_relative_pose_from_exact_and_contaminated_matches():
 def test_pose_failures_and_bad_intrinsics():
     rng = np.random.default_rng(4)
     K, cams, (uv0, uv1) = synthetic_scene(rng, n=4)
-    assert metrics.estimate_relative_pose(uv0, uv1, K, K) is None            # < 5 matches
+    assert metrics.estimate_relative_pose(uv0, uv1, K, K) is None            # too few matches
     assert metrics.relative_pose_error(np.eye(4), None, None) == (180.0, 180.0)
     with pytest.raises(ValueError, match="K1"):
         metrics.estimate_relative_pose(uv0, uv1, K, K[:2])
@@ -205,3 +205,31 @@ def test_points_of_another_shape_are_rejected_not_reshaped():
         metrics.estimate_relative_pose(uv0, bad, K, K)
     with pytest.raises(ValueError, match=r"pts must be .*\(30, 3\)"):
         metrics.normalize_points(pts3, K)
+
+
+def test_pose_needs_enough_well_spread_inliers():
+    """~100 noise-free matches give the planted pose; 6 (where the 5-point solver's solutions are
+    ambiguous: 15-150 deg errors) or collinear points give a failure (None), not a wrong pose."""
+    rng = np.random.default_rng(8)
+    K, cams, (uv0, uv1) = synthetic_scene(rng, n=100, angle=60.0)
+    T = geometry.relative_pose(*cams)
+    R, t, inl = metrics.estimate_relative_pose(uv0, uv1, K, K)
+    assert metrics.relative_pose_error(T, R, t)[0] < 1.0 and inl.mean() > 0.9
+    cfg = metrics.PoseConfig()
+    assert cfg.min_inliers > 6 and cfg.min_spread > 0
+    for seed in range(10):
+        K, cams, (uv0, uv1) = synthetic_scene(np.random.default_rng(100 + seed), n=6, angle=60.0)
+        assert metrics.estimate_relative_pose(uv0, uv1, K, K) is None
+    # 3D points on a line: collinear in both images
+    s = rng.uniform(-1, 1, (100, 1))
+    X = np.array([0.02, -0.03, 0.01]) + s * np.array([0.15, 0.1, 0.05])
+    uv = [geometry.project(K, c, X)[0] for c in cams]
+    assert metrics.estimate_relative_pose(uv[0], uv[1], K, K) is None
+    # points on a plane through camera 1's centre: spread in view 0, on a line in view 1
+    c1 = geometry.camera_center(cams[1]) / np.linalg.norm(geometry.camera_center(cams[1]))
+    up = np.array([0.0, 0.0, 1.0]) - c1[2] * c1                         # in the plane, across c1
+    X = rng.uniform(-0.15, 0.15, (100, 1)) * c1 + rng.uniform(-0.15, 0.15, (100, 1)) * up / np.linalg.norm(up)
+    uv = [geometry.project(K, c, X)[0] for c in cams]
+    spreads = [metrics.inlier_spread(metrics.normalize_points(p, K)) for p in uv]
+    assert spreads[0] > 5 * cfg.min_spread and spreads[1] < 1e-6
+    assert metrics.estimate_relative_pose(uv[0], uv[1], K, K) is None
