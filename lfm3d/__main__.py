@@ -5,7 +5,7 @@
     python -m lfm3d write-pairs --scale small --split train [--categories shoe mug] [--shard K/N]
     python -m lfm3d write-homographies --scale small [--shard K/N]
 
-Other modules add commands by appending to `COMMANDS`: (name, help, add_arguments, run).
+A bad argument is one line on stderr and exit code 2.
 """
 from __future__ import annotations
 
@@ -45,12 +45,45 @@ def _render_pair_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True)
 
 
+MIN_IMAGE_SIZE = 16
+
+
+def _render_pair_problem(args) -> str | None:
+    """What is wrong with render-pair's arguments (one line), checked before rendering."""
+    import os
+    from pathlib import Path
+
+    for name, value in (("--seed", args.seed), ("--object-seed", args.object_seed)):
+        if value < 0:
+            return f"{name} must be >= 0, got {value}"
+    if args.image_size < MIN_IMAGE_SIZE:
+        return f"--image-size must be >= {MIN_IMAGE_SIZE} pixels, got {args.image_size}"
+    for name, value in (("--min-angle", args.min_angle), ("--max-angle", args.max_angle)):
+        if not 0.0 <= value <= 180.0:
+            return f"{name} must lie in [0, 180] degrees, got {value:g}"
+    if args.min_angle > args.max_angle:
+        return f"--min-angle {args.min_angle:g} is above --max-angle {args.max_angle:g}"
+    out = Path(args.out)
+    parent = out.parent
+    if out.is_dir():
+        return f"--out {out} is a directory; give a file name (e.g. {out / 'pair.npz'})"
+    if not parent.is_dir():
+        return f"--out {out}: the folder {parent} does not exist (or is not a folder)"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"--out {out}: the folder {parent} is not writable"
+    return None
+
+
 def _render_pair(args) -> int:
     from lfm3d import data, io
     from lfm3d.shapes import CATEGORIES
 
     if args.category not in CATEGORIES:
         print(f"unknown category {args.category!r}; choose one of: {', '.join(CATEGORIES)}", file=sys.stderr)
+        return 2
+    problem = _render_pair_problem(args)
+    if problem:
+        print(f"render-pair: {problem}", file=sys.stderr)
         return 2
     obj = data.cached_object(args.category, args.instance, args.object_seed)
     rng = np.random.default_rng(args.seed)

@@ -470,3 +470,49 @@ def test_damaged_manifest_is_a_clear_error_naming_it(tmp_path):
             D.ShardDataset(root)
         with pytest.raises(io.CorruptFileError, match=r"ds/manifest\.json"):
             D.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)
+
+
+def test_cli_render_pair_bad_arguments_are_one_line_and_exit_code_2(tmp_path, boxes, monkeypatch, capsys):
+    from lfm3d import shapes
+    from lfm3d.__main__ import main
+
+    monkeypatch.setattr(shapes, "CATEGORIES", ("box",))
+    rendered = []
+    monkeypatch.setattr(D, "sample_pair", lambda *a, **k: rendered.append(1))   # must not be reached
+    (tmp_path / "file").write_text("")
+    base = ["render-pair", "--category", "box", "--out", str(tmp_path / "pair.npz")]
+    cases = {
+        "--seed": ["--seed", "-1"],
+        "--object-seed": ["--object-seed", "-3"],
+        "--image-size": ["--image-size", "0"],
+        "--image-size ": ["--image-size", "15"],
+        "--min-angle": ["--min-angle", "-5"],
+        "--max-angle": ["--max-angle", "181"],
+        "--min-angle ": ["--min-angle", "120", "--max-angle", "90"],
+        "--out": ["--out", str(tmp_path / "absent" / "pair.npz")],
+        "--out ": ["--out", str(tmp_path / "file" / "pair.npz")],
+        "--out  ": ["--out", str(tmp_path)],
+    }
+    for name, extra in cases.items():
+        assert main(base + extra) == 2, name
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"render-pair: {name.strip()}") and "Traceback" not in err, err
+    assert not rendered
+    if os.geteuid() != 0:   # root may write anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert main(base[:-1] + [str(locked / "pair.npz")]) == 2
+        assert "not writable" in capsys.readouterr().err
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-m", "lfm3d", "render-pair", "--category", "nope", "--seed", "-1",
+                             "--out", str(tmp_path / "x.npz")], capture_output=True, text=True, timeout=120,
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert result.returncode == 2 and result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+
+
+def test_cli_docstring_has_no_extension_point_wording():
+    import lfm3d.__main__ as cli
+
+    assert "COMMANDS" not in cli.__doc__ and "appending" not in cli.__doc__
