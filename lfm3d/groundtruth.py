@@ -84,8 +84,9 @@ def _labels_from_reprojections(kp0, kp1, uv01, uv10, usable0, usable1, visible0,
     pos0 = mutual & (dist[np.arange(n0), nn01] < cfg.match_px)
     far0 = usable0 & (d01.min(1) > cfg.unmatched_px)
     far1 = usable1 & (d10.min(0) > cfg.unmatched_px)
-    # leaving the other image means no correspondence, whatever lies near the border
+    # leaving the other image means no correspondence, whatever lies near the border (both views)
     far0 |= usable0 & ~np.isfinite(d01.min(1))
+    far1 |= usable1 & ~np.isfinite(d10.min(0))
     if occluded0 is not None:
         far0 |= occluded0
         far1 |= occluded1

@@ -180,3 +180,52 @@ def test_keypoints_of_another_shape_are_rejected_not_reshaped():
         groundtruth.homography_labels(good, np.array([[np.nan, 1.0]]), np.eye(3), (320, 240))
     with pytest.raises(ValueError, match=r"pts must be .*\(4,\)"):
         groundtruth.warp_homography(np.eye(3), np.zeros(4))
+
+
+def swapped(pair):
+    """The pair with its views exchanged."""
+    out = dict(pair)
+    for key in ("K", "cam_from_world", "depth", "mask"):
+        out[f"{key}0"], out[f"{key}1"] = pair[f"{key}1"], pair[f"{key}0"]
+    return out
+
+
+def test_labels_are_symmetric_when_keypoints_leave_the_other_image():
+    """Each view's object is cut by the other's frame (shifted principal points): keypoints of
+    either view that reproject outside the other image are unmatched (-1) alike, and swapping
+    the views swaps the labels."""
+    pair = two_view_sphere(30.0)
+    for i, shift in ((0, -110.0), (1, 110.0)):
+        K = pair[f"K{i}"].copy()
+        K[0, 2] += shift
+        pair[f"K{i}"] = K
+        pair[f"depth{i}"] = sphere_depth(K, pair[f"cam_from_world{i}"])
+        pair[f"mask{i}"] = pair[f"depth{i}"] > 0
+    rng = np.random.default_rng(3)
+    kps = []
+    for i in (0, 1):
+        ys, xs = np.nonzero(pair[f"mask{i}"][2:-2, 2:-2])
+        pick = rng.choice(len(xs), 150, replace=False)
+        kps.append(np.stack([xs[pick] + 2, ys[pick] + 2], 1) + rng.uniform(-0.4, 0.4, (150, 2)))
+    gt0, gt1 = groundtruth.match_labels(kps[0], kps[1], pair)
+    sw1, sw0 = groundtruth.match_labels(kps[1], kps[0], swapped(pair))
+    np.testing.assert_array_equal(sw0, gt0)
+    np.testing.assert_array_equal(sw1, gt1)
+    # some keypoints of each view leave the other image, and they are unmatched
+    cfg = groundtruth.GTConfig()
+    for i, j in ((0, 1), (1, 0)):
+        _, has_depth, inside, _, _ = groundtruth._reproject(
+            kps[i], pair[f"depth{i}"], pair[f"mask{i}"], pair[f"K{i}"], pair[f"cam_from_world{i}"],
+            pair[f"depth{j}"], pair[f"K{j}"], pair[f"cam_from_world{j}"], cfg)
+        gt = (gt0, gt1)[i]
+        outside = has_depth & ~inside
+        assert outside.sum() > 5, f"view {i}"
+        assert np.all(gt[outside] == -1), f"view {i}: {np.unique(gt[outside])}"
+    # the same rule for homography pairs: swapping the images (and inverting H) swaps the labels
+    H = np.array([[1.0, 0.05, 60.0], [-0.02, 1.0, 10.0], [0.0, 0.0, 1.0]])
+    a, b = rng.uniform([0, 0], [320, 240], (80, 2)), rng.uniform([0, 0], [200, 160], (90, 2))
+    h0, h1 = groundtruth.homography_labels(a, b, H, (200, 160), (320, 240))
+    s1, s0 = groundtruth.homography_labels(b, a, np.linalg.inv(H), (320, 240), (200, 160))
+    np.testing.assert_array_equal(s0, h0)
+    np.testing.assert_array_equal(s1, h1)
+    assert (h1 == -1).sum() > 0
