@@ -46,10 +46,18 @@ def precision_recall(matches0: np.ndarray, gt0: np.ndarray) -> tuple[float, floa
 # ------------------------------------------------------------------------------ relative pose
 @dataclass(frozen=True)
 class PoseConfig:
+    """Essential-matrix RANSAC settings, and when its answer is trusted: at least `min_inliers`
+    inliers (noise-free scenes with 5-7 matches give 15-150 deg errors, the 5-point solver's
+    solutions being ambiguous; from 8 on they are exact: 10 leaves a margin), spread in both
+    images by at least `min_spread` (`inlier_spread`, in normalized coordinates, i.e. units of
+    the focal length: 0.01 is 3 px at f = 300 px; collinear points give a confident wrong pose).
+    Otherwise the estimate is a pose failure (None, an error of 180 deg)."""
     threshold_px: float = 1.0     # inlier threshold in pixels (converted with the mean focal)
     confidence: float = 0.99999
     max_iters: int = 10000
     min_matches: int = 5
+    min_inliers: int = 10
+    min_spread: float = 0.01
 
 
 def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
@@ -64,21 +72,33 @@ def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
 
 def normalize_points(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixels (N,2) -> normalized image coordinates (N,2) = K^-1 [u v 1]."""
+    pts = geometry.check_points(pts, "pts")
     p = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ np.linalg.inv(K).T
     return p[:, :2] / p[:, 2:]
+
+
+def inlier_spread(points: np.ndarray) -> float:
+    """How far points (N,2) are from lying on a line: the smaller singular value of the centred
+    points over sqrt(N), their RMS distance to the best-fitting line (0 for N < 3)."""
+    points = geometry.check_points(points, "points")
+    if len(points) < 3:
+        return 0.0
+    return float(np.linalg.svd(points - points.mean(0), compute_uv=False)[-1] / np.sqrt(len(points)))
 
 
 def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
                            cfg: PoseConfig = PoseConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """cam1_from_cam0 rotation R (3,3), unit translation t (3,) and inlier mask (N,) from
     matched pixels pts0, pts1 (N,2): essential matrix with OpenCV USAC_MAGSAC on normalized
-    coordinates, then the cheirality check of recoverPose. None when fewer than
-    `min_matches` or no estimate."""
+    coordinates, then the cheirality check of recoverPose. None (a pose failure) when fewer than
+    `min_matches`, no estimate, fewer than `min_inliers` inliers, or inliers spread less than
+    `min_spread` in either image (see `PoseConfig`). Points that are not finite (N,2) arrays
+    are a ValueError."""
     K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
-    pts0, pts1 = np.asarray(pts0, np.float64).reshape(-1, 2), np.asarray(pts1, np.float64).reshape(-1, 2)
+    pts0, pts1 = geometry.check_points(pts0, "pts0"), geometry.check_points(pts1, "pts1")
     if len(pts0) != len(pts1):
         raise ValueError(f"pts0 ({len(pts0)}) and pts1 ({len(pts1)}) must be matched point lists")
-    if len(pts0) < cfg.min_matches:
+    if len(pts0) < max(cfg.min_matches, cfg.min_inliers):
         return None
     n0, n1 = normalize_points(pts0, K0), normalize_points(pts1, K1)
     f = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
@@ -94,9 +114,12 @@ def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K
         n_in, R, t, m = cv2.recoverPose(Ei, n0, n1, np.eye(3), mask=mask.copy())
         if best is None or n_in > best[0]:
             best = (n_in, R, t[:, 0], m.ravel() > 0)
-    if best is None or best[0] == 0:
+    if best is None or best[0] < max(cfg.min_inliers, 1):
         return None
-    return best[1], best[2], best[3]
+    inliers = best[3]
+    if min(inlier_spread(n0[inliers]), inlier_spread(n1[inliers])) < cfg.min_spread:
+        return None   # (nearly) collinear inliers in an image: the pose is not determined
+    return best[1], best[2], inliers
 
 
 def translation_angle_deg(t_gt: np.ndarray, t_est: np.ndarray | None) -> float:
@@ -112,17 +135,28 @@ def translation_angle_deg(t_gt: np.ndarray, t_est: np.ndarray | None) -> float:
 
 
 # ------------------------------------------------------------------------------- aggregates
+def failures_as_180(errors: np.ndarray) -> np.ndarray:
+    """Errors (degrees) as floats with every non-finite one (NaN, inf: a pose that could not be
+    scored) set to `FAILED_DEG`, the project's rule for a pose failure: it counts as an error of
+    180 deg, so it never makes an Acc or AUC NaN."""
+    errors = np.array(errors, float)
+    errors[~np.isfinite(errors)] = FAILED_DEG
+    return errors
+
+
 def accuracy_at(errors: np.ndarray, threshold_deg: float) -> float:
-    """Acc@N (paper Table 1): percentage of pairs with error below N degrees."""
-    errors = np.asarray(errors, float)
+    """Acc@N (paper Table 1): percentage of pairs with error below N degrees (a non-finite error
+    is a failure, 180 deg)."""
+    errors = failures_as_180(errors)
     return 100.0 * float(np.mean(errors < threshold_deg)) if len(errors) else float("nan")
 
 
 def pose_auc(errors: np.ndarray, threshold_deg: float) -> float:
     """Area under the cumulative error curve up to `threshold_deg`, normalized to [0,1] and
     reported in percent (SuperGlue's evaluation: trapezoidal integral through the points
-    (0,0), (e_k, k/n) of the sorted errors, closed at the threshold)."""
-    errors = np.sort(np.asarray(errors, float))
+    (0,0), (e_k, k/n) of the sorted errors, closed at the threshold). A non-finite error is a
+    failure (180 deg)."""
+    errors = np.sort(failures_as_180(errors))
     if len(errors) == 0:
         return float("nan")
     recall = np.r_[0.0, np.arange(1, len(errors) + 1) / len(errors)]
@@ -175,8 +209,9 @@ AUC_THRESHOLDS = (5.0, 10.0, 20.0)
 
 def pose_auc_rows(errors: np.ndarray, threshold_deg: float) -> np.ndarray:
     """`pose_auc` of every row of errors (B,n) at once -> (B,): with the m errors below the
-    threshold sorted, area = sum_k (e_k - e_(k-1)) (2k-1)/(2n) + (t - e_m) m/n."""
-    E = np.sort(np.asarray(errors, float), axis=1)
+    threshold sorted, area = sum_k (e_k - e_(k-1)) (2k-1)/(2n) + (t - e_m) m/n. A non-finite
+    error is a failure (180 deg)."""
+    E = np.sort(failures_as_180(errors), axis=1)
     n = E.shape[1]
     below = E < threshold_deg
     widths = np.diff(np.concatenate([np.zeros((len(E), 1)), E], 1), axis=1) * below
@@ -189,8 +224,9 @@ def pose_auc_rows(errors: np.ndarray, threshold_deg: float) -> np.ndarray:
 def pose_summary(errors: np.ndarray, n_boot: int = 1000, seed: int = 0, level: float = 0.95
                  ) -> dict[str, tuple[float, float, float]]:
     """Acc@5/10/15 and AUC@5/10/20 of per-pair errors (degrees), each (value, low, high), with
-    the percentile bootstrap of `bootstrap_ci` (same resampled pairs, vectorized)."""
-    errors = np.asarray(errors, float)
+    the percentile bootstrap of `bootstrap_ci` (same resampled pairs, vectorized). A non-finite
+    error (NaN, inf) is a pose failure and counts as 180 deg (`failures_as_180`)."""
+    errors = failures_as_180(errors)
     stats = {f"Acc@{t:g}": (lambda e, t=t: 100.0 * np.mean(e < t, axis=-1)) for t in ACC_THRESHOLDS}
     stats.update({f"AUC@{t:g}": (lambda e, t=t: pose_auc_rows(np.atleast_2d(e), t)) for t in AUC_THRESHOLDS})
     if len(errors) == 0:

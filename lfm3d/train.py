@@ -27,6 +27,8 @@ from .signals import pair_views
 
 TRAINABLE = ("all", "3d_top")
 CHECKPOINT = "checkpoint.pt"
+# what `train_matcher` needs of a checkpoint to resume it
+RESUME_KEYS = ("matcher_config", "train_config", "model", "optimizer", "scheduler", "step", "rng", "history")
 HISTORY = "history.json"
 
 
@@ -214,8 +216,9 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     resume exactly: model, optimizer, scheduler, step, RNG states, history) every
     `checkpoint_every` steps and at the end, `out_dir/history.json` (train loss and lr per step,
     validation loss / precision / recall every `val_every` steps) for plotting. An existing
-    checkpoint is resumed. `stop_at` ends the run early at that step (an interruption).
-    Returns the history."""
+    checkpoint is resumed, if it was written with the same `config` and matcher config (else
+    ValueError naming the fields that differ: another run needs another `out_dir`). `stop_at`
+    ends the run early at that step (an interruption). Returns the history."""
     from tqdm.auto import tqdm
 
     out_dir = Path(out_dir)
@@ -235,7 +238,9 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     step = 0
     checkpoint_path = out_dir / CHECKPOINT
     if resume and checkpoint_path.exists():
-        state = io.load_checkpoint(checkpoint_path)
+        state = io.load_checkpoint(checkpoint_path, RESUME_KEYS)
+        io.check_same_config(checkpoint_path, state["train_config"], asdict(config), "train config")
+        io.check_same_config(checkpoint_path, state["matcher_config"], asdict(model.config), "matcher config")
         load_matcher_state(model, state["model"], source=str(checkpoint_path), source_config=state["matcher_config"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -290,7 +295,7 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
 def load_trained(path: str | Path, allow_2d_into_3d: bool = False, config: MatcherConfig | None = None) -> Matcher:
     """A matcher from a checkpoint written by `train_matcher` (its own config unless `config`
     names another variant to load it into)."""
-    state = io.load_checkpoint(path)
+    state = io.load_checkpoint(path, ("matcher_config", "model"))
     saved = config_from_dict(state["matcher_config"])
     model = Matcher(config or saved, pretrained=False)
     load_matcher_state(model, state["model"], allow_2d_into_3d=allow_2d_into_3d, source=str(path),
@@ -302,11 +307,7 @@ def load_matcher_checkpoint(model: Matcher, path: str | Path, allow_2d_into_3d: 
     """Load the weights of a checkpoint (`train_matcher`'s or a finished model's: {"model",
     "matcher_config", ...}) into `model`, checked against its config
     (`matcher.load_matcher_state`); returns the checkpoint dict."""
-    state = io.load_checkpoint(path)
-    missing = [k for k in ("model", "matcher_config") if k not in state]
-    if missing:
-        raise io.CorruptFileError(f"checkpoint {path} has no {' or '.join(map(repr, missing))}: not a matcher "
-                                  "checkpoint of lfm3d.train")
+    state = io.load_checkpoint(path, ("model", "matcher_config"))
     load_matcher_state(model, state["model"], allow_2d_into_3d=allow_2d_into_3d, source=str(path),
                        source_config=state["matcher_config"])
     return state
@@ -367,9 +368,9 @@ def main(argv: list[str] | None = None) -> None:
         torch.manual_seed(train_config.seed)        # the same initial weights on every rank
         model = Matcher(matcher_config)
         if args.init:
-            state = io.load_checkpoint(args.init)
+            state = io.load_checkpoint(args.init, ("matcher_config", "model"))
             load_matcher_state(model, state["model"], allow_2d_into_3d=True, source=args.init,
-                               source_config=state.get("matcher_config"))
+                               source_config=state["matcher_config"])
         val = load_feature_pairs(args.val_pairs) if args.val_pairs else None
         train_matcher(model, load_feature_pairs(args.pairs), args.out, train_config, val, device=device,
                       progress=not distributed)

@@ -1,4 +1,5 @@
 """Pairs and datasets against geometric truth, determinism, resume, sharding, homographies."""
+import json
 import os
 import shutil
 
@@ -212,6 +213,9 @@ def test_resume_after_interruption_redoes_only_broken_shards(tmp_path, boxes):
     (root / "shard-00001.npz").write_bytes(data[: len(data) // 2])
     (root / "shard-00002.npz").unlink()
     (root / ".shard-00002.npz.abc123.tmp").write_bytes(b"partial")
+    stale = os.path.getmtime(root / ".shard-00002.npz.abc123.tmp") - D.STALE_TMP_SECONDS - 1
+    os.utime(root / ".shard-00002.npz.abc123.tmp", (stale, stale))       # a dead writer's
+    (root / ".shard-00001.npz.def456.tmp").write_bytes(b"in progress")  # a live writer's: kept
     untouched = (root / "shard-00000.npz").stat().st_mtime_ns
     with pytest.raises(io.CorruptFileError, match="shard-00001.npz"):
         D.PairDataset(root)[2]
@@ -219,7 +223,9 @@ def test_resume_after_interruption_redoes_only_broken_shards(tmp_path, boxes):
         D.PairDataset(root)[4]
     D.write_pairs(root, cfg, progress=False)
     assert (root / "shard-00000.npz").stat().st_mtime_ns == untouched
-    assert shard_bytes(root) == shard_bytes(ref)  # also: no temporary file left
+    assert (root / ".shard-00001.npz.def456.tmp").read_bytes() == b"in progress"
+    (root / ".shard-00001.npz.def456.tmp").unlink()
+    assert shard_bytes(root) == shard_bytes(ref)  # also: the stale temporary file was removed
 
 
 def test_independent_shard_writers_compose(tmp_path, boxes):
@@ -339,3 +345,175 @@ def test_killed_writer_leaves_no_truncated_shard_and_rerun_completes(tmp_path, b
     D.write_pairs(tmp_path / "ref", cfg, progress=False)
     D.write_pairs(root, cfg, progress=False)
     assert shard_bytes(root) == shard_bytes(tmp_path / "ref")
+
+
+def tiny_items(rng, indices):
+    """Items of varying image size (like the views' aspect ratios), a scalar and a string."""
+    return [{"image": rng.integers(0, 256, (8 + j % 3, 10, 3), dtype=np.uint8), "angle": float(j) + 0.5,
+             "H": np.eye(3) * j, "name": f"item{j}"} for j in indices]
+
+
+def rewrite_shard(path, change):
+    arrays = io.load_npz(path)
+    change(arrays)
+    io.save_npz(path, arrays)
+
+
+def test_shard_schema_is_recorded_checked_on_read_and_repaired_on_write(tmp_path):
+    ref, root = tmp_path / "ref", tmp_path / "run"
+    schema = {"image": ("u", (None, None, 3)), "angle": ("f", ()), "H": ("f", (3, 3)), "name": ("U", ())}
+    for folder in (ref, root):
+        D.write_shards(folder, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False, schema=schema)
+    manifest = D.ShardDataset(root).manifest
+    assert manifest["schema"]["image"] == {"kind": "u", "shape": [None, None, 3]}
+    assert manifest["schema"]["H"] == {"kind": "f", "shape": [3, 3]}
+
+    def renamed(a):
+        a["0001_angel"] = a.pop("0001_angle")
+
+    def string_angle(a):
+        a["0000_angle"] = np.asarray("2.5")
+
+    def wrong_shape(a):
+        a["0000_H"] = np.eye(4)
+
+    for shard, change, key in ((1, renamed, "angle"), (0, string_angle, "angle"), (2, wrong_shape, "H")):
+        name = f"shard-{shard:05d}.npz"
+        rewrite_shard(root / name, change)
+        with pytest.raises(io.CorruptFileError, match=rf"{name}.*'{key}'"):
+            D.ShardDataset(root)[2 * shard]
+        if key == "angle":
+            with pytest.raises(io.CorruptFileError, match=rf"{name}.*'{key}'"):
+                D.ShardDataset(root).column("angle")
+        untouched = {p.name: p.stat().st_mtime_ns for p in root.glob("shard-*.npz") if p.name != name}
+        D.write_shards(root, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False, schema=schema)
+        assert shard_bytes(root) == shard_bytes(ref), f"{name} repaired"
+        assert {p: (root / p).stat().st_mtime_ns for p in untouched} == untouched
+    # without a declared schema, dtype kinds and ranks are inferred from the items and checked too
+    inferred = tmp_path / "inferred"
+    D.write_shards(inferred, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False)
+    assert D.ShardDataset(inferred).manifest["schema"]["image"] == {"kind": "u", "shape": [None, None, None]}
+    rewrite_shard(inferred / "shard-00001.npz", renamed)
+    with pytest.raises(io.CorruptFileError, match=r"shard-00001.npz.*'angle'"):
+        D.ShardDataset(inferred)[3]
+    D.write_shards(inferred, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False)
+    assert D.ShardDataset(inferred)[3]["angle"] == 3.5
+    bad = lambda rng, indices: [{**item, "angle": "x"} for item in tiny_items(rng, indices)]
+    with pytest.raises(ValueError, match=r"shard-00000.npz.*'angle'"):
+        D.write_shards(tmp_path / "bad", "tiny", {"seed": 0}, 5, 2, bad, progress=False, schema=schema)
+
+
+def test_cli_write_pairs_repairs_a_shard_of_the_wrong_schema(tmp_path, boxes, monkeypatch):
+    from lfm3d.__main__ import main
+
+    monkeypatch.setenv("LFM3D_RUNS", str(tmp_path))
+    args = ["write-pairs", "--scale", "smoke", "--split", "test", "--categories", "box", "--shard", "0/2"]
+    assert main(args) == 0
+    root = next((tmp_path / "smoke" / "pairs").iterdir())
+    good = (root / "shard-00000.npz").read_bytes()
+    rewrite_shard(root / "shard-00000.npz", lambda a: a.update({"0000_angle": np.asarray("100.0")}))
+    with pytest.raises(io.CorruptFileError, match=r"shard-00000.npz.*'angle'"):
+        D.PairDataset(root)[0]
+    assert main(args) == 0
+    assert (root / "shard-00000.npz").read_bytes() == good
+
+
+TINY_SCHEMA = {"image": ("u", (None, None, 3)), "angle": ("f", ()), "H": ("f", (3, 3)), "name": ("U", ())}
+
+
+def sleepy_items(rng, indices):
+    import time
+
+    time.sleep(0.05)
+    return tiny_items(rng, indices)
+
+
+def concurrent_writer(root, barrier, delay):
+    """One of two processes writing the same dataset; storage is slow (fsync 0.3 s), so each
+    writer's temporary file lives a while, and the other starts its shard meanwhile."""
+    import time
+
+    fsync = os.fsync
+
+    def slow_fsync(fd):
+        time.sleep(0.3)
+        fsync(fd)
+
+    os.fsync = slow_fsync
+    barrier.wait()
+    time.sleep(delay)
+    D.write_shards(root, "tiny", {"seed": 0}, 4, 1, sleepy_items, progress=False, schema=TINY_SCHEMA)
+
+
+def test_two_writers_of_one_folder_both_succeed(tmp_path):
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    barrier = ctx.Barrier(2)
+    root = tmp_path / "shared"
+    writers = [ctx.Process(target=concurrent_writer, args=(str(root), barrier, delay)) for delay in (0.0, 0.15)]
+    for w in writers:
+        w.start()
+    for w in writers:
+        w.join(120)
+    assert [w.exitcode for w in writers] == [0, 0]
+    D.write_shards(tmp_path / "ref", "tiny", {"seed": 0}, 4, 1, tiny_items, progress=False, schema=TINY_SCHEMA)
+    assert shard_bytes(root) == shard_bytes(tmp_path / "ref")   # and no temporary file left
+
+
+def test_damaged_manifest_is_a_clear_error_naming_it(tmp_path):
+    root = tmp_path / "ds"
+    D.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)
+    text = (root / "manifest.json").read_text()
+    for damaged in (text[: len(text) // 2], "[1, 2]", json.dumps({"kind": "tiny"})):
+        (root / "manifest.json").write_text(damaged)
+        with pytest.raises(io.CorruptFileError, match=r"ds/manifest\.json"):
+            D.ShardDataset(root)
+        with pytest.raises(io.CorruptFileError, match=r"ds/manifest\.json"):
+            D.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)
+
+
+def test_cli_render_pair_bad_arguments_are_one_line_and_exit_code_2(tmp_path, boxes, monkeypatch, capsys):
+    from lfm3d import shapes
+    from lfm3d.__main__ import main
+
+    monkeypatch.setattr(shapes, "CATEGORIES", ("box",))
+    rendered = []
+    monkeypatch.setattr(D, "sample_pair", lambda *a, **k: rendered.append(1))   # must not be reached
+    (tmp_path / "file").write_text("")
+    base = ["render-pair", "--category", "box", "--out", str(tmp_path / "pair.npz")]
+    cases = {
+        "--seed": ["--seed", "-1"],
+        "--object-seed": ["--object-seed", "-3"],
+        "--image-size": ["--image-size", "0"],
+        "--image-size ": ["--image-size", "15"],
+        "--min-angle": ["--min-angle", "-5"],
+        "--max-angle": ["--max-angle", "181"],
+        "--min-angle ": ["--min-angle", "120", "--max-angle", "90"],
+        "--out": ["--out", str(tmp_path / "absent" / "pair.npz")],
+        "--out ": ["--out", str(tmp_path / "file" / "pair.npz")],
+        "--out  ": ["--out", str(tmp_path)],
+    }
+    for name, extra in cases.items():
+        assert main(base + extra) == 2, name
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith(f"render-pair: {name.strip()}") and "Traceback" not in err, err
+    assert not rendered
+    if os.geteuid() != 0:   # root may write anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert main(base[:-1] + [str(locked / "pair.npz")]) == 2
+        assert "not writable" in capsys.readouterr().err
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-m", "lfm3d", "render-pair", "--category", "nope", "--seed", "-1",
+                             "--out", str(tmp_path / "x.npz")], capture_output=True, text=True, timeout=120,
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert result.returncode == 2 and result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+
+
+def test_cli_docstring_has_no_extension_point_wording():
+    import lfm3d.__main__ as cli
+
+    assert "COMMANDS" not in cli.__doc__ and "appending" not in cli.__doc__
