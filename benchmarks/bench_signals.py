@@ -9,7 +9,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
-from lfm3d import signals  # noqa: E402
+from lfm3d import signalnet, signals  # noqa: E402
+from lfm3d.experiments import estimators  # noqa: E402
 from lfm3d.experiments.scales import get_scale  # noqa: E402
 
 
@@ -35,10 +36,10 @@ def main():
         view = {"rgb": rng.integers(0, 255, (H, W, 3), dtype=np.uint8), "mask": mask}
         for signal in ("nocs", "inverse_depth"):
             torch.manual_seed(0)
-            net = signals.UNet(signals.net_config(S, signal))
+            net = signalnet.UNet(estimators.net_config(S, signal))
             source = signals.NetworkSource(net, signal, S.signals.image_size)
             ms = 1000 * time_per_view(source, view, repeats=20 if name == "small" else 3)
-            print(f"| {name} | {signal} | {signals.count_parameters(net) / 1e6:.2f}M | "
+            print(f"| {name} | {signal} | {signalnet.count_parameters(net) / 1e6:.2f}M | "
                   f"{S.signals.image_size}² | {W}x{H} | {ms:.1f} |", flush=True)
 
 

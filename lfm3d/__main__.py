@@ -10,10 +10,15 @@ A bad argument is one line on stderr and exit code 2.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
+from lfm3d import data, io, shapes
+from lfm3d.experiments import datasets
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -28,9 +33,7 @@ def _shard(text: str) -> tuple[int, int]:
 
 
 def _categories(args) -> int:
-    from lfm3d.shapes import CATEGORIES
-
-    print("\n".join(CATEGORIES))
+    print("\n".join(shapes.CATEGORIES))
     return 0
 
 
@@ -50,9 +53,6 @@ MIN_IMAGE_SIZE = 16
 
 def _render_pair_problem(args) -> str | None:
     """What is wrong with render-pair's arguments (one line), checked before rendering."""
-    import os
-    from pathlib import Path
-
     for name, value in (("--seed", args.seed), ("--object-seed", args.object_seed)):
         if value < 0:
             return f"{name} must be >= 0, got {value}"
@@ -75,11 +75,8 @@ def _render_pair_problem(args) -> str | None:
 
 
 def _render_pair(args) -> int:
-    from lfm3d import data, io
-    from lfm3d.shapes import CATEGORIES
-
-    if args.category not in CATEGORIES:
-        print(f"unknown category {args.category!r}; choose one of: {', '.join(CATEGORIES)}", file=sys.stderr)
+    if args.category not in shapes.CATEGORIES:
+        print(f"unknown category {args.category!r}; choose one of: {', '.join(shapes.CATEGORIES)}", file=sys.stderr)
         return 2
     problem = _render_pair_problem(args)
     if problem:
@@ -102,8 +99,6 @@ def _write_pairs_args(p: argparse.ArgumentParser) -> None:
 
 
 def _write_pairs(args) -> int:
-    from lfm3d.experiments import datasets
-
     ds = datasets.ensure_pairs(args.scale, args.split, args.categories, shard=args.shard)
     missing = ds.missing_shards()
     print(f"{ds.root}: {len(ds.manifest['shards']) - len(missing)}/{len(ds.manifest['shards'])} shards present")
@@ -116,8 +111,6 @@ def _write_homographies_args(p: argparse.ArgumentParser) -> None:
 
 
 def _write_homographies(args) -> int:
-    from lfm3d.experiments import datasets
-
     ds = datasets.ensure_homography_pairs(args.scale, shard=args.shard)
     print(f"{ds.root}: {len(ds)} homography pairs")
     return 0

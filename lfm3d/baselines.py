@@ -17,11 +17,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
+from kornia.feature import LightGlue
 
 from . import geometry
-from .metrics import check_intrinsics
-from kornia.feature import LightGlue
 from .matcher import LIGHTGLUE_WEIGHTS, pretrained_lightglue_state
+from .metrics import check_intrinsics
 
 NOCS_FILTER_DISTANCES = (0.03, 0.05, 0.1, 0.2, 0.5)
 

@@ -20,10 +20,10 @@ others (a truncated shard cannot appear: writes are atomic; one damaged later is
 its zip directory is unreadable or its items do not fit the schema, and otherwise raises
 `CorruptFileError` naming it when read).
 
-API: `sample_pair(obj, rng, angle_range, renderer)` -> pair; `ensure_pairs(scale, split,
-categories)` -> `PairDataset` (cached under runs/<scale>/pairs/<key>/); `write_pairs(root,
-PairSetConfig, shard=(k, n))`; `ensure_homography_pairs(scale)` -> `ShardDataset` of
-{image0, image1, H}; `covisible(view0, view1)` for the depth-consistency test.
+API: `sample_pair(obj, rng, angle_range, renderer)` -> pair; `write_pairs(root, PairSetConfig,
+shard=(k, n))` and `PairDataset(root)`; `write_homography_pairs(root, HomographySetConfig)` and
+`ShardDataset(root)` of {image0, image1, H}; `covisible(view0, view1)` for the depth-consistency
+test. The experiments' pair sets (a scale's splits, cached) are `lfm3d.experiments.datasets`.
 """
 from __future__ import annotations
 
@@ -31,15 +31,18 @@ import dataclasses
 import functools
 import json
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
+import tqdm
 
-from lfm3d import geometry, io
-from lfm3d.render import (Camera, CameraDistribution, Renderer, View, bounding_sphere, elevation_deg,
-                          random_background, random_light, sample_camera)
+from lfm3d import geometry, io, shapes, textures
+from lfm3d.render import (CameraDistribution, Renderer, View, bounding_sphere, elevation_deg, random_background,
+                          random_light, sample_camera)
 from lfm3d.shapes import ObjectMesh
 
 PAIR_KEYS = ("rgb", "depth", "mask", "nocs", "K", "cam_from_world")
@@ -199,8 +202,6 @@ def _schema_json(schema: dict) -> dict[str, dict]:
 def _npz_headers(path: Path) -> dict[str, tuple[np.dtype, tuple]]:
     """name -> (dtype, shape) of every array of an .npz from the .npy headers alone (the data,
     images included, is not decompressed)."""
-    import zipfile
-
     out = {}
     with zipfile.ZipFile(path) as zf:
         for info in zf.infolist():
@@ -270,8 +271,6 @@ def write_shards(root: str | Path, kind: str, params: dict, n_items: int, items_
     and ranks of the first items made are (`item_schema`). A shard whose items do not fit it
     (a renamed key, a string angle) is not complete: it is written again; items made that do
     not fit are a ValueError naming the shard and the key. Returns `root`."""
-    import tqdm
-
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     n_shards = -(-n_items // items_per_shard)
@@ -323,8 +322,6 @@ class ShardDataset:
     `io.CorruptFileError` naming it; a missing one FileNotFoundError."""
 
     def __init__(self, root: str | Path):
-        import torch.utils.data  # noqa: F401  (a torch Dataset by protocol)
-
         self.root = Path(root)
         mpath = self.root / MANIFEST
         if not mpath.exists():
@@ -418,28 +415,19 @@ class PairSetConfig:
 @functools.lru_cache(maxsize=32)
 def cached_object(category: str, instance: int, seed: int = 0) -> ObjectMesh:
     """`shapes.make_object`, memoized (building textured meshes is not free)."""
-    from lfm3d import shapes
-
     return shapes.make_object(category, instance, seed)
 
 
 @functools.lru_cache(maxsize=1)
 def background_photos() -> tuple[np.ndarray, ...]:
     """The shipped photos (scikit-image's CC0 data), as (H,W,3) uint8 arrays."""
-    from lfm3d import shapes
-
-    photo_images = getattr(shapes, "photo_images", None)
-    if photo_images is None:  # kept beside the textures
-        from lfm3d.textures import photo_images
-    return tuple(np.asarray(p)[..., :3].astype(np.uint8) for p in photo_images())
+    return tuple(np.asarray(p)[..., :3].astype(np.uint8) for p in textures.photo_images())
 
 
 @functools.lru_cache(maxsize=1)
 def background_images() -> tuple[np.ndarray, ...]:
     """Backgrounds and homography sources: the photos plus two procedural textures of each
     `textures.TEXTURE_STYLES` (320x240, fixed seed), as (H,W,3) uint8 arrays."""
-    from lfm3d import textures
-
     rng = np.random.default_rng(0)
     procedural = [np.asarray(textures.make_texture(rng, 320, 240, style))[..., :3].astype(np.uint8)
                   for style in textures.TEXTURE_STYLES for _ in range(2)]
@@ -495,8 +483,6 @@ def random_homography(rng: np.random.Generator, size: tuple[int, int], max_angle
     about the centre, isotropic scale, a perspective tilt, a translation (fractions of the
     size); re-drawn until the warped image stays convex and covers at least `min_overlap` of
     the target frame."""
-    import cv2
-
     w, h = size
     c = np.array([(w - 1) / 2, (h - 1) / 2])
     corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=np.float64)
@@ -512,7 +498,7 @@ def random_homography(rng: np.random.Generator, size: tuple[int, int], max_angle
         back = np.array([[1, 0, c[0] + shift[0]], [0, 1, c[1] + shift[1]], [0, 0, 1.0]])
         H = back @ persp @ rot_scale @ to_centre
         H /= H[2, 2]
-        warped = apply_homography(H, corners)
+        warped = geometry.apply_homography(H, corners)
         wz = (np.c_[corners, np.ones(4)] @ H.T)[:, 2]
         if np.any(wz <= 0) or not cv2.isContourConvex(warped.astype(np.float32)):
             continue
@@ -522,18 +508,10 @@ def random_homography(rng: np.random.Generator, size: tuple[int, int], max_angle
     raise RuntimeError("could not draw a homography with the requested overlap")
 
 
-def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Points (N,2) mapped by H (3,3)."""
-    p = np.c_[points, np.ones(len(points))] @ np.asarray(H).T
-    return p[:, :2] / p[:, 2:3]
-
-
 def homography_pair(image: np.ndarray, rng: np.random.Generator, size: tuple[int, int]) -> dict:
     """A 2D training pair from a photo: image0 = a random crop of `image` resized to `size`
     (width, height); image1 = image0 warped by a random homography H, with H (3,3) mapping
     image0 pixels to image1 pixels (pixel centres at integer coordinates, as OpenCV)."""
-    import cv2
-
     w, h = size
     ph, pw = image.shape[:2]
     scale = rng.uniform(0.5, 1.0)

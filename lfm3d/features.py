@@ -28,12 +28,12 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 from kornia.feature import ALIKED
-from .io import wheel_file
 from kornia.feature.aliked.aliked import DKD
+from torch import nn
 
 from . import geometry
+from .io import wheel_file
 
 EXTRACTORS = ("sift", "rootsift", "aliked", "superpoint")
 DESCRIPTOR_DIMS = {"sift": 128, "rootsift": 128, "aliked": 128, "superpoint": 256}

@@ -135,3 +135,12 @@ def random_unit_vectors(rng: np.random.Generator, n: int) -> np.ndarray:
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """A uniformly random rotation (3,3)."""
     return Rotation.random(random_state=rng).as_matrix()
+
+
+def apply_homography(H: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (N,2) mapped by the 3x3 homography H (x' ~ H x); a point mapped to infinity is
+    inf/NaN."""
+    points = check_points(points, "points")
+    p = np.concatenate([points, np.ones((len(points), 1))], 1) @ np.asarray(H, np.float64).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return p[:, :2] / p[:, 2:]

@@ -107,14 +107,6 @@ def match_labels(kp0: np.ndarray, kp1: np.ndarray, pair: dict, cfg: GTConfig = G
     return _labels_from_reprojections(kp0, kp1, uv01, uv10, has0, has1, vis0, vis1, cfg, occ0, occ1)
 
 
-def warp_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """pts (N,2) mapped by the 3x3 homography H (x' ~ H x)."""
-    pts = geometry.check_points(pts, "pts")
-    p = np.concatenate([pts, np.ones((len(pts), 1))], 1) @ np.asarray(H, np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return p[:, :2] / p[:, 2:]
-
-
 def homography_labels(kp0: np.ndarray, kp1: np.ndarray, H: np.ndarray, image_size1: tuple[int, int],
                       image_size0: tuple[int, int] | None = None, cfg: GTConfig = GTConfig()
                       ) -> tuple[np.ndarray, np.ndarray]:
@@ -130,8 +122,8 @@ def homography_labels(kp0: np.ndarray, kp1: np.ndarray, H: np.ndarray, image_siz
         return np.isfinite(uv).all(1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) \
             & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
 
-    uv01 = warp_homography(H, kp0)
-    uv10 = warp_homography(np.linalg.inv(H), kp1)
+    uv01 = geometry.apply_homography(H, kp0)
+    uv10 = geometry.apply_homography(np.linalg.inv(H), kp1)
     in0, in1 = inside(uv01, image_size1), inside(uv10, image_size0)
     uv01[~in0], uv10[~in1] = np.nan, np.nan
     usable0, usable1 = np.ones(len(kp0), bool), np.ones(len(kp1), bool)

@@ -11,12 +11,12 @@ import json
 import os
 import tempfile
 import zipfile
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from importlib import metadata
 
 
 class CorruptFileError(RuntimeError):

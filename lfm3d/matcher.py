@@ -26,7 +26,9 @@ from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
+from kornia.feature.lightglue import normalize_keypoints
 from torch import nn
+
 from .io import wheel_file
 
 SIGNAL_ENCODINGS = ("none", "raw", "pe")
@@ -345,8 +347,7 @@ class Matcher(nn.Module):
             self.final_proj = nn.Linear(c.dim, c.dim)
             self.bin_score = nn.Parameter(torch.tensor(1.0))
         else:
-            from kornia.feature.lightglue import (LearnableFourierPositionalEncoding, MatchAssignment,
-                                                  TransformerLayer)
+            from kornia.feature.lightglue import LearnableFourierPositionalEncoding, MatchAssignment, TransformerLayer
             head_dim = c.dim // c.heads
             self.posenc = LearnableFourierPositionalEncoding(2, head_dim, head_dim)
             self.transformers = nn.ModuleList([TransformerLayer(c.dim, c.heads, False) for _ in range(c.layers)])
@@ -421,8 +422,6 @@ class Matcher(nn.Module):
         return log_optimal_transport(scores, self.bin_score, self.config.sinkhorn_iterations, valid0, valid1)
 
     def _lightglue_head(self, desc0, desc1, data, valid0, valid1, padded):
-        from kornia.feature.lightglue import normalize_keypoints
-
         enc0 = self.posenc(normalize_keypoints(data["keypoints0"], data["image_size0"]).to(desc0))
         enc1 = self.posenc(normalize_keypoints(data["keypoints1"], data["image_size1"]).to(desc1))
         mask0 = valid0[:, None, :, None] if padded else None   # (B, 1, N, 1): kornia's masked path

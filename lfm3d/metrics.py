@@ -167,21 +167,33 @@ def pose_auc(errors: np.ndarray, threshold_deg: float) -> float:
     return 100.0 * float(np.trapezoid(r, x=e) / threshold_deg)
 
 
+def bootstrap_indices(n: int, n_boot: int = 1000, seed: int | np.random.Generator = 0) -> np.ndarray:
+    """(n_boot, n) row indices of the percentile bootstrap's resamples of n pairs, fixed by
+    `seed` (or drawn from a Generator, which advances) so that tables are reproducible. The one
+    resampler of the project."""
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    return rng.integers(0, n, size=(n_boot, n))
+
+
+def percentile_interval(stats: np.ndarray, level: float = 0.95) -> tuple[float, float]:
+    """The central `level` interval of bootstrap statistics (B,), ignoring NaN (undefined
+    resamples); (NaN, NaN) when every resample is undefined."""
+    stats = np.asarray(stats, float)
+    if np.isnan(stats).all():
+        return float("nan"), float("nan")
+    q = (1 - level) / 2
+    return float(np.nanquantile(stats, q)), float(np.nanquantile(stats, 1 - q))
+
+
 def bootstrap_ci(values: np.ndarray, statistic: Callable[[np.ndarray], float], n_boot: int = 1000,
                  seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
-    """(statistic(values), low, high): percentile bootstrap over pairs (rows of `values`),
-    fixed seed so that tables are reproducible."""
+    """(statistic(values), low, high): percentile bootstrap over pairs (rows of `values`)."""
     values = np.asarray(values)
     est = statistic(values)
     if len(values) == 0:
         return est, float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(values), size=(n_boot, len(values)))
-    stats = np.array([statistic(values[i]) for i in idx], float)
-    if np.isnan(stats).all():
-        return float(est), float("nan"), float("nan")
-    a = (1 - level) / 2
-    return float(est), float(np.nanquantile(stats, a)), float(np.nanquantile(stats, 1 - a))
+    stats = [statistic(values[i]) for i in bootstrap_indices(len(values), n_boot, seed)]
+    return (float(est), *percentile_interval(stats, level))
 
 
 def paired_bootstrap_diff(values_a: np.ndarray, values_b: np.ndarray, statistic: Callable[[np.ndarray], float],
@@ -194,13 +206,8 @@ def paired_bootstrap_diff(values_a: np.ndarray, values_b: np.ndarray, statistic:
     est = statistic(a) - statistic(b)
     if len(a) == 0:
         return est, float("nan"), float("nan")
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, len(a), size=(n_boot, len(a)))
-    diffs = np.array([statistic(a[i]) - statistic(b[i]) for i in idx], float)
-    if np.isnan(diffs).all():
-        return float(est), float("nan"), float("nan")
-    q = (1 - level) / 2
-    return float(est), float(np.nanquantile(diffs, q)), float(np.nanquantile(diffs, 1 - q))
+    diffs = [statistic(a[i]) - statistic(b[i]) for i in bootstrap_indices(len(a), n_boot, seed)]
+    return (float(est), *percentile_interval(diffs, level))
 
 
 ACC_THRESHOLDS = (5.0, 10.0, 15.0)
@@ -231,14 +238,9 @@ def pose_summary(errors: np.ndarray, n_boot: int = 1000, seed: int = 0, level: f
     stats.update({f"AUC@{t:g}": (lambda e, t=t: pose_auc_rows(np.atleast_2d(e), t)) for t in AUC_THRESHOLDS})
     if len(errors) == 0:
         return {k: (float("nan"),) * 3 for k in stats}
-    idx = np.random.default_rng(seed).integers(0, len(errors), size=(n_boot, len(errors)))
-    resampled = errors[idx]
-    q = (1 - level) / 2
-    out = {}
-    for name, fn in stats.items():
-        boot = fn(resampled)
-        out[name] = (float(np.ravel(fn(errors[None]))[0]), float(np.quantile(boot, q)), float(np.quantile(boot, 1 - q)))
-    return out
+    resampled = errors[bootstrap_indices(len(errors), n_boot, seed)]
+    return {name: (float(np.ravel(fn(errors[None]))[0]), *percentile_interval(fn(resampled), level))
+            for name, fn in stats.items()}
 
 
 def relative_pose_error(cam1_from_cam0_gt: np.ndarray, R_est: np.ndarray | None, t_est: np.ndarray | None

@@ -149,7 +149,7 @@ def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
 
 def pr_curves_figure(curves_by_split: dict[str, dict[str, dict]]):
     """Match precision vs recall (paper Fig. 4), one panel per split: curves_by_split[split][method]
-    = {precision (T,), recall (T,)} as from `lfm3d.evaluate.pr_summary`."""
+    = {precision (T,), recall (T,)} as from `lfm3d.statistics.pr_summary`."""
     fig, axes = plt.subplots(1, len(curves_by_split), figsize=(5.0 * len(curves_by_split), 4.0), squeeze=False)
     for ax, (split, curves) in zip(axes[0], curves_by_split.items()):
         for k, (name, c) in enumerate(curves.items()):
@@ -164,7 +164,7 @@ def pr_curves_figure(curves_by_split: dict[str, dict[str, dict]]):
 
 def matches_figure(pair: dict, panels: list[dict], max_lines: int = 150, seed: int = 0):
     """Matches drawn on the two views side by side, one row per method (Figs. 1 and 5): panels
-    from `lfm3d.evaluate.qualitative_matches` ({method, keypoints0, keypoints1, matches0, correct,
+    from `lfm3d.experiments.tables.qualitative_matches` ({method, keypoints0, keypoints1, matches0, correct,
     rot_err}). Correct matches green, wrong red; random colours where `correct` is None."""
     h0, w0 = pair["rgb0"].shape[:2]
     h1, w1 = pair["rgb1"].shape[:2]

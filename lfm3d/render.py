@@ -21,13 +21,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import lfm3d  # noqa: F401  (selects EGL before OpenGL is imported)
+import cv2
 import numpy as np
+import trimesh
 
+import lfm3d  # noqa: F401  (selects EGL before OpenGL is imported)
+import pyrender  # noqa: I001  (after lfm3d: it reads the OpenGL platform when imported)
 from lfm3d import geometry
 from lfm3d.shapes import ObjectMesh
-import cv2
-import trimesh
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,8 +209,6 @@ class Renderer:
     """
 
     def __init__(self):
-        import pyrender
-
         self._pyrender = pyrender
         self._offscreen = None
         self._scene = pyrender.Scene(bg_color=np.zeros(4), ambient_light=np.zeros(3))

@@ -161,7 +161,7 @@ def write_results(splits: dict[str, list[dict]], out_dir: str | Path, stem: str,
 
 def summary_records(summaries: dict[str, list[dict]], table: str, scale: str, seed: int = 0) -> list:
     """`Record`s (Acc@5/10/15 and AUC@5/10/20 with intervals, lower-case metric names
-    as in lfm3d.paper: "acc@10", "auc@10") of `summaries` (split -> rows from `summarize`), for
+    as in lfm3d.experiments.paper: "acc@10", "auc@10") of `summaries` (split -> rows from `summarize`), for
     figures/results.json."""
     out = []
     for split, rows in summaries.items():

@@ -151,7 +151,7 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
     counts = {n: pr_counts([r for r in records if r["method"] == n], t) for n in names}
     curves = {n: dict(zip(("precision", "recall"), _curve(c)), thresholds=t) for n, c in counts.items()}
     ref = counts[reference]
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed)             # one stream: each method its own resamples
     rows = []
     for n in names:
         c = counts[n]
@@ -160,15 +160,11 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
         ib = np.array([list(ref["pair"]).index(p) for p in common], int)
         row = {"method": n, "pairs": len(common)}
         point = fig4_statistics(*_curve(c, ia), *_curve(ref, ib))
-        boots = []
-        for _ in range(n_boot):
-            k = rng.integers(0, len(common), len(common))
-            boots.append(fig4_statistics(*_curve(c, ia[k]), *_curve(ref, ib[k])))
+        boots = [fig4_statistics(*_curve(c, ia[k]), *_curve(ref, ib[k]))
+                 for k in metrics.bootstrap_indices(len(common), n_boot, rng)]
         for stat, v in point.items():
-            vals = np.array([b[stat] for b in boots])
-            vals = vals[np.isfinite(vals)]
-            lo, hi = (np.percentile(vals, [2.5, 97.5]) if len(vals) else (np.nan, np.nan))
-            row[stat], row[f"{stat}_lo"], row[f"{stat}_hi"] = v, float(lo), float(hi)
+            lo, hi = metrics.percentile_interval([b[stat] for b in boots])
+            row[stat], row[f"{stat}_lo"], row[f"{stat}_hi"] = v, lo, hi
         rows.append(row)
     return {"curves": curves, "rows": rows}
 

@@ -13,16 +13,16 @@ import argparse
 import json
 import math
 import os
-import random
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from . import io, metrics
 from .featurepairs import collate_pairs, keypoint_signal, load_feature_pairs
-from .matcher import Matcher, MaskedBatchNorm1d, MatcherConfig, config_from_dict, load_matcher_state
+from .matcher import MaskedBatchNorm1d, Matcher, MatcherConfig, config_from_dict, load_matcher_state
 from .signals import pair_views
 
 TRAINABLE = ("all", "3d_top")
@@ -186,7 +186,7 @@ def validate(model: Matcher, pairs: list[dict], batch_size: int = 8,
 
 
 def _rng_state() -> dict:
-    state = {"torch": torch.get_rng_state(), "python": random.getstate()}
+    state = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -194,13 +194,8 @@ def _rng_state() -> dict:
 
 def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    random.setstate(_as_tuple(state["python"]))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def _as_tuple(value):
-    return tuple(_as_tuple(v) for v in value) if isinstance(value, (list, tuple)) else value
 
 
 def _distributed() -> tuple[int, int]:
@@ -218,18 +213,24 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     validation loss / precision / recall every `val_every` steps) for plotting. An existing
     checkpoint is resumed, if it was written with the same `config` and matcher config (else
     ValueError naming the fields that differ: another run needs another `out_dir`). `stop_at`
-    ends the run early at that step (an interruption). Returns the history."""
-    from tqdm.auto import tqdm
+    ends the run early at that step (an interruption). Returns the history. Torch's random
+    generator runs seeded by `config.seed` inside and is restored after: the caller's random
+    state is left as it was."""
+    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+    with torch.random.fork_rng(devices=devices):
+        torch.manual_seed(config.seed)
+        return _train_matcher(model, train_pairs, Path(out_dir), config, val_pairs, device, resume, stop_at, progress)
 
-    out_dir = Path(out_dir)
+
+def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, config: TrainConfig,
+                   val_pairs: list[dict] | None, device, resume: bool, stop_at: int | None, progress: bool) -> dict:
+    """`train_matcher` inside its seeded random state."""
     device = torch.device(device) if device is not None else default_device()
     rank, world = _distributed()
     if config.batch_size % world:
         raise ValueError(f"batch_size {config.batch_size} is not divisible by the world size {world}")
     if len(train_pairs) == 0:
         raise ValueError("no training pairs")
-    torch.manual_seed(config.seed)
-    random.seed(config.seed)
     model.to(device)
     params = set_trainable(model, config)
     optimizer = torch.optim.Adam(parameter_groups(model, params, config))
@@ -241,7 +242,7 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
         state = io.load_checkpoint(checkpoint_path, RESUME_KEYS)
         io.check_same_config(checkpoint_path, state["train_config"], asdict(config), "train config")
         io.check_same_config(checkpoint_path, state["matcher_config"], asdict(model.config), "matcher config")
-        load_matcher_state(model, state["model"], source=str(checkpoint_path), source_config=state["matcher_config"])
+        load_matcher_checkpoint(model, checkpoint_path, state=state)
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         step, history = int(state["step"]), state["history"]
@@ -296,18 +297,18 @@ def load_trained(path: str | Path, allow_2d_into_3d: bool = False, config: Match
     """A matcher from a checkpoint written by `train_matcher` (its own config unless `config`
     names another variant to load it into)."""
     state = io.load_checkpoint(path, ("matcher_config", "model"))
-    saved = config_from_dict(state["matcher_config"])
-    model = Matcher(config or saved, pretrained=False)
-    load_matcher_state(model, state["model"], allow_2d_into_3d=allow_2d_into_3d, source=str(path),
-                       source_config=state["matcher_config"])
+    model = Matcher(config or config_from_dict(state["matcher_config"]), pretrained=False)
+    load_matcher_checkpoint(model, path, allow_2d_into_3d, state)
     return model.eval()
 
 
-def load_matcher_checkpoint(model: Matcher, path: str | Path, allow_2d_into_3d: bool = False) -> dict:
+def load_matcher_checkpoint(model: Matcher, path: str | Path, allow_2d_into_3d: bool = False,
+                            state: dict | None = None) -> dict:
     """Load the weights of a checkpoint (`train_matcher`'s or a finished model's: {"model",
-    "matcher_config", ...}) into `model`, checked against its config
-    (`matcher.load_matcher_state`); returns the checkpoint dict."""
-    state = io.load_checkpoint(path, ("model", "matcher_config"))
+    "matcher_config", ...}; `state` when already read) into `model`, checked against its config
+    (`matcher.load_matcher_state`); returns the checkpoint dict. The one way a checkpoint
+    enters a model."""
+    state = state if state is not None else io.load_checkpoint(path, ("model", "matcher_config"))
     load_matcher_state(model, state["model"], allow_2d_into_3d=allow_2d_into_3d, source=str(path),
                        source_config=state["matcher_config"])
     return state
@@ -368,9 +369,7 @@ def main(argv: list[str] | None = None) -> None:
         torch.manual_seed(train_config.seed)        # the same initial weights on every rank
         model = Matcher(matcher_config)
         if args.init:
-            state = io.load_checkpoint(args.init, ("matcher_config", "model"))
-            load_matcher_state(model, state["model"], allow_2d_into_3d=True, source=args.init,
-                               source_config=state["matcher_config"])
+            load_matcher_checkpoint(model, args.init, allow_2d_into_3d=True)
         val = load_feature_pairs(args.val_pairs) if args.val_pairs else None
         train_matcher(model, load_feature_pairs(args.pairs), args.out, train_config, val, device=device,
                       progress=not distributed)

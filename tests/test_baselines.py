@@ -78,7 +78,7 @@ def test_sparse_pnp_recovers_the_relative_pose():
 
 def test_dense_pnp_on_a_rendered_nocs_map():
     """Dense PnP on an analytic NOCS map: a sphere whose NOCS is a similarity of world points."""
-    from test_groundtruth import two_view_sphere   # analytic sphere depth (tests/ is on sys.path)
+    from test_groundtruth import two_view_sphere  # analytic sphere depth (tests/ is on sys.path)
 
     pair = two_view_sphere(100.0)
     S = np.eye(4)

@@ -6,12 +6,12 @@ import shutil
 import cv2
 import numpy as np
 import pytest
+from test_render import ray_box_hits, textured_box
 
 from lfm3d import data as D
 from lfm3d import geometry as g
 from lfm3d import io
 from lfm3d import render as R
-from test_render import ray_box_hits, textured_box
 
 
 @pytest.fixture(scope="module")
@@ -153,7 +153,7 @@ def test_homography_pair_maps_a_marker_exactly():
             return np.array([(w * xx[:96, :96]).sum(), (w * yy[:96, :96]).sum()]) / w.sum()
 
         c0 = centroid(p["image0"])
-        predicted = D.apply_homography(p["H"], c0[None])[0]
+        predicted = g.apply_homography(p["H"], c0[None])[0]
         assert np.linalg.norm(centroid(p["image1"]) - predicted) < 0.3
 
 

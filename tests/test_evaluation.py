@@ -4,7 +4,7 @@ lfm3d.experiments.rows / tables / matchers)."""
 import numpy as np
 import pytest
 
-from lfm3d import baselines, evaluation, metrics, report, statistics
+from lfm3d import baselines, evaluation, report, statistics
 from lfm3d.experiments import matchers, paper, rows, tables
 from lfm3d.experiments.scales import get_scale
 

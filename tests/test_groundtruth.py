@@ -108,7 +108,7 @@ def test_homography_labels_recover_the_planted_matches():
     H = np.array([[0.9, 0.1, 12.0], [-0.05, 1.1, -6.0], [1e-4, -2e-4, 1.0]])
     w1, h1 = 140, 100
     kp0 = rng.uniform([0, 0], [160, 120], size=(60, 2))
-    warped = groundtruth.warp_homography(H, kp0)
+    warped = geometry.apply_homography(H, kp0)
     inside = (warped[:, 0] >= 0) & (warped[:, 0] < w1 - 1) & (warped[:, 1] >= 0) & (warped[:, 1] < h1 - 1)
     # keep well-separated keypoints so nearest neighbours are unambiguous
     sep = np.linalg.norm(warped[:, None] - warped[None], axis=-1) + np.eye(60) * 1e9
@@ -178,8 +178,8 @@ def test_keypoints_of_another_shape_are_rejected_not_reshaped():
             groundtruth.homography_labels(*args, np.eye(3), (320, 240))
     with pytest.raises(ValueError, match=r"kp1 must be .*finite"):
         groundtruth.homography_labels(good, np.array([[np.nan, 1.0]]), np.eye(3), (320, 240))
-    with pytest.raises(ValueError, match=r"pts must be .*\(4,\)"):
-        groundtruth.warp_homography(np.eye(3), np.zeros(4))
+    with pytest.raises(ValueError, match=r"points must be .*\(4,\)"):
+        geometry.apply_homography(np.eye(3), np.zeros(4))
 
 
 def swapped(pair):

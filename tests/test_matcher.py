@@ -3,11 +3,10 @@ import math
 import pytest
 import torch
 
-from lfm3d.io import wheel_file
-from lfm3d.matcher import (LIGHTGLUE_WEIGHTS, CheckpointMismatchError, Matcher, MatcherConfig,
-                           lightglue_config, load_matcher_state, load_superglue_weights,
-                           log_optimal_transport, positional_encoding)
 from lfm3d.featurepairs import collate_pairs, synthetic_pairs
+from lfm3d.io import wheel_file
+from lfm3d.matcher import (LIGHTGLUE_WEIGHTS, CheckpointMismatchError, Matcher, MatcherConfig, lightglue_config,
+                           load_matcher_state, load_superglue_weights, log_optimal_transport, positional_encoding)
 
 torch.set_num_threads(1)
 

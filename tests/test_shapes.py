@@ -10,9 +10,8 @@ import trimesh
 from PIL import Image
 from scipy.spatial import ConvexHull, Delaunay
 
-from lfm3d.shapes import (
-    CATEGORIES, EXTENT, SEEN_CATEGORIES, UNSEEN_CATEGORIES, load_gso_model, load_mesh_folder, make_object,
-)
+from lfm3d.shapes import (CATEGORIES, EXTENT, SEEN_CATEGORIES, UNSEEN_CATEGORIES, load_gso_model, load_mesh_folder,
+                          make_object)
 from lfm3d.textures import PHOTO_LICENCES, PHOTO_MAX_SIDE, box_uv, photo_images, stable_seed, textured
 
 

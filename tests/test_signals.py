@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 import torch
 
+from lfm3d import signalnet as sn
 from lfm3d import signals as sg
 
 torch.set_num_threads(1)
@@ -76,7 +77,7 @@ def test_external_slot_is_called_and_resampled():
 
 
 def test_bad_inputs_get_clear_errors_and_empty_mask_gives_invalid_map():
-    net = sg.NetworkSource(sg.UNet(sg.UNetConfig(3, width=4)), "nocs", 16)
+    net = sg.NetworkSource(sn.UNet(sn.UNetConfig(3, width=4)), "nocs", 16)
     v = synthetic_view(5)
     with pytest.raises(TypeError, match="uint8"):
         net({"rgb": v["rgb"].astype(np.float32)})
@@ -115,23 +116,23 @@ def test_metrics_on_hand_computed_cases():
     d_hat = 1.0 / np.mean(1.0 / depth)
     assert const["absrel"] == pytest.approx(np.mean(np.abs(d_hat - depth) / depth))
     p = torch.rand(2, 5, 5)
-    s, t = sg.align_scale_shift(p, 4 * p - 1, torch.ones(2, 5, 5, dtype=torch.bool))
+    s, t = sn.align_scale_shift(p, 4 * p - 1, torch.ones(2, 5, 5, dtype=torch.bool))
     assert torch.allclose(s, torch.tensor(4.0)) and torch.allclose(t, torch.tensor(-1.0), atol=1e-5)
 
 
 def test_ssi_loss_ignores_scale_and_shift():
     t = torch.rand(2, 6, 6) + 0.5
     m = torch.ones(2, 6, 6, dtype=torch.bool)
-    assert sg.ssi_loss(3 * t + 7, t, m) < 1e-8 and sg.ssi_loss(torch.rand(2, 6, 6), t, m) > 0.01
+    assert sn.ssi_loss(3 * t + 7, t, m) < 1e-8 and sn.ssi_loss(torch.rand(2, 6, 6), t, m) > 0.01
 
 
 def _overfit(signal, views, steps=120):
     torch.manual_seed(0)
-    net = sg.UNet(sg.UNetConfig(sg.SIGNAL_DIMS[signal], width=8, mask_head=signal == "nocs"))
+    net = sn.UNet(sn.UNetConfig(sg.SIGNAL_DIMS[signal], width=8, mask_head=signal == "nocs"))
     data = sg.training_crops(views, signal, 32)
     source = sg.NetworkSource(net, signal, 32)
     before = sg.evaluate_source(source, views, signal)
-    sg.train_network(net, signal, data, sg.TrainConfig(steps=steps, batch_size=4, lr=3e-3,
+    sn.train_network(net, signal, data, sn.NetTrainConfig(steps=steps, batch_size=4, lr=3e-3,
                                                       color_jitter=0.0), progress=False)
     return before, sg.evaluate_source(source, views, signal)
 
@@ -148,18 +149,18 @@ def test_depth_net_overfits_a_few_views():
 
 def test_training_resumes_from_checkpoint_exactly(tmp_path):
     data = sg.training_crops([synthetic_view(s) for s in range(3)], "nocs", 16)
-    cfg = sg.TrainConfig(steps=6, batch_size=2, checkpoint_every=3)
+    cfg = sn.NetTrainConfig(steps=6, batch_size=2, checkpoint_every=3)
 
     def fresh():
         torch.manual_seed(0)
-        return sg.UNet(sg.UNetConfig(3, width=4))
+        return sn.UNet(sn.UNetConfig(3, width=4))
 
     straight = fresh()
-    sg.train_network(straight, "nocs", data, cfg, tmp_path / "a.pt", progress=False)
+    sn.train_network(straight, "nocs", data, cfg, tmp_path / "a.pt", progress=False)
     half = fresh()
-    sg.train_network(half, "nocs", data, cfg, tmp_path / "b.pt", progress=False, until=3)  # 'killed'
+    sn.train_network(half, "nocs", data, cfg, tmp_path / "b.pt", progress=False, until=3)  # 'killed'
     resumed = fresh()
-    losses = sg.train_network(resumed, "nocs", data, cfg, tmp_path / "b.pt", progress=False)
+    losses = sn.train_network(resumed, "nocs", data, cfg, tmp_path / "b.pt", progress=False)
     assert len(losses) == 6
     for p, q in zip(straight.state_dict().values(), resumed.state_dict().values()):
         assert torch.allclose(p, q, atol=1e-6)
@@ -188,11 +189,11 @@ def test_oracle_reproduces_rendered_view_exactly():
 
 def test_resuming_with_another_config_is_refused(tmp_path):
     data = sg.training_crops([synthetic_view(s) for s in range(2)], "nocs", 16)
-    cfg = sg.TrainConfig(steps=6, batch_size=2, checkpoint_every=3)
+    cfg = sn.NetTrainConfig(steps=6, batch_size=2, checkpoint_every=3)
     torch.manual_seed(0)
-    net = sg.UNet(sg.UNetConfig(3, width=4))
-    sg.train_network(net, "nocs", data, cfg, tmp_path / "n.pt", progress=False, until=3)
-    other = sg.TrainConfig(steps=6, batch_size=2, checkpoint_every=3, lr=1e-3)
+    net = sn.UNet(sn.UNetConfig(3, width=4))
+    sn.train_network(net, "nocs", data, cfg, tmp_path / "n.pt", progress=False, until=3)
+    other = sn.NetTrainConfig(steps=6, batch_size=2, checkpoint_every=3, lr=1e-3)
     with pytest.raises(ValueError, match=r"n\.pt.*lr: 0\.002 \(checkpoint\) vs 0\.001 \(now\)"):
-        sg.train_network(net, "nocs", data, other, tmp_path / "n.pt", progress=False)
-    assert len(sg.train_network(net, "nocs", data, cfg, tmp_path / "n.pt", progress=False)) == 6
+        sn.train_network(net, "nocs", data, other, tmp_path / "n.pt", progress=False)
+    assert len(sn.train_network(net, "nocs", data, cfg, tmp_path / "n.pt", progress=False)) == 6

@@ -15,11 +15,12 @@ from lfm3d.experiments.scales import get_scale
 from lfm3d.featurepairs import (collate_pairs, feature_pair_from_homography, feature_pair_from_rendered,
                                 keypoint_signal, load_feature_pairs, save_feature_pairs, synthetic_pairs)
 from lfm3d.features import extract
-from lfm3d.groundtruth import homography_labels, warp_homography
+from lfm3d.geometry import apply_homography
+from lfm3d.groundtruth import homography_labels
 from lfm3d.matcher import Matcher, MatcherConfig
 from lfm3d.signals import Oracle, pair_views
 from lfm3d.train import (CHECKPOINT, HISTORY, TrainConfig, assignment_nll, load_trained, lr_factor, pair_matcher,
-                         set_trainable, train_matcher, validate)
+                         train_matcher, validate)
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parent.parent
@@ -198,7 +199,7 @@ def test_feature_pairs_from_a_rendered_and_a_homography_pair():
     hp = feature_pair_from_homography(item, "sift", 128)
     j = np.flatnonzero(hp["gt_matches0"] >= 0)
     assert len(j) > 10
-    warped = warp_homography(item["H"], hp["keypoints0"][j])
+    warped = apply_homography(item["H"], hp["keypoints0"][j])
     assert np.linalg.norm(warped - hp["keypoints1"][hp["gt_matches0"][j]], axis=1).max() < 3.0
     expected = homography_labels(hp["keypoints0"], hp["keypoints1"], item["H"], (128, 128), (128, 128))
     assert np.array_equal(expected[0], hp["gt_matches0"]) and np.array_equal(expected[1], hp["gt_matches1"])

@@ -11,14 +11,15 @@ import numpy as np
 
 from lfm3d.io import load_checkpoint, load_npz, save_npz, write_json
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
-from lfm3d.signals import (SIGNAL_DIMS, ConstantSource, NetworkSource, NoisyOracle, Oracle, TrainConfig, UNet,
-                           UNetConfig, count_parameters, evaluate_source, train_network, training_crops)
+from lfm3d.signalnet import NetTrainConfig, UNet, UNetConfig, count_parameters, train_network
+from lfm3d.signals import (SIGNAL_DIMS, ConstantSource, NetworkSource, NoisyOracle, Oracle, evaluate_source,
+                           training_crops)
 
 from .cache import Artefact, seeded
 from .datasets import pairs_artefact, split_views
 from .scales import Scale, get_scale
 
-NETWORK_CODE = ("signals", "experiments.estimators", "experiments.datasets")
+NETWORK_CODE = ("signals", "signalnet", "experiments.estimators", "experiments.datasets")
 
 
 def net_config(scale: str | Scale, signal: str) -> UNetConfig:
@@ -30,10 +31,10 @@ def net_config(scale: str | Scale, signal: str) -> UNetConfig:
                       mask_head=sig.mask_head and signal == "nocs", mask_input=sig.mask_input)
 
 
-def train_config(scale: str | Scale) -> TrainConfig:
+def train_config(scale: str | Scale) -> NetTrainConfig:
     S = get_scale(scale)
     sig = S.signals
-    return TrainConfig(steps=sig.steps, batch_size=sig.batch_size, lr=sig.lr, seed=S.seed,
+    return NetTrainConfig(steps=sig.steps, batch_size=sig.batch_size, lr=sig.lr, seed=S.seed,
                        checkpoint_every=max(1, min(200, sig.steps)))
 
 

@@ -58,9 +58,9 @@ def unpaired(notebook_dir: Path = NOTEBOOK_DIR) -> list[str]:
         if not ipynb.exists():
             problems.append(f"{py.name}: no paired {ipynb.name}")
         elif _cells(jupytext.read(py)) != _cells(jupytext.read(ipynb)):
-            problems.append(f"{py.name} and {ipynb.name} differ: run `python -m lfm3d.nbrun --pair`")
+            problems.append(f"{py.name} and {ipynb.name} differ: run `python -m lfm3d.experiments.nbrun --pair`")
         elif any("id" in c or c.get("outputs") for c in json.loads(ipynb.read_text())["cells"]):
-            problems.append(f"{ipynb.name} has cell ids or outputs: run `python -m lfm3d.nbrun --pair`")
+            problems.append(f"{ipynb.name} has cell ids or outputs: run `python -m lfm3d.experiments.nbrun --pair`")
     for ipynb in sorted(notebook_dir.glob("[0-9][0-9]_*.ipynb")):
         if not ipynb.with_suffix(".py").exists():
             problems.append(f"{ipynb.name}: no paired .py")
