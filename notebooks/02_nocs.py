@@ -34,12 +34,12 @@ assert S.name == scale
 # %%
 import json
 
-from lfm3d import plots, report, signals
+from lfm3d import plots, report, signalnet, signals
 from lfm3d.experiments import datasets, estimators
 
 source = estimators.ensure_nocs_net(S, category)
 log = estimators.network_artefact(S, "nocs", [category]).folder / "train.json"
-print("network:", source.net.cfg, f"{signals.count_parameters(source.net) / 1e6:.2f}M parameters")
+print("network:", source.net.cfg, f"{signalnet.count_parameters(source.net) / 1e6:.2f}M parameters")
 print("training:", json.loads(log.read_text()))
 
 # %% [markdown]

@@ -35,13 +35,13 @@ assert S.name == scale
 # %%
 import json
 
-from lfm3d import plots, report, signals
+from lfm3d import plots, report, signalnet, signals
 from lfm3d.experiments import datasets, estimators
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 
 source = estimators.ensure_depth_net(S)
 log = estimators.network_artefact(S, "inverse_depth", list(SEEN_CATEGORIES)).folder / "train.json"
-print("network:", source.net.cfg, f"{signals.count_parameters(source.net) / 1e6:.2f}M parameters")
+print("network:", source.net.cfg, f"{signalnet.count_parameters(source.net) / 1e6:.2f}M parameters")
 print("training:", json.loads(log.read_text()))
 
 # %% [markdown]
