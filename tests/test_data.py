@@ -12,6 +12,7 @@ from lfm3d import data as D
 from lfm3d import geometry as g
 from lfm3d import io
 from lfm3d import render as R
+from lfm3d import shards
 
 
 @pytest.fixture(scope="module")
@@ -213,7 +214,7 @@ def test_resume_after_interruption_redoes_only_broken_shards(tmp_path, boxes):
     (root / "shard-00001.npz").write_bytes(data[: len(data) // 2])
     (root / "shard-00002.npz").unlink()
     (root / ".shard-00002.npz.abc123.tmp").write_bytes(b"partial")
-    stale = os.path.getmtime(root / ".shard-00002.npz.abc123.tmp") - D.STALE_TMP_SECONDS - 1
+    stale = os.path.getmtime(root / ".shard-00002.npz.abc123.tmp") - shards.STALE_TMP_SECONDS - 1
     os.utime(root / ".shard-00002.npz.abc123.tmp", (stale, stale))       # a dead writer's
     (root / ".shard-00001.npz.def456.tmp").write_bytes(b"in progress")  # a live writer's: kept
     untouched = (root / "shard-00000.npz").stat().st_mtime_ns
@@ -271,7 +272,7 @@ def test_homography_dataset_roundtrip(tmp_path):
     D.write_homography_pairs(tmp_path / "h", cfg, photos=photos, progress=False)
     D.write_homography_pairs(tmp_path / "h2", cfg, photos=photos, progress=False)
     assert shard_bytes(tmp_path / "h") == shard_bytes(tmp_path / "h2")
-    ds = D.ShardDataset(tmp_path / "h")
+    ds = shards.ShardDataset(tmp_path / "h")
     assert len(ds) == 3 and ds[2]["image1"].shape == (32, 32, 3) and ds[2]["H"].shape == (3, 3)
 
 
@@ -363,8 +364,8 @@ def test_shard_schema_is_recorded_checked_on_read_and_repaired_on_write(tmp_path
     ref, root = tmp_path / "ref", tmp_path / "run"
     schema = {"image": ("u", (None, None, 3)), "angle": ("f", ()), "H": ("f", (3, 3)), "name": ("U", ())}
     for folder in (ref, root):
-        D.write_shards(folder, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False, schema=schema)
-    manifest = D.ShardDataset(root).manifest
+        shards.write_shards(folder, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False, schema=schema)
+    manifest = shards.ShardDataset(root).manifest
     assert manifest["schema"]["image"] == {"kind": "u", "shape": [None, None, 3]}
     assert manifest["schema"]["H"] == {"kind": "f", "shape": [3, 3]}
 
@@ -381,26 +382,26 @@ def test_shard_schema_is_recorded_checked_on_read_and_repaired_on_write(tmp_path
         name = f"shard-{shard:05d}.npz"
         rewrite_shard(root / name, change)
         with pytest.raises(io.CorruptFileError, match=rf"{name}.*'{key}'"):
-            D.ShardDataset(root)[2 * shard]
+            shards.ShardDataset(root)[2 * shard]
         if key == "angle":
             with pytest.raises(io.CorruptFileError, match=rf"{name}.*'{key}'"):
-                D.ShardDataset(root).column("angle")
+                shards.ShardDataset(root).column("angle")
         untouched = {p.name: p.stat().st_mtime_ns for p in root.glob("shard-*.npz") if p.name != name}
-        D.write_shards(root, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False, schema=schema)
+        shards.write_shards(root, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False, schema=schema)
         assert shard_bytes(root) == shard_bytes(ref), f"{name} repaired"
         assert {p: (root / p).stat().st_mtime_ns for p in untouched} == untouched
     # without a declared schema, dtype kinds and ranks are inferred from the items and checked too
     inferred = tmp_path / "inferred"
-    D.write_shards(inferred, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False)
-    assert D.ShardDataset(inferred).manifest["schema"]["image"] == {"kind": "u", "shape": [None, None, None]}
+    shards.write_shards(inferred, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False)
+    assert shards.ShardDataset(inferred).manifest["schema"]["image"] == {"kind": "u", "shape": [None, None, None]}
     rewrite_shard(inferred / "shard-00001.npz", renamed)
     with pytest.raises(io.CorruptFileError, match=r"shard-00001.npz.*'angle'"):
-        D.ShardDataset(inferred)[3]
-    D.write_shards(inferred, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False)
-    assert D.ShardDataset(inferred)[3]["angle"] == 3.5
+        shards.ShardDataset(inferred)[3]
+    shards.write_shards(inferred, "tiny", {"seed": 0}, 5, 2, tiny_items, progress=False)
+    assert shards.ShardDataset(inferred)[3]["angle"] == 3.5
     bad = lambda rng, indices: [{**item, "angle": "x"} for item in tiny_items(rng, indices)]
     with pytest.raises(ValueError, match=r"shard-00000.npz.*'angle'"):
-        D.write_shards(tmp_path / "bad", "tiny", {"seed": 0}, 5, 2, bad, progress=False, schema=schema)
+        shards.write_shards(tmp_path / "bad", "tiny", {"seed": 0}, 5, 2, bad, progress=False, schema=schema)
 
 
 def test_cli_write_pairs_repairs_a_shard_of_the_wrong_schema(tmp_path, boxes, monkeypatch):
@@ -442,7 +443,7 @@ def concurrent_writer(root, barrier, delay):
     os.fsync = slow_fsync
     barrier.wait()
     time.sleep(delay)
-    D.write_shards(root, "tiny", {"seed": 0}, 4, 1, sleepy_items, progress=False, schema=TINY_SCHEMA)
+    shards.write_shards(root, "tiny", {"seed": 0}, 4, 1, sleepy_items, progress=False, schema=TINY_SCHEMA)
 
 
 def test_two_writers_of_one_folder_both_succeed(tmp_path):
@@ -457,20 +458,20 @@ def test_two_writers_of_one_folder_both_succeed(tmp_path):
     for w in writers:
         w.join(120)
     assert [w.exitcode for w in writers] == [0, 0]
-    D.write_shards(tmp_path / "ref", "tiny", {"seed": 0}, 4, 1, tiny_items, progress=False, schema=TINY_SCHEMA)
+    shards.write_shards(tmp_path / "ref", "tiny", {"seed": 0}, 4, 1, tiny_items, progress=False, schema=TINY_SCHEMA)
     assert shard_bytes(root) == shard_bytes(tmp_path / "ref")   # and no temporary file left
 
 
 def test_damaged_manifest_is_a_clear_error_naming_it(tmp_path):
     root = tmp_path / "ds"
-    D.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)
+    shards.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)
     text = (root / "manifest.json").read_text()
     for damaged in (text[: len(text) // 2], "[1, 2]", json.dumps({"kind": "tiny"})):
         (root / "manifest.json").write_text(damaged)
         with pytest.raises(io.CorruptFileError, match=r"ds/manifest\.json"):
-            D.ShardDataset(root)
+            shards.ShardDataset(root)
         with pytest.raises(io.CorruptFileError, match=r"ds/manifest\.json"):
-            D.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)
+            shards.write_shards(root, "tiny", {"seed": 0}, 3, 2, tiny_items, progress=False, schema=TINY_SCHEMA)
 
 
 def test_cli_render_pair_bad_arguments_are_one_line_and_exit_code_2(tmp_path, boxes, monkeypatch, capsys):

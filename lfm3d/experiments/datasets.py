@@ -12,17 +12,17 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from lfm3d import featurepairs, realdata
-from lfm3d.data import (HomographySetConfig, PairDataset, PairSetConfig, ShardDataset, write_homography_pairs,
-                        write_pairs)
+from lfm3d.data import HomographySetConfig, PairDataset, PairSetConfig, write_homography_pairs, write_pairs
 from lfm3d.evaluation import PairFeatures
 from lfm3d.groundtruth import GTConfig
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
+from lfm3d.shards import ShardDataset
 from lfm3d.signals import pair_views
 
 from .cache import Artefact, cached_file
 from .scales import Scale, get_scale
 
-PAIR_CODE = ("geometry", "shapes", "textures", "render", "data")
+PAIR_CODE = ("geometry", "meshes", "shapes", "textures", "render", "shards", "data")
 FEATURE_CODE = ("features", "groundtruth", "featurepairs", "experiments.datasets")
 TEMPLE_BANDS = ((90.0, 120.0), (60.0, 90.0), (30.0, 60.0), (0.0, 30.0))
 
