@@ -148,8 +148,9 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
     names = list(dict.fromkeys(r["method"] for r in records))
     if reference not in names:
         raise ValueError(f"reference {reference!r} not among the methods {names}")
-    counts = {n: pr_counts([r for r in records if r["method"] == n], t) for n in names}
-    curves = {n: dict(zip(("precision", "recall"), _curve(c)), thresholds=t) for n, c in counts.items()}
+    by_method = {n: [r for r in records if r["method"] == n] for n in names}
+    counts = {n: pr_counts(rs, t) for n, rs in by_method.items()}
+    curves = {n: pr_curve(rs, t) for n, rs in by_method.items()}
     ref = counts[reference]
     rng = np.random.default_rng(seed)             # one stream: each method its own resamples
     rows = []
