@@ -8,3 +8,13 @@ import os
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    """`lfm3d.match_images` (lfm3d.matching), imported on first use: `import lfm3d` stays light
+    (it only selects the OpenGL platform)."""
+    if name == "match_images":
+        from .matching import match_images
+
+        return match_images
+    raise AttributeError(f"module 'lfm3d' has no attribute {name!r}")

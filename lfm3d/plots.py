@@ -214,3 +214,44 @@ def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "
                bbox_to_anchor=(0.5, -0.02))
     fig.subplots_adjust(bottom=0.32, wspace=0.25)
     return fig
+
+
+def photo_matches_figure(image0: np.ndarray, image1: np.ndarray, result: dict, title: str = "",
+                         max_lines: int = 300):
+    """Matches of `matching.match_images` on two photos, coloured by confidence (viridis, a
+    colour bar beside), and below each image the 3D signal the matcher used (NOCS as RGB,
+    inverse depth min-max normalized), when it used one."""
+    h0, w0 = image0.shape[:2]
+    h1, w1 = image1.shape[:2]
+    canvas = np.full((max(h0, h1), w0 + w1, 3), 255, np.uint8)
+    canvas[:h0, :w0], canvas[:h1, w0:] = image0, image1
+    signals = [result.get("signal0"), result.get("signal1")]
+    with_signal = signals[0] is not None and signals[1] is not None
+    fig = plt.figure(figsize=(8.0, 6.4 if with_signal else 3.6))
+    grid = fig.add_gridspec(2 if with_signal else 1, 2, height_ratios=[1, 0.8] if with_signal else [1])
+    ax = fig.add_subplot(grid[0, :])
+    ax.imshow(canvas)
+    matches, confidence = np.asarray(result["matches"]).reshape(-1, 2), np.asarray(result["confidence"])
+    order = np.argsort(-confidence)[:max_lines]                   # the most confident drawn
+    cmap = plt.get_cmap("viridis")
+    for k in order[::-1]:
+        i, j = matches[k]
+        (x0, y0), (x1, y1) = result["keypoints0"][i], result["keypoints1"][j]
+        ax.plot([x0, x1 + w0], [y0, y1], "-", color=cmap(float(np.clip(confidence[k], 0, 1))), lw=0.7)
+    mappable = plt.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(0, 1))
+    fig.colorbar(mappable, ax=ax, fraction=0.03, pad=0.01, label="confidence")
+    ax.set_title((title + ": " if title else "") + result.get("message", ""), fontsize=8)
+    ax.set_xticks([]), ax.set_yticks([])
+    if with_signal:
+        for c, sig in enumerate(signals):
+            a = fig.add_subplot(grid[1, c])
+            if sig.shape[-1] == 3:
+                a.imshow(np.nan_to_num(np.clip(sig, 0, 1), nan=1.0))
+                a.set_title(f"NOCS used, view {c}", fontsize=8)
+            else:
+                d = sig[..., 0]
+                lo, hi = (np.nanmin(d), np.nanmax(d)) if np.isfinite(d).any() else (0.0, 1.0)
+                a.imshow((d - lo) / max(hi - lo, 1e-9), cmap="magma")
+                a.set_title(f"inverse depth used (normalized), view {c}", fontsize=8)
+            a.set_xticks([]), a.set_yticks([])
+    return fig

@@ -397,3 +397,21 @@ def example_maps(source, view, signal: str) -> dict[str, np.ndarray]:
     return out
 
 
+
+
+def memoized_source(source, keep: int = 2):
+    """`source` remembering its maps for the last `keep` views (keyed by the identity of their
+    rgb array, which it holds): a matcher and a figure of the same pair share one evaluation."""
+    memo: list[tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]] = []
+
+    def cached(view) -> tuple[np.ndarray, np.ndarray]:
+        rgb = _field(view, "rgb")
+        for held, maps in memo:
+            if held is rgb:
+                return maps
+        maps = source(view)
+        memo.append((rgb, maps))
+        del memo[:-keep]
+        return maps
+
+    return cached

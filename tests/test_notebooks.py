@@ -4,7 +4,7 @@ import pytest
 from lfm3d.experiments import nbrun
 
 # Raise as notebooks land: fewer found than this means discovery broke.
-EXPECTED_AT_LEAST = 9
+EXPECTED_AT_LEAST = 10
 NOTEBOOKS = nbrun.discover()
 
 

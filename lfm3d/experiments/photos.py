@@ -1,0 +1,45 @@
+"""The matchers `lfm3d match` and notebook `10_your_photos` offer by name, built from the
+experiments' models: the release models when present (none are committed yet), else the
+scale's own, trained on first use.
+"""
+from __future__ import annotations
+
+import sys
+
+from lfm3d import baselines, train
+from lfm3d.signals import memoized_source
+
+from .matchers import ensure_variant, variant_artefact, variant_by_name, variant_source
+from .rows import ALIKED_LIGHTGLUE
+from .scales import get_scale
+
+# name -> (row of the experiments, what it is)
+MODELS = {"pretrained": (ALIKED_LIGHTGLUE.name, "ALIKED + the pretrained LightGlue, all 9 layers (no finetuning)"),
+          "finetuned": ("SG-Finetuned (generic)", "the 2D matcher finetuned on every seen category"),
+          "lfm3d-depth": ("LFM-3D MDE (generic)", "LFM-3D with the inverse-depth network (every seen category)"),
+          "lfm3d-nocs": ("LFM-3D NOCS (shoe)", "LFM-3D with the shoe NOCS network (shoes only)")}
+# the default: the best on the real temple pairs at 60-120 deg (README, "Match your own photos")
+DEFAULT_MODEL = "pretrained"
+
+
+def photo_matcher(name: str, scale="small", progress: bool = True):
+    """(match callable for `matching.match_images`, its 3D signal source or None) of the model
+    `name` (a key of MODELS) at `scale`, trained on first use (a line on stderr says so)."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; choose one of {', '.join(MODELS)}")
+    S = get_scale(scale)
+    row = MODELS[name][0]
+    if row == ALIKED_LIGHTGLUE.name:
+        return pretrained_lightglue, None
+    variant = variant_by_name(row)
+    if not (variant_artefact(S, variant).folder / "model.pt").exists():
+        print(f"lfm3d: training the `{S.name}` model {row!r} on first use (cached under runs/{S.name}/; "
+              "minutes to an hour on a CPU)", file=sys.stderr)
+    model = train.load_trained(ensure_variant(S, variant, progress))
+    source = memoized_source(variant_source(S, variant))
+    return train.pair_matcher(model, source), source
+
+
+def pretrained_lightglue(pair: dict, feats0: dict, feats1: dict):
+    """The wheel's ALIKED LightGlue as a `match_images` matcher."""
+    return baselines.lightglue_match(feats0, feats1, pair["rgb0"].shape[1::-1], pair["rgb1"].shape[1::-1])
