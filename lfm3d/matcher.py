@@ -26,7 +26,8 @@ from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
-from kornia.feature.lightglue import normalize_keypoints
+from kornia.feature.lightglue import (LearnableFourierPositionalEncoding, MatchAssignment, TransformerLayer,
+                                      normalize_keypoints)
 from torch import nn
 
 from .io import wheel_file
@@ -347,7 +348,6 @@ class Matcher(nn.Module):
             self.final_proj = nn.Linear(c.dim, c.dim)
             self.bin_score = nn.Parameter(torch.tensor(1.0))
         else:
-            from kornia.feature.lightglue import LearnableFourierPositionalEncoding, MatchAssignment, TransformerLayer
             head_dim = c.dim // c.heads
             self.posenc = LearnableFourierPositionalEncoding(2, head_dim, head_dim)
             self.transformers = nn.ModuleList([TransformerLayer(c.dim, c.heads, False) for _ in range(c.layers)])

@@ -27,6 +27,7 @@ import trimesh
 
 import lfm3d  # noqa: F401  (selects EGL before OpenGL is imported)
 import pyrender  # noqa: I001  (after lfm3d: it reads the OpenGL platform when imported)
+from OpenGL import GL  # noqa: I001
 from lfm3d import geometry
 from lfm3d.shapes import ObjectMesh
 
@@ -266,8 +267,6 @@ class Renderer:
         its multisampled buffers with a single sample: every value is then the pixel centre's
         (colour is not anti-aliased, and exactly covers the mask) and the resolve is a copy.
         Returns True when it did (a new framebuffer appeared)."""
-        from OpenGL import GL
-
         r = self._offscreen._renderer
         key = (r._main_cb_ms, r._main_db_ms, r._main_fb_dims)
         if key == self._framebuffer_key:
