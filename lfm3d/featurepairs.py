@@ -19,7 +19,6 @@ import torch
 from . import io
 from .features import extract, sample_map
 from .groundtruth import homography_labels, match_labels
-from .signals import pair_views
 
 PAIR_FIELDS = ("keypoints", "scores", "descriptors", "signal", "image_size", "gt_matches")
 
@@ -160,3 +159,14 @@ def feature_pair_from_homography(item: dict, extractor: str, max_keypoints: int,
     out["gt_matches0"], out["gt_matches1"] = homography_labels(out["keypoints0"], out["keypoints1"], item["H"],
                                                                sizes[1], sizes[0])
     return out
+
+
+def pair_views(pair: dict) -> list[dict]:
+    """The two views of a pair dict (`rgb0, mask0, depth0, nocs0, K0, ...`) as suffix-free dicts."""
+    views = []
+    for i in "01":
+        views.append({k[:-1]: v for k, v in pair.items() if k.endswith(i) and k[:-1] in
+                      ("rgb", "mask", "depth", "nocs", "K", "cam_from_world")})
+        views[-1]["category"] = pair.get("category")
+        views[-1]["instance"] = pair.get("instance")
+    return views

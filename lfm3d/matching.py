@@ -23,9 +23,6 @@ import numpy as np
 from . import features, geometry, metrics
 from .metrics import PoseConfig
 
-# with fewer matches no pose is attempted: the minimum inlier count of `metrics.PoseConfig`
-MIN_MATCHES = PoseConfig().min_inliers
-
 
 def read_image(path: str | Path) -> np.ndarray:
     """(H,W,3) uint8 RGB of an image file, or ValueError naming it."""
@@ -144,8 +141,8 @@ def match_images(image0: np.ndarray, image1: np.ndarray, match: Callable, *, mas
     if K0 is None or K1 is None:
         out["message"] += "; no intrinsics given: matches only"
         return out
-    if len(ok) < MIN_MATCHES:
-        out["message"] += f"; fewer than {MIN_MATCHES}: no relative pose"
+    if len(ok) < pose_config.min_inliers:                      # no pose could be trusted
+        out["message"] += f"; fewer than {pose_config.min_inliers}: no relative pose"
         return out
     est = metrics.estimate_relative_pose(f0["keypoints"][ok], f1["keypoints"][matches0[ok]], K0, K1, pose_config)
     if est is None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+
 def _outward(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """Flip a closed, consistently wound mesh whose signed volume is negative."""
     if mesh.volume < 0:

@@ -26,8 +26,6 @@ import numpy as np
 import trimesh
 
 import lfm3d  # noqa: F401  (selects EGL before OpenGL is imported)
-import pyrender  # noqa: I001  (after lfm3d: it reads the OpenGL platform when imported)
-from OpenGL import GL  # noqa: I001
 from lfm3d import geometry
 from lfm3d.shapes import ObjectMesh
 
@@ -210,6 +208,8 @@ class Renderer:
     """
 
     def __init__(self):
+        import pyrender  # local: it opens the OpenGL platform (EGL) on import; only a renderer needs it
+
         self._pyrender = pyrender
         self._offscreen = None
         self._scene = pyrender.Scene(bg_color=np.zeros(4), ambient_light=np.zeros(3))
@@ -267,6 +267,8 @@ class Renderer:
         its multisampled buffers with a single sample: every value is then the pixel centre's
         (colour is not anti-aliased, and exactly covers the mask) and the resolve is a copy.
         Returns True when it did (a new framebuffer appeared)."""
+        from OpenGL import GL  # local, like pyrender
+
         r = self._offscreen._renderer
         key = (r._main_cb_ms, r._main_db_ms, r._main_fb_dims)
         if key == self._framebuffer_key:
@@ -309,7 +311,6 @@ class Renderer:
 
         background: None (black), an RGB colour (3,) in 0..255, or an image (H',W',3) uint8
         (resized to the view when its size differs). light: None for the default `Light()`."""
-        pyrender = self._pyrender
         light = light or Light()
         W, H = int(camera.width), int(camera.height)
         self._set_object(obj)
@@ -332,7 +333,7 @@ class Renderer:
         self._light.color = np.asarray(light.color, dtype=np.float64)
         self._scene.ambient_light = np.full(3, light.ambient)
 
-        flags = pyrender.RenderFlags.RGBA | pyrender.RenderFlags.SKIP_CULL_FACES
+        flags = self._pyrender.RenderFlags.RGBA | self._pyrender.RenderFlags.SKIP_CULL_FACES
         rgba, depth = self._offscreen.render(self._scene, flags=flags)
         if self._single_sample_framebuffer():  # a new framebuffer: render again into it
             rgba, depth = self._offscreen.render(self._scene, flags=flags)

@@ -3,7 +3,7 @@
 Every source is called the same way, `source(view) -> (signal (H,W,V) float32, valid (H,W) bool)`,
 where `view` is a dict (or an object with attributes) holding `rgb (H,W,3) uint8`, optionally
 `mask (H,W) bool`, and for the oracles the rendered `nocs (H,W,3)` / `depth (H,W)` maps (the
-pair-dict convention without the 0/1 suffix; `pair_views(pair)` splits a pair). Outside `valid`
+pair-dict convention without the 0/1 suffix; `featurepairs.pair_views(pair)` splits a pair). Outside `valid`
 the signal is 0 (never NaN, so bilinear sampling at keypoints near the silhouette stays finite).
 
 Sources (`source.signal` is "nocs", V=3, or "inverse_depth", V=1):
@@ -51,17 +51,6 @@ def _field(view: Any, name: str):
     if isinstance(view, dict):
         return view.get(name)
     return getattr(view, name, None)
-
-
-def pair_views(pair: dict) -> list[dict]:
-    """The two views of a pair dict (`rgb0, mask0, depth0, nocs0, K0, ...`) as suffix-free dicts."""
-    views = []
-    for i in "01":
-        views.append({k[:-1]: v for k, v in pair.items() if k.endswith(i) and k[:-1] in
-                      ("rgb", "mask", "depth", "nocs", "K", "cam_from_world")})
-        views[-1]["category"] = pair.get("category")
-        views[-1]["instance"] = pair.get("instance")
-    return views
 
 
 def check_image(rgb: Any, mask: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -395,8 +384,6 @@ def example_maps(source, view, signal: str) -> dict[str, np.ndarray]:
         lo, hi = (p[valid].min(), p[valid].max()) if valid.any() else (0.0, 1.0)
         out["pred"] = np.where(valid, (p - lo) / max(hi - lo, 1e-9), np.nan)
     return out
-
-
 
 
 def memoized_source(source, keep: int = 2):

@@ -17,13 +17,9 @@ ACC_COLUMNS = tuple(f"Acc@{t:g}" for t in metrics.ACC_THRESHOLDS)
 AUC_COLUMNS = tuple(f"AUC@{t:g}" for t in metrics.AUC_THRESHOLDS)
 
 
-def _pooled(rows: np.ndarray) -> float:
-    """correct / predicted of stacked (predicted, correct, gt) rows."""
-    return float(rows[:, 1].sum() / rows[:, 0].sum()) if rows[:, 0].sum() else float("nan")
-
-
-def _pooled_recall(rows: np.ndarray) -> float:
-    return float(rows[:, 1].sum() / rows[:, 2].sum()) if rows[:, 2].sum() else float("nan")
+def _pooled(rows: np.ndarray) -> tuple[float, float]:
+    """`metrics.pooled_precision_recall` of stacked (predicted, correct, gt) rows (P, 3)."""
+    return metrics.pooled_precision_recall(dict(zip(("predicted", "correct", "gt"), rows.sum(0))))
 
 
 def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[dict]:
@@ -41,7 +37,7 @@ def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[di
         n = np.array([r["n_matches"] for r in rs], float)
         row["matches"] = float(np.nanmean(n)) if np.isfinite(n).any() else float("nan")
         counts = np.array([[r["predicted"], r["correct"], r["gt"]] for r in rs], float)
-        for col, stat in (("precision", _pooled), ("recall", _pooled_recall)):
+        for col, stat in (("precision", lambda c: _pooled(c)[0]), ("recall", lambda c: _pooled(c)[1])):
             if np.isfinite(counts).all() and len(counts):
                 v, lo, hi = metrics.bootstrap_ci(counts, stat, n_boot, seed)
                 row[col], row[f"{col}_lo"], row[f"{col}_hi"] = 100 * v, 100 * lo, 100 * hi

@@ -21,9 +21,8 @@ import torch
 from tqdm.auto import tqdm
 
 from . import io, metrics
-from .featurepairs import collate_pairs, keypoint_signal, load_feature_pairs
+from .featurepairs import collate_pairs, keypoint_signal, load_feature_pairs, pair_views
 from .matcher import MaskedBatchNorm1d, Matcher, MatcherConfig, config_from_dict, load_matcher_state
-from .signals import pair_views
 
 TRAINABLE = ("all", "3d_top")
 CHECKPOINT = "checkpoint.pt"
@@ -167,7 +166,7 @@ def batch_indices(step: int, count: int, batch_size: int, seed: int) -> np.ndarr
 @torch.no_grad()
 def validate(model: Matcher, pairs: list[dict], batch_size: int = 8,
              device: str | torch.device | None = None) -> dict[str, float]:
-    """Mean loss, match precision and recall pooled over `pairs` (`metrics.precision_recall`
+    """Mean loss, match precision and recall pooled over `pairs` (`metrics.pooled_precision_recall`
     of the pooled counts: precision NaN when nothing is predicted)."""
     device = device or next(model.parameters()).device
     was_training = model.training

@@ -30,7 +30,7 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.experiments.nbrun import notebook_setup
+from lfm3d.experiments.notebook import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 

@@ -24,7 +24,7 @@ seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
-from lfm3d.experiments.nbrun import notebook_setup
+from lfm3d.experiments.notebook import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
@@ -34,8 +34,8 @@ from lfm3d.experiments import datasets, rows, tables
 
 shoe_models = (rows.PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", rows.REFERENCE_3D)
 camera_models = (rows.PRETRAINED_2D, "SG-Finetuned (camera)", "LFM-3D MDE (camera)")
-pairs = {split: datasets.test_pairs(S, split) for split in ("shoe", "camera")}
-stored = {split: datasets.test_features(S, split) for split in ("shoe", "camera")}
+pairs = {split: datasets.eval_pairs(S, split) for split in ("shoe", "camera")}
+stored = {split: datasets.eval_features(S, split) for split in ("shoe", "camera")}
 for split, models in (("shoe", shoe_models), ("camera", camera_models)):
     panels = tables.qualitative_matches(S, pairs[split][0], models, stored[split], k=0)
     plots.save_figure(plots.matches_figure(pairs[split][0], panels), out / f"fig1_matches_{split}.png")

@@ -35,7 +35,7 @@ model = "lfm3d-depth"
 max_keypoints = 1024
 
 # %%
-from lfm3d.experiments.nbrun import notebook_setup
+from lfm3d.experiments.notebook import notebook_setup
 S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 

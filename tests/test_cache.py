@@ -74,3 +74,20 @@ def test_an_unchanged_recipe_reuses_the_model_and_a_changed_one_retrains(monkeyp
     assert len(calls) == 1 and second != first and second.parent == calls[0]
     assert all(len(p["keypoints0"]) <= fewer.train.max_keypoints
                for p in matchers.variant_pairs(fewer, LFM3D_NOCS, progress=False))
+
+
+def test_stored_test_features_give_the_records_of_extraction():
+    """The stored features of a test split are the features `evaluate_pairs` extracts itself:
+    the same records; a pair out of order is refused."""
+    from lfm3d import evaluation
+    from lfm3d.experiments import rows, tables
+
+    methods = [rows.SIFT_MNN, rows.SIFT_RATIO]
+    stored = tables.evaluate_split(SMOKE, "shoe", methods)
+    pairs = datasets.eval_pairs(SMOKE, "shoe")
+    fresh = evaluation.evaluate_pairs(pairs, methods, SMOKE.features.max_keypoints)
+    keys = ("method", "pair", "rot_err", "n_matches", "predicted", "correct", "gt")
+    assert [tuple(r[k] for k in keys) for r in stored] == [tuple(r[k] for k in keys) for r in fresh]
+    features_of = datasets.eval_features(SMOKE, "shoe")
+    with pytest.raises(ValueError, match="not in the same order"):
+        features_of(0, pairs[1], "sift")

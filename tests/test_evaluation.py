@@ -22,7 +22,7 @@ REF = ([0, 3, -1, -1], [0.8, 0.7, 0.0, 0.0])
 OTHER = ([0, 1, 5, 2], [0.5, 0.3, 0.9, 0.8])
 
 
-def test_pr_counts_pool_to_the_metrics_curve():
+def test_pr_counts_pool_to_the_curve_by_its_definition():
     recs = [_record("a", 0, *OTHER), _record("a", 1, *REF)]
     t = np.linspace(0, 1, 11)
     counts = statistics.pr_counts(recs, t)

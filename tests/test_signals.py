@@ -5,6 +5,7 @@ import torch
 
 from lfm3d import signalnet as sn
 from lfm3d import signals as sg
+from lfm3d.featurepairs import pair_views
 
 torch.set_num_threads(1)
 
@@ -37,7 +38,7 @@ def test_oracle_is_the_rendered_maps():
 def test_pair_views_split_a_pair_dict():
     a, b = synthetic_view(1), synthetic_view(2)
     pair = {f"{k}{i}": v[k] for i, v in enumerate((a, b)) for k in v} | {"category": "shoe", "instance": 3}
-    v0, v1 = sg.pair_views(pair)
+    v0, v1 = pair_views(pair)
     assert v0["rgb"] is a["rgb"] and v1["depth"] is b["depth"] and v1["category"] == "shoe"
 
 

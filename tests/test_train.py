@@ -3,6 +3,7 @@ import math
 import os
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,16 +11,16 @@ import pytest
 import torch
 
 from lfm3d import data, io, metrics, shapes
-from lfm3d.experiments import estimators, matchers
+from lfm3d.experiments import datasets, estimators, matchers
 from lfm3d.experiments.scales import get_scale
 from lfm3d.featurepairs import (collate_pairs, feature_pair_from_homography, feature_pair_from_rendered,
-                                keypoint_signal, load_feature_pairs, save_feature_pairs, synthetic_pairs)
+                                keypoint_signal, load_feature_pairs, pair_views, save_feature_pairs, synthetic_pairs)
 from lfm3d.features import extract
 from lfm3d.geometry import apply_homography
 from lfm3d.groundtruth import homography_labels
 from lfm3d.matcher import Matcher, MatcherConfig
-from lfm3d.signals import Oracle, pair_views
-from lfm3d.train import (CHECKPOINT, HISTORY, TrainConfig, assignment_nll, load_trained, lr_factor, pair_matcher,
+from lfm3d.signals import Oracle
+from lfm3d.train import (CHECKPOINT, HISTORY, TrainConfig, assignment_nll, load_trained, lr_factor, main, pair_matcher,
                          train_matcher, validate)
 
 torch.set_num_threads(1)
@@ -206,9 +207,7 @@ def test_feature_pairs_from_a_rendered_and_a_homography_pair():
 
 
 @pytest.mark.parametrize("backbone", ["lightglue", "superglue"])
-def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate(backbone):
-    from dataclasses import replace
-
+def test_smoke_variant_finetunes_from_stage1_and_plugs_into_the_pipeline(backbone):
     smoke = get_scale("smoke")
     scale = replace(smoke, matcher=replace(smoke.matcher, backbone=backbone))
     variant = matchers.paper_variants()[4]                       # LFM-3D, NOCS, shoe
@@ -225,8 +224,6 @@ def test_smoke_variant_finetunes_from_stage1_and_plugs_into_evaluate(backbone):
             assert (stage2["model"][name] - value).abs().max() <= 1.5 * steps * lr, name
     model = load_trained(path)
     assert model.config.backbone == backbone and model.config.signal_encoding == "pe"
-    from lfm3d.experiments import datasets
-
     pair = datasets.ensure_pairs("smoke", "test", ["shoe"], progress=False)[0]
     feats = [extract(pair[f"rgb{i}"], pair[f"mask{i}"], "sift", 64) for i in (0, 1)]
     matches0, scores0 = pair_matcher(model, estimators.make_source("oracle_nocs"))(pair, *feats)
@@ -240,8 +237,6 @@ def test_checkpoint_without_its_config_is_a_clear_error(tmp_path):
     io.save_checkpoint(bare, {"model": model.state_dict()})            # no matcher_config
     with pytest.raises(io.CorruptFileError, match=r"bare\.pt.*'matcher_config'"):
         load_trained(bare)
-    from lfm3d.train import main
-
     save_feature_pairs(tmp_path / "pairs.npz", synthetic_pairs(2, 16, 32))
     with pytest.raises(io.CorruptFileError, match=r"bare\.pt.*'matcher_config'"):
         main(["--pairs", str(tmp_path / "pairs.npz"), "--out", str(tmp_path / "out"), "--init", str(bare),
@@ -264,8 +259,6 @@ def test_resuming_with_another_config_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"sinkhorn_iterations: 20 \(checkpoint\) vs 5 \(now\)"):
         train_matcher(tiny(sinkhorn_iterations=5), pairs, tmp_path, cfg, device="cpu", progress=False)
     assert io.load_checkpoint(tmp_path / CHECKPOINT)["step"] == 2      # untouched
-    from lfm3d.train import main
-
     save_feature_pairs(tmp_path / "pairs.npz", pairs)
     with pytest.raises(ValueError, match=r"steps: 6 \(checkpoint\) vs 7 \(now\)"):
         main(["--pairs", str(tmp_path / "pairs.npz"), "--out", str(tmp_path), "--device", "cpu",

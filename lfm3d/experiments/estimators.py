@@ -1,5 +1,5 @@
 """The 3D signal estimators of a scale preset: the class-specific NOCS network and the
-class-agnostic inverse-depth network (lfm3d.signals), trained once on the training instances'
+class-agnostic inverse-depth network (U-Nets of lfm3d.signalnet, sources of lfm3d.signals), trained once on the training instances'
 views and cached as `Artefact`s; the sources by name; their evaluation against rendered truth.
 """
 from __future__ import annotations
@@ -41,7 +41,7 @@ def train_config(scale: str | Scale) -> NetTrainConfig:
 def network_artefact(scale: str | Scale, signal: str, categories: list[str]) -> Artefact:
     """The `signal` network trained on the training views of `categories`."""
     S = get_scale(scale)
-    categories = sorted(categories)
+    categories = list(categories)              # in training order: the pair set `split_views` reads
     params = {"signal": signal, "categories": categories, "net": asdict(net_config(S, signal)),
               "train": asdict(train_config(S)), "views": S.signals.train_views, "crop": S.signals.image_size,
               "seed": S.seed}
@@ -60,7 +60,12 @@ def ensure_network(scale: str | Scale, signal: str, categories: list[str], progr
     cfg = train_config(S)
     ckpt = folder / "net.pt"
     if ckpt.exists() and int(load_checkpoint(ckpt)["step"]) >= cfg.steps:
-        net.load_state_dict(load_checkpoint(ckpt)["model"])
+        state = load_checkpoint(ckpt)
+        net.load_state_dict(state["model"])
+        if not (folder / "train.json").exists():       # interrupted between the last save and the log
+            write_json(folder / "train.json", {"seconds": None, "steps": int(state["step"]),
+                                               "final_loss": float(np.mean(state["losses"][-20:])),
+                                               "parameters": count_parameters(net), "note": "log rewritten on reuse"})
         return NetworkSource(net, signal, S.signals.image_size)
     crops_path = folder / "crops.npz"
     if crops_path.exists():

@@ -1,4 +1,4 @@
-"""Run the paper notebooks with papermill, and the helpers every notebook starts with.
+"""Run the paper notebooks with papermill, pair their .py/.ipynb twins, rewrite RESULTS.md.
 
 `python -m lfm3d.experiments.nbrun --scale small` (what `make figures` runs) executes every
 `notebooks/NN_name.py` in order; executed copies (with outputs) go to
@@ -8,37 +8,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import random
 import sys
 import time
 from pathlib import Path
 
 import jupytext
-import numpy as np
 import papermill as pm
-import torch
 
 from .cache import REPO_ROOT, run_dir
 from .results import write_results_markdown
-from .scales import Scale, get_scale
+from .scales import get_scale
 
 NOTEBOOK_DIR = REPO_ROOT / "notebooks"
-
-
-def notebook_setup(scale: str, output_dir: str | Path, seed: int = 0) -> tuple[Scale, Path]:
-    """First call of every notebook: the validated preset, and the output folder (relative
-    paths are taken from the repository root), created. Seeds numpy, random and torch (the
-    notebook is the top of the program: the library itself never seeds global state)."""
-    S = get_scale(scale)
-    out = Path(output_dir)
-    if not out.is_absolute():
-        out = REPO_ROOT / out
-    out.mkdir(parents=True, exist_ok=True)
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    print(f"scale={S.name} seed={seed} output_dir={out}")
-    return S, out
 
 
 def discover(notebook_dir: Path = NOTEBOOK_DIR) -> list[Path]:
@@ -108,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     get_scale(args.scale)
     if args.results:
-        return write_results(args)
+        return write_results_md(args)
     notebooks = discover()
     if args.pair:
         for py in notebooks:
@@ -126,10 +107,10 @@ def main(argv: list[str] | None = None) -> int:
         execute(py, args.scale, args.output_dir, args.seed, timeout=args.timeout)
         print(f"[nbrun] {py.name} done in {time.perf_counter() - t:.0f} s", flush=True)
     print(f"[nbrun] {len(notebooks)} notebooks in {time.perf_counter() - total:.0f} s")
-    return write_results(args) if (Path(args.output_dir) / "results.json").exists() else 0
+    return write_results_md(args) if (Path(args.output_dir) / "results.json").exists() else 0
 
 
-def write_results(args) -> int:
+def write_results_md(args) -> int:
     """RESULTS.md in the output folder from its results.json (lfm3d.experiments.results)."""
     if not (Path(args.output_dir) / "results.json").exists():
         raise SystemExit(f"no results.json in {args.output_dir}: run the notebooks first")

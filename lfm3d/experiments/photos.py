@@ -9,7 +9,8 @@ import sys
 from lfm3d import baselines, train
 from lfm3d.signals import memoized_source
 
-from .matchers import ensure_variant, variant_artefact, variant_by_name, variant_source
+from .matchers import ensure_variant, variant_artefact, variant_by_name
+from .methods import variant_source
 from .rows import ALIKED_LIGHTGLUE
 from .scales import get_scale
 

@@ -18,9 +18,6 @@ SPARSE_PNP = Method("NOCS (oracle) + Sparse-PnP", "aliked", "sparse_pnp")
 DENSE_PNP = Method("NOCS (oracle) + Dense-PnP", None, "dense_pnp")
 
 
-# appendix Table 2: the pretrained matcher's matches filtered by NOCS distance d
-NOCS_FILTER_METHODS = tuple(Method(f"ALIKED + LightGlue w/ NOCS filtering (d = {d:g})", "aliked", "lightglue", d)
-                            for d in NOCS_FILTER_DISTANCES)
 TABLE1_METHODS = (SIFT_MNN, SIFT_RATIO, ALIKED_MNN, ALIKED_RATIO, ALIKED_LIGHTGLUE, SPARSE_PNP, DENSE_PNP)
 
 
