@@ -185,6 +185,22 @@ def percentile_interval(stats: np.ndarray, level: float = 0.95) -> tuple[float, 
     return float(np.nanquantile(stats, q)), float(np.nanquantile(stats, 1 - q))
 
 
+def cluster_bootstrap_mean(sums: np.ndarray, counts: np.ndarray, n_boot: int = 1000, seed: int = 0,
+                           level: float = 0.95) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pooled mean over clusters with its cluster-bootstrap interval: cluster i (an object
+    instance) contributes `sums (I,K)` (K statistics summed over its pixels) and `counts (I,)`
+    pixels; the mean is sum(sums) / sum(counts); a resample draws I clusters with replacement
+    (`bootstrap_indices`) and pools their pixels. Returns (mean (K,), low (K,), high (K,))."""
+    sums = np.asarray(sums, np.float64).reshape(len(counts), -1)
+    counts = np.asarray(counts, np.float64)
+    mean = sums.sum(0) / max(counts.sum(), 1e-300)
+    idx = bootstrap_indices(len(counts), n_boot, seed)                     # (B, I)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        boot = sums[idx].sum(1) / counts[idx].sum(1)[:, None]             # (B, K)
+    lo, hi = np.array([percentile_interval(boot[:, k], level) for k in range(sums.shape[1])]).T
+    return mean, lo, hi
+
+
 def bootstrap_ci(values: np.ndarray, statistic: Callable[[np.ndarray], float], n_boot: int = 1000,
                  seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
     """(statistic(values), low, high): percentile bootstrap over pairs (rows of `values`)."""

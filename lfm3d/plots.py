@@ -214,3 +214,18 @@ def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "
                bbox_to_anchor=(0.5, -0.02))
     fig.subplots_adjust(bottom=0.32, wspace=0.25)
     return fig
+
+
+def validation_curve_figure(curves: dict[str, list[dict]], ylabel: str, baseline: float | None = None,
+                            baseline_label: str = "baseline"):
+    """Validation error against training steps: `curves` = {label: [{"step", "val_cm"}, ...]}
+    (a network's train.json curve), `baseline` a dashed horizontal line."""
+    fig, ax = plt.subplots(figsize=(4.6, 3.2))
+    for label, curve in curves.items():
+        ax.plot([c["step"] for c in curve], [c["val_cm"] for c in curve], "o-", ms=3, label=label)
+    if baseline is not None:
+        ax.axhline(baseline, color="grey", ls="--", lw=1, label=baseline_label)
+    ax.set_xlabel("training steps"), ax.set_ylabel(ylabel)
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7)
+    return fig

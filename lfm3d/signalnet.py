@@ -24,7 +24,8 @@ class UNetConfig:
     (len(mults)-1 downsamplings); blocks: residual blocks per level; heads: attention heads
     at the bottleneck (0 = none); out_channels: V (+1 with a mask head); mask_input: the
     background of the crop (outside the given mask) is replaced by grey before the network
-    (a mask head then only matters for views given without a mask)."""
+    (a mask head then only matters for views given without a mask); coord_input: two channels of
+    the pixel's position in the crop (x, y in [-0.5, 0.5]) are added to the input (CoordConv)."""
 
     out_channels: int = 3
     width: int = 16
@@ -33,6 +34,7 @@ class UNetConfig:
     heads: int = 0
     mask_head: bool = False
     mask_input: bool = False
+    coord_input: bool = False
 
 
 def _norm(c: int) -> nn.GroupNorm:
@@ -68,7 +70,7 @@ class UNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         chans = [cfg.width * m for m in cfg.mults]
-        self.stem = nn.Conv2d(3, chans[0], 3, padding=1)
+        self.stem = nn.Conv2d(3 + 2 * cfg.coord_input, chans[0], 3, padding=1)
         self.down, self.pool = nn.ModuleList(), nn.ModuleList()
         c = chans[0]
         for i, ch in enumerate(chans):
@@ -92,7 +94,13 @@ class UNet(nn.Module):
         return 2 ** (len(self.cfg.mults) - 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.stem(x - 0.5)
+        x = x - 0.5
+        if self.cfg.coord_input:
+            B, _, H, W = x.shape
+            ys = torch.linspace(-0.5, 0.5, H, dtype=x.dtype, device=x.device)[:, None].expand(H, W)
+            xs = torch.linspace(-0.5, 0.5, W, dtype=x.dtype, device=x.device)[None, :].expand(H, W)
+            x = torch.cat([x, torch.stack([xs, ys]).expand(B, 2, H, W)], 1)
+        x = self.stem(x)
         skips = []
         for i, block in enumerate(self.down):
             x = block(x)
@@ -138,10 +146,17 @@ def ssi_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> to
     return (res * res).sum() / m.sum().clamp_min(1)
 
 
-def nocs_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Masked L1 NOCS regression loss. pred, target: (B,3,H,W); mask (B,H,W) bool -> scalar."""
+def nocs_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, kind: str = "l1") -> torch.Tensor:
+    """Masked NOCS regression loss. pred, target: (B,3,H,W); mask (B,H,W) bool -> scalar.
+    kind "l1": mean |pred - target| per channel; "l2": mean Euclidean distance per pixel (the
+    evaluated error itself)."""
     m = mask[:, None].to(pred.dtype)
-    return ((pred - torch.nan_to_num(target)).abs() * m).sum() / (3 * m.sum()).clamp_min(1)
+    diff = (pred - torch.nan_to_num(target)) * m
+    if kind == "l1":
+        return diff.abs().sum() / (3 * m.sum()).clamp_min(1)
+    if kind == "l2":
+        return (diff.square().sum(1) + 1e-8).sqrt().mul(m[:, 0]).sum() / m.sum().clamp_min(1)
+    raise ValueError(f"unknown NOCS loss {kind!r}; choose 'l1' or 'l2'")
 
 
 @dataclass(frozen=True)
@@ -152,6 +167,8 @@ class NetTrainConfig:
     weight_decay: float = 1e-4
     mask_weight: float = 0.2         # BCE weight of the optional mask head
     color_jitter: float = 0.2        # random per-image brightness/contrast (+-) during training
+    channel_jitter: float = 0.1      # random per-channel gain (+-): colour casts
+    loss: str = "l1"                 # NOCS loss (`nocs_loss`); inverse depth always `ssi_loss`
     checkpoint_every: int = 200
     seed: int = 0
 
@@ -165,12 +182,12 @@ def network_input(net: UNet, rgb: torch.Tensor, mask: torch.Tensor) -> torch.Ten
 
 
 def signal_loss(net: UNet, signal: str, rgb: torch.Tensor, target: torch.Tensor, mask: torch.Tensor,
-                mask_weight: float = 0.2) -> torch.Tensor:
+                mask_weight: float = 0.2, nocs_kind: str = "l1") -> torch.Tensor:
     """Loss of a batch: rgb (B,3,S,S) in [0,1], target (B,V,S,S), mask (B,S,S) bool. NOCS: masked
-    L1 (`nocs_loss`); inverse depth: `ssi_loss`; plus BCE of the mask head when there is one."""
+    `nocs_loss` of `nocs_kind`; inverse depth: `ssi_loss`; plus BCE of the mask head when there is one."""
     y = net(network_input(net, rgb, mask))
     V = net.cfg.out_channels                    # the signal's channels (a mask head adds one more)
-    loss = nocs_loss(y[:, :V], target, mask) if signal == "nocs" else ssi_loss(y[:, 0], target[:, 0], mask)
+    loss = nocs_loss(y[:, :V], target, mask, nocs_kind) if signal == "nocs" else ssi_loss(y[:, 0], target[:, 0], mask)
     if net.cfg.mask_head:
         loss = loss + mask_weight * F.binary_cross_entropy_with_logits(y[:, V], mask.float())
     return loss
@@ -220,9 +237,11 @@ def train_network(net: UNet, signal: str, data: dict[str, np.ndarray], cfg: NetT
             gain = 1 + (torch.rand(len(x), 1, 1, 1, generator=gen) * 2 - 1) * j
             bias = (torch.rand(len(x), 1, 1, 1, generator=gen) * 2 - 1) * j / 2
             x = ((x - 0.5) * gain + 0.5 + bias).clamp(0, 1)
+        if cfg.channel_jitter:
+            x = (x * (1 + (torch.rand(len(x), 3, 1, 1, generator=gen) * 2 - 1) * cfg.channel_jitter)).clamp(0, 1)
         for group in opt.param_groups:
             group["lr"] = _lr_at(step, cfg)
-        loss = signal_loss(net, signal, x, tgt_all[idx], msk_all[idx], cfg.mask_weight)
+        loss = signal_loss(net, signal, x, tgt_all[idx], msk_all[idx], cfg.mask_weight, cfg.loss)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

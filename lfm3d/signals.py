@@ -37,6 +37,7 @@ from typing import Any, Callable, Iterable
 import cv2
 import numpy as np
 import torch
+from scipy.ndimage import distance_transform_edt
 
 from .signalnet import UNet, align_scale_shift, network_input
 
@@ -241,11 +242,12 @@ def nocs_error_cm(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
 
 
 def depth_metrics(pred_inv: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray) -> dict[str, float]:
-    """AbsRel = mean |d - d*| / d* and delta<1.25 = mean[max(d/d*, d*/d) < 1.25] over `valid`,
+    """AbsRel = mean |d - d*| / d*, delta<1.25 = mean[max(d/d*, d*/d) < 1.25] and rmse_cm =
+    sqrt(mean (d - d*)^2) in cm (depth in metres) over `valid`,
     after aligning the predicted inverse depth to 1/d* by per-image least-squares scale and shift
     (the aligned inverse depth is clamped at 1/(10 max d*) before inverting)."""
     if not valid.any():
-        return {"absrel": float("nan"), "delta1": float("nan")}
+        return {"absrel": float("nan"), "delta1": float("nan"), "rmse_cm": float("nan")}
     gt_inv = 1.0 / gt_depth[valid]
     p = torch.from_numpy(np.asarray(pred_inv[valid], np.float64))[None, :, None]
     t = torch.from_numpy(gt_inv.astype(np.float64))[None, :, None]
@@ -254,7 +256,8 @@ def depth_metrics(pred_inv: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray)
     d = 1.0 / np.maximum(aligned, 1.0 / (10 * gt_depth[valid].max()))
     g = gt_depth[valid]
     return {"absrel": float(np.mean(np.abs(d - g) / g)),
-            "delta1": float(np.mean(np.maximum(d / g, g / d) < 1.25))}
+            "delta1": float(np.mean(np.maximum(d / g, g / d) < 1.25)),
+            "rmse_cm": float(np.sqrt(np.mean((d - g) ** 2)) * 100)}
 
 
 # ----------------------------------------------------------------------------- network sources
@@ -263,8 +266,10 @@ def depth_metrics(pred_inv: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray)
 class NetworkSource:
     """A trained U-Net as a signal source. The view is cropped to a tight square around its mask
     (the whole image without a mask), resized to `image_size`, and the prediction pasted back at
-    the input resolution. valid = the mask (or, without a mask, the mask head's prediction if
-    the net has one, else every pixel). An empty mask gives an all-invalid map."""
+    the input resolution. With a mask, the crop's background outputs (never supervised) are replaced
+    by the nearest object pixel's before the bilinear paste-back, so they never leak into object
+    pixels near the silhouette. valid = the mask (or, without a mask, the mask head's
+    prediction if the net has one, else every pixel). An empty mask gives an all-invalid map."""
 
     def __init__(self, net: UNet, signal: str, image_size: int, margin: float = 0.05):
         if signal not in SIGNAL_DIMS:
@@ -294,6 +299,9 @@ class NetworkSource:
         box = square_box(mask, (H, W), self.margin)
         crop_mask = None if mask is None else crop(mask.astype(np.uint8), box, self.image_size, nearest=True)[None] > 0
         pred = self.predict_crops(crop(np.ascontiguousarray(rgb), box, self.image_size)[None], crop_mask)[0]
+        if crop_mask is not None and crop_mask.any():   # background outputs -> nearest object pixel's
+            iy, ix = distance_transform_edt(~crop_mask[0], return_distances=False, return_indices=True)
+            pred[..., : self.dim] = pred[iy, ix, : self.dim]
         full = uncrop(np.ascontiguousarray(pred), box, (H, W)).reshape(H, W, -1)
         if mask is not None:
             valid = mask.copy()
@@ -331,6 +339,31 @@ def training_crops(views: Iterable, signal: str, size: int, margin: float = 0.05
 
 
 # ----------------------------------------------------------------------------- evaluation
+
+
+def crop_predictions(source: "NetworkSource", rgb: np.ndarray, mask: np.ndarray, batch: int = 64) -> np.ndarray:
+    """`source.predict_crops` over crops rgb (N,S,S,3) uint8, mask (N,S,S) bool in batches:
+    (N,S,S,V) float32 (the signal channels only)."""
+    out = [source.predict_crops(rgb[i:i + batch], mask[i:i + batch])[..., : source.dim]
+           for i in range(0, len(rgb), batch)]
+    return np.concatenate(out)
+
+
+def crop_error(source: "NetworkSource", crops: dict[str, np.ndarray], signal: str) -> float:
+    """Validation error of a network on crops (`signaldata.render_crops`) at the crops' own
+    pixels: NOCS: mean L2 error in cm over all mask pixels; inverse depth: RMSE in cm of depth
+    after per-crop scale-and-shift alignment of inverse depth (`depth_metrics`), pooled."""
+    pred = crop_predictions(source, crops["rgb"], crops["mask"])
+    if signal == "nocs":
+        return float(nocs_errors_cm(pred, crops["target"], crops["mask"]).mean())
+    sq, n = 0.0, 0
+    for p, t, m in zip(pred, crops["target"], crops["mask"]):
+        if m.any():
+            depth = np.where(m, 1.0 / np.maximum(t[..., 0], 1e-9), 0.0)
+            e = depth_metrics(p[..., 0], depth, m)
+            sq, n = sq + e["rmse_cm"] ** 2 * int(m.sum()), n + int(m.sum())
+    return float(np.sqrt(sq / n)) if n else float("nan")
+
 
 
 def evaluate_source(source, views: Iterable, signal: str) -> dict[str, float]:

@@ -232,3 +232,18 @@ def test_pose_needs_enough_well_spread_inliers():
     spreads = [metrics.inlier_spread(metrics.normalize_points(p, K)) for p in uv]
     assert spreads[0] > 5 * cfg.min_spread and spreads[1] < 1e-6
     assert metrics.estimate_relative_pose(uv[0], uv[1], K, K) is None
+
+
+def test_cluster_bootstrap_pools_pixels_of_resampled_instances():
+    # instance A: 1 pixel of error 10; instance B: 99 pixels of error 0 -> pooled mean 0.1.
+    # Resamples of two instances: AA (p=1/4) -> 10, BB (1/4) -> 0, AB/BA (1/2) -> 0.1.
+    sums, counts = np.array([[10.0, 1.0], [0.0, 2.0]]), np.array([1, 99])
+    mean, lo, hi = metrics.cluster_bootstrap_mean(sums, counts, n_boot=4000, seed=0)
+    assert np.allclose(mean, [0.1, 3.0 / 100])
+    assert lo[0] == 0.0 and hi[0] == 10.0                      # both ends are single-instance resamples
+    idx = metrics.bootstrap_indices(2, 4000, 0)
+    stats = sums[idx, 0].sum(1) / counts[idx].sum(1)
+    assert set(np.round(stats, 6)) == {0.0, 0.1, 10.0}
+    assert abs((stats == 0.1).mean() - 0.5) < 0.03
+    one = metrics.cluster_bootstrap_mean(np.array([[2.0]]), np.array([4]))
+    assert one[0][0] == one[1][0] == one[2][0] == 0.5           # one instance: no spread

@@ -133,7 +133,7 @@ def _overfit(signal, views, steps=120):
     source = sg.NetworkSource(net, signal, 32)
     before = sg.evaluate_source(source, views, signal)
     sn.train_network(net, signal, data, sn.NetTrainConfig(steps=steps, batch_size=4, lr=3e-3,
-                                                      color_jitter=0.0), progress=False)
+                                                      color_jitter=0.0, channel_jitter=0.0), progress=False)
     return before, sg.evaluate_source(source, views, signal)
 
 
@@ -197,3 +197,61 @@ def test_resuming_with_another_config_is_refused(tmp_path):
     with pytest.raises(ValueError, match=r"n\.pt.*lr: 0\.002 \(checkpoint\) vs 0\.001 \(now\)"):
         sn.train_network(net, "nocs", data, other, tmp_path / "n.pt", progress=False)
     assert len(sn.train_network(net, "nocs", data, cfg, tmp_path / "n.pt", progress=False)) == 6
+
+
+def test_paste_back_ignores_the_background_outputs_of_the_crop():
+    """Mask-normalized paste-back: whatever the net outputs off the crop's mask never reaches
+    an object pixel, also next to the silhouette."""
+    torch.manual_seed(0)
+    source = sg.NetworkSource(sn.UNet(sn.UNetConfig(3, width=4)), "nocs", 32)
+
+    def fake(rgb, mask):        # 0.25 on the crop's mask, 1.0 (garbage) elsewhere
+        return np.where(mask[..., None], 0.25, 1.0).astype(np.float32) * np.ones(rgb.shape[:3] + (3,), np.float32)
+
+    source.predict_crops = fake
+    v = synthetic_view(3, size=90)
+    pred, valid = source(v)
+    assert np.array_equal(valid, v["mask"]) and np.allclose(pred[valid], 0.25, atol=1e-5)
+
+
+def test_nocs_losses_on_a_hand_computed_case():
+    target = torch.zeros(1, 3, 2, 2)
+    pred = target.clone()
+    pred[0, :, 0, 0] = torch.tensor([0.3, 0.4, 0.0])            # one pixel off by (0.3, 0.4, 0): |e| = 0.5
+    pred[0, :, 1, 1] = 9.0                                      # off the mask: ignored
+    mask = torch.tensor([[[True, True], [True, False]]])
+    assert sn.nocs_loss(pred, target, mask, "l2").item() == pytest.approx(0.5 / 3, abs=1e-3)   # eps in the sqrt
+    assert sn.nocs_loss(pred, target, mask, "l1").item() == pytest.approx(0.7 / 9, rel=1e-4)
+    with pytest.raises(ValueError, match="loss"):
+        sn.nocs_loss(pred, target, mask, "huber")
+
+
+def test_crop_error_of_the_truth_and_a_shifted_truth():
+    rng = np.random.default_rng(0)
+    target = rng.uniform(0.2, 0.8, (3, 16, 16, 3)).astype(np.float32)
+    mask = rng.uniform(size=(3, 16, 16)) < 0.5
+    crops = {"rgb": np.zeros((3, 16, 16, 3), np.uint8), "target": target, "mask": mask}
+    source = sg.NetworkSource(sn.UNet(sn.UNetConfig(3, width=4, mults=(1, 2))), "nocs", 16)
+    source.predict_crops = lambda rgb, m: target[: len(rgb)] + np.float32(0.1)    # every axis off by 0.1
+    assert sg.crop_error(source, crops, "nocs") == pytest.approx(30 * 0.1 * np.sqrt(3), rel=1e-4)
+
+
+def test_nocs_error_sums_per_axis_and_pooled_over_instances():
+    from lfm3d.experiments import estimators
+
+    views = []
+    for s in range(4):
+        v = synthetic_view(s)
+        v["instance"] = s // 2
+        v["cam_from_world"] = np.eye(4)
+        v["cam_from_world"][:3, 3] = [0, 0, 1.0]                # camera centre (0, 0, -1): elevation -90
+        views.append(v)
+    truth = estimators.nocs_error_sums(sg.Oracle("nocs"), views)
+    assert not truth["pixels"][:, :4].any() and np.array_equal(truth["pixels"][:, 4], [v["mask"].sum() for v in views])
+    assert np.allclose(truth["elevation"], -90.0)
+    shifted = estimators.nocs_error_sums(lambda v: (np.where(v["mask"][..., None], np.nan_to_num(v["nocs"]) +
+                                                             np.float32([0.1, 0, 0]), 0), v["mask"]), views)
+    row = estimators.pooled_row(shifted["pixels"], shifted["instance"])
+    assert row["nocs_cm"] == pytest.approx(3.0, rel=1e-4) and row["x_cm"] == pytest.approx(3.0, rel=1e-4)
+    assert row["y_cm"] == row["z_cm"] == 0 and row["instances"] == 2
+    assert row["nocs_cm_lo"] == pytest.approx(3.0, rel=1e-4) == row["nocs_cm_hi"]
