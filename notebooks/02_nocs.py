@@ -15,10 +15,14 @@
 # The paper trains a 28M-parameter U-Net on 327 Google Scanned Objects shoes (500 renders each)
 # to regress normalized object coordinates per pixel from a tight crop around the object mask,
 # and reports a **1.4 cm** error on unseen shoes (objects of ~30 cm). Here the same network idea
-# (`lfm3d.signals`, `UNet`) is trained on our procedural *shoe* renders, at the width of the
-# chosen scale, and evaluated on held-out shoe instances against the trivial baseline that
-# predicts the mean training NOCS everywhere. The mask is the rendered one (the paper uses an
-# off-the-shelf instance segmenter).
+# (`lfm3d.signalnet.UNet`) is trained, at the width of the chosen scale, on single views rendered
+# for it (`lfm3d.signaldata`): many procedural *shoe* instances of their own id range (1000 and
+# up, none of them in any pair set), random direction, distance, focal length, crop jitter and
+# roll, upright views oversampled, colour augmentation. The validation curve uses held-out
+# instances of that range; the tables use every shoe instance of the pair sets (all unseen by
+# the network), with 95% intervals from a bootstrap over instances, beside the trivial baseline
+# that predicts the mean training NOCS everywhere. The mask is the rendered one (the paper uses
+# an off-the-shelf instance segmenter).
 
 # %% tags=["parameters"]
 scale = "small"
@@ -38,22 +42,39 @@ from lfm3d import plots, report, signalnet, signals
 from lfm3d.experiments import datasets, estimators
 
 source = estimators.ensure_nocs_net(S, category)
-log = estimators.network_artefact(S, "nocs", [category]).folder / "train.json"
+log = json.loads((estimators.network_artefact(S, "nocs", [category]).folder / "train.json").read_text())
 print("network:", source.net.cfg, f"{signalnet.count_parameters(source.net) / 1e6:.2f}M parameters")
-print("training:", json.loads(log.read_text()))
+print("training:", {k: v for k, v in log.items() if k != "curve"})
 
 # %% [markdown]
-# ## NOCS error in cm (30 cm objects)
+# ## Validation curve (held-out training-range instances, inference-like crops)
 
 # %%
 rows = estimators.evaluate_nocs(S, category, source)
-table = estimators.metrics_markdown(rows, {"nocs_cm": "NOCS error (cm)", "pixels": "pixels"})
-table += f"\nPaper (28M U-Net, GSO shoes, unseen models): 1.4 cm. Scale `{S.name}`: procedural {category} renders.\n"
+fig = plots.validation_curve_figure({f"nocs_net ({S.name})": log["curve"]}, "NOCS error, validation (cm)",
+                                    rows["mean-NOCS baseline, unseen instances"]["nocs_cm"],
+                                    "mean-NOCS baseline (unseen instances)")
+plots.save_figure(fig, out / f"02_nocs_curve_{S.name}.png")
+print(" | ".join(f"{c['step']}: {c['val_cm']:.2f} cm" for c in log["curve"]))
+
+# %% [markdown]
+# ## NOCS error in cm (30 cm objects), unseen shoe instances: pixels, keypoints, elevation
+
+# %%
+table = estimators.metrics_markdown(rows, {"nocs_cm": "NOCS error (cm)", "nocs_cm_lo": "95% low",
+                                           "nocs_cm_hi": "95% high", "x_cm": "|x| (cm)", "y_cm": "|y| (cm)",
+                                           "z_cm": "|z| (cm)", "pixels": "pixels / keypoints",
+                                           "instances": "instances"})
+table += (f"\nPaper (28M U-Net, GSO shoes, unseen models): 1.4 cm. Scale `{S.name}`: procedural {category} "
+          f"renders; keypoints: {S.features.extractor}, {S.features.max_keypoints} a view.\n")
 (out / f"02_nocs_error_{S.name}.md").write_text(table)
 print(table)
 report.update_results(out / "results.json", [
-    report.Record("nocs", name, "synthetic", "nocs_cm", m["nocs_cm"], None, None, S.name, seed)
-    for name, m in rows.items()])
+    report.Record("nocs", name, "synthetic", metric, m[metric], m["nocs_cm_lo"] if metric == "nocs_cm" else None,
+                  m["nocs_cm_hi"] if metric == "nocs_cm" else None, S.name, seed)
+    for name, m in rows.items() for metric in ("nocs_cm", "x_cm", "y_cm", "z_cm")]
+    + [report.Record("nocs", "nocs_net, validation (training-range instances)", "synthetic", "nocs_cm",
+                     log["curve"][-1]["val_cm"], None, None, S.name, seed)])
 
 # %% [markdown]
 # ## Input / mask / predicted NOCS / error (like Fig. 3)

@@ -13,14 +13,16 @@
 # # 03 · Monocular inverse depth — the class-agnostic 3D signal (paper Sec. 4.2, appendix Fig. 6)
 #
 # The paper uses the off-the-shelf DPT model (inverse depth, known only up to scale and shift).
-# DPT weights cannot be downloaded here, so `lfm3d.signals` trains a small class-agnostic
-# encoder–decoder on renders of every *seen* category with a scale-and-shift-invariant loss
-# (MiDaS style); `signals.ExternalDepth(fn)` plugs in DPT/MiDaS when a user has the weights on
-# disk. Metrics after per-image least-squares scale-and-shift alignment of inverse depth:
-# AbsRel and δ<1.25, on unseen instances of seen categories and on unseen categories, beside a
-# constant inverse depth (which the alignment turns into the mean). Objects of 30 cm seen from
-# 0.5–1.2 m span a narrow depth range, so the constant already scores well on δ<1.25; AbsRel
-# separates the sources better.
+# DPT weights cannot be downloaded here, so a small class-agnostic encoder–decoder is trained with
+# a scale-and-shift-invariant loss (MiDaS style) on single views rendered for it
+# (`lfm3d.signaldata`: instances 1000 and up of every *seen* category, none in any pair set);
+# `signals.ExternalDepth(fn)` plugs in DPT/MiDaS when a user has the weights on disk. Metrics
+# after per-image least-squares scale-and-shift alignment of inverse depth, then inverted to
+# depth: RMSE in cm over object pixels, the same as a fraction of a constant prediction's (which
+# the alignment turns into the mean inverse depth), AbsRel and δ<1.25, on the pair sets' instances
+# of the seen categories and on the unseen categories. Objects of 30 cm seen from 0.5–1.2 m
+# span a narrow depth range, so the constant already scores well on δ<1.25; RMSE relative to
+# the constant separates the sources better.
 
 # %% tags=["parameters"]
 scale = "small"
@@ -40,22 +42,28 @@ from lfm3d.experiments import datasets, estimators
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 
 source = estimators.ensure_depth_net(S)
-log = estimators.network_artefact(S, "inverse_depth", list(SEEN_CATEGORIES)).folder / "train.json"
+log = json.loads((estimators.network_artefact(S, "inverse_depth", list(SEEN_CATEGORIES)).folder / "train.json").read_text())
 print("network:", source.net.cfg, f"{signalnet.count_parameters(source.net) / 1e6:.2f}M parameters")
-print("training:", json.loads(log.read_text()))
+print("training:", {k: v for k, v in log.items() if k != "curve"})
+fig = plots.validation_curve_figure({f"depth_net ({S.name})": log["curve"]}, "depth RMSE, validation (cm)")
+plots.save_figure(fig, out / f"03_depth_curve_{S.name}.png")
+print(" | ".join(f"{c['step']}: {c['val_cm']:.2f} cm" for c in log["curve"]))
 
 # %% [markdown]
-# ## AbsRel and δ<1.25 after scale-and-shift alignment
+# ## Depth RMSE (cm), relative to a constant, AbsRel and δ<1.25 after scale-and-shift alignment
 
 # %%
 rows = estimators.evaluate_depth(S, source)
-table = estimators.metrics_markdown(rows, {"absrel": "AbsRel", "delta1": "δ<1.25", "views": "views"})
+table = estimators.metrics_markdown(rows, {"rmse_cm": "RMSE (cm)", "const_rmse_cm": "constant RMSE (cm)",
+                                           "rel_rmse": "RMSE / constant's", "absrel": "AbsRel",
+                                           "const_absrel": "constant AbsRel", "delta1": "δ<1.25",
+                                           "const_delta1": "constant δ<1.25", "views": "views"})
 table += f"\nScale `{S.name}`: procedural renders; the paper used DPT (no depth metrics reported).\n"
 (out / f"03_depth_metrics_{S.name}.md").write_text(table)
 print(table)
 report.update_results(out / "results.json", [
     report.Record("depth", name, "synthetic", metric, m[metric], None, None, S.name, seed)
-    for name, m in rows.items() for metric in ("absrel", "delta1")])
+    for name, m in rows.items() for metric in ("rmse_cm", "rel_rmse", "absrel", "delta1")])
 
 # %% [markdown]
 # ## Rendered views: input / predicted / rendered inverse depth / error (like Fig. 6)

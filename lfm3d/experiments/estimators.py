@@ -1,6 +1,9 @@
 """The 3D signal estimators of a scale preset: the class-specific NOCS network and the
-class-agnostic inverse-depth network (lfm3d.signals), trained once on the training instances'
-views and cached as `Artefact`s; the sources by name; their evaluation against rendered truth.
+class-agnostic inverse-depth network (lfm3d.signals), trained once on single crops rendered for
+them (lfm3d.signaldata, instances of their own range, `SignalScale.instance_start` and up) and
+cached as `Artefact`s with their validation curve; the sources by name; their evaluation on every
+pair-set instance (all unseen by the networks): NOCS error in cm over pixels and at keypoints
+with a bootstrap over instances, depth RMSE after alignment against a constant.
 """
 from __future__ import annotations
 
@@ -9,17 +12,25 @@ from dataclasses import asdict
 
 import numpy as np
 
-from lfm3d.io import load_checkpoint, load_npz, save_npz, write_json
+from lfm3d import geometry
+from lfm3d.features import extract
+from lfm3d.featurepairs import keypoint_signal
+from lfm3d.io import load_checkpoint, read_json, write_json
+from lfm3d.metrics import cluster_bootstrap_mean
+from lfm3d.render import elevation_deg
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
+from lfm3d.signaldata import EVAL_CROPS, CropSetConfig, load_crops, write_crops
 from lfm3d.signalnet import NetTrainConfig, UNet, UNetConfig, count_parameters, train_network
-from lfm3d.signals import (SIGNAL_DIMS, ConstantSource, NetworkSource, NoisyOracle, Oracle, evaluate_source,
-                           training_crops)
+from lfm3d.signals import (NOCS_EXTENT_CM, SIGNAL_DIMS, ConstantSource, NetworkSource, NoisyOracle, Oracle, crop_error,
+                           depth_metrics, nocs_errors_cm, oracle_map, pair_views)
 
 from .cache import Artefact, seeded
-from .datasets import pairs_artefact, split_views
+from .datasets import ensure_pairs
 from .scales import Scale, get_scale
 
-NETWORK_CODE = ("signals", "signalnet", "experiments.estimators", "experiments.datasets")
+CROP_CODE = ("geometry", "shapes", "textures", "render", "data", "signals", "signaldata")
+NETWORK_CODE = ("signals", "signalnet", "experiments.estimators")
+ELEVATION_BANDS = ((-90.0, -30.0), (-30.0, 0.0), (0.0, 30.0), (30.0, 90.0))
 
 
 def net_config(scale: str | Scale, signal: str) -> UNetConfig:
@@ -28,54 +39,96 @@ def net_config(scale: str | Scale, signal: str) -> UNetConfig:
     return UNetConfig(out_channels=SIGNAL_DIMS[signal],
                       width=sig.nocs_width if signal == "nocs" else sig.depth_width,
                       mults=tuple(sig.mults), blocks=sig.blocks, heads=sig.heads,
-                      mask_head=sig.mask_head and signal == "nocs", mask_input=sig.mask_input)
+                      mask_head=sig.mask_head and signal == "nocs", mask_input=sig.mask_input,
+                      coord_input=sig.coord_input)
 
 
 def train_config(scale: str | Scale) -> NetTrainConfig:
     S = get_scale(scale)
     sig = S.signals
-    return NetTrainConfig(steps=sig.steps, batch_size=sig.batch_size, lr=sig.lr, seed=S.seed,
-                       checkpoint_every=max(1, min(200, sig.steps)))
+    return NetTrainConfig(steps=sig.steps, batch_size=sig.batch_size, lr=sig.lr, seed=S.seed, loss=sig.loss,
+                          checkpoint_every=max(1, min(sig.eval_every, sig.steps)))
+
+
+def network_categories(signal: str, categories: list[str]) -> list[str]:
+    return sorted(categories) if signal == "nocs" else sorted(SEEN_CATEGORIES)
+
+
+def crops_config(scale: str | Scale, signal: str, categories: list[str], split: str) -> CropSetConfig:
+    """The signal network's crops (lfm3d.signaldata): split "train" (the training distribution
+    over instances [instance_start + val_instances, + instances)) or "val" (inference-like
+    crops of the held-out [instance_start, instance_start + val_instances))."""
+    S = get_scale(scale)
+    sig = S.signals
+    if split == "train":
+        first, n, count, cameras, seed = sig.instance_start + sig.val_instances, sig.instances, sig.train_crops, None, S.seed
+    elif split == "val":
+        first, n, count, cameras, seed = sig.instance_start, sig.val_instances, sig.val_crops, EVAL_CROPS, S.seed + 1
+    else:
+        raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+    extra = {} if cameras is None else {"cameras": cameras}
+    return CropSetConfig(categories=tuple(categories), instances=tuple(range(first, first + n)), count=count,
+                         size=sig.image_size, signal=signal, seed=seed, **extra)
+
+
+def crops_artefact(scale: str | Scale, signal: str, categories: list[str], split: str) -> Artefact:
+    config = crops_config(scale, signal, categories, split)
+    return Artefact(get_scale(scale).name, "crops", f"{split}-{signal}-{'-'.join(config.categories)}",
+                    config.params(), code=CROP_CODE)
+
+
+def ensure_crops(scale: str | Scale, signal: str, categories: list[str], split: str,
+                 shard: tuple[int, int] | None = None, progress: bool = True) -> dict:
+    """The crops of `crops_artefact`, rendered on first use (resumable shards) and loaded."""
+    artefact = crops_artefact(scale, signal, categories, split)
+    return load_crops(write_crops(artefact.folder, crops_config(scale, signal, categories, split), shard, progress))
 
 
 def network_artefact(scale: str | Scale, signal: str, categories: list[str]) -> Artefact:
-    """The `signal` network trained on the training views of `categories`."""
+    """The `signal` network trained on the crops of `categories` (depth: every seen category)."""
     S = get_scale(scale)
-    categories = sorted(categories)
+    categories = network_categories(signal, categories)
     params = {"signal": signal, "categories": categories, "net": asdict(net_config(S, signal)),
-              "train": asdict(train_config(S)), "views": S.signals.train_views, "crop": S.signals.image_size,
-              "seed": S.seed}
+              "train": asdict(train_config(S)), "eval_every": S.signals.eval_every, "seed": S.seed}
     name = f"{signal}-{'-'.join(categories) if signal == 'nocs' else 'seen'}"
-    return Artefact(S.name, "signals", name, params, (pairs_artefact(S, "train", categories),), NETWORK_CODE)
+    inputs = tuple(crops_artefact(S, signal, categories, split) for split in ("train", "val"))
+    return Artefact(S.name, "signals", name, params, inputs, NETWORK_CODE)
 
 
 def ensure_network(scale: str | Scale, signal: str, categories: list[str], progress: bool = True) -> NetworkSource:
     """Train (resuming a partial run) or reuse the `signal` network of `network_artefact`: its
-    folder holds net.pt (checkpoint), crops.npz (training crops), mean_target.npy (NOCS: the
-    mean-NOCS baseline), train.json (time, final loss)."""
+    folder holds net.pt (checkpoint), mean_target.npy (NOCS: the mean-NOCS baseline) and
+    train.json (CPU seconds of rendering and training, final loss, parameters, and the
+    validation curve: steps -> error on the held-out instances, NOCS cm / depth RMSE cm)."""
     S = get_scale(scale)
+    categories = network_categories(signal, categories)
     folder = network_artefact(S, signal, categories).folder
     with seeded(S.seed):
         net = UNet(net_config(S, signal))
     cfg = train_config(S)
-    ckpt = folder / "net.pt"
-    if ckpt.exists() and int(load_checkpoint(ckpt)["step"]) >= cfg.steps:
+    ckpt, log = folder / "net.pt", folder / "train.json"
+    if ckpt.exists() and log.exists() and int(load_checkpoint(ckpt)["step"]) >= cfg.steps:
         net.load_state_dict(load_checkpoint(ckpt)["model"])
         return NetworkSource(net, signal, S.signals.image_size)
-    crops_path = folder / "crops.npz"
-    if crops_path.exists():
-        data = load_npz(crops_path)
-    else:
-        views = split_views(S, "train", categories, S.signals.train_views, S.seed)
-        data = training_crops(views, signal, S.signals.image_size)
-        save_npz(crops_path, data)
+    t0 = time.process_time()
+    data = ensure_crops(S, signal, categories, "train", progress=progress)
+    val = ensure_crops(S, signal, categories, "val", progress=progress)
+    render_s = time.process_time() - t0
     if signal == "nocs":
-        np.save(folder / "mean_target.npy", np.nanmean(data["target"][data["mask"]], axis=0).astype(np.float32))
-    t0 = time.perf_counter()
-    losses = train_network(net, signal, data, cfg, ckpt, progress=progress)
-    write_json(folder / "train.json", {"seconds": time.perf_counter() - t0, "views": len(data["rgb"]),
-                                       "final_loss": float(np.mean(losses[-20:])), "steps": len(losses),
-                                       "parameters": count_parameters(net)})
+        np.save(folder / "mean_target.npy", data["target"][data["mask"]].mean(0).astype(np.float32))
+    curve_path = folder / "curve.json"
+    curve = read_json(curve_path)["curve"] if curve_path.exists() and ckpt.exists() else []
+    t1, losses = time.process_time(), []
+    every = S.signals.eval_every
+    for until in range(every * (len(curve) + 1), cfg.steps + every, every):
+        losses = train_network(net, signal, data, cfg, ckpt, progress=progress, until=min(until, cfg.steps))
+        curve.append({"step": len(losses), "val_cm": crop_error(NetworkSource(net, signal, S.signals.image_size),
+                                                                   val, signal)})
+        write_json(curve_path, {"curve": curve})
+    write_json(log, {"render_cpu_s": render_s, "train_cpu_s": time.process_time() - t1, "crops": len(data["rgb"]),
+                     "instances": int(len(np.unique(data["instance"]))), "final_loss": float(np.mean(losses[-20:])),
+                     "steps": len(losses), "parameters": count_parameters(net), "curve": curve,
+                     "metric": "NOCS mean L2 (cm)" if signal == "nocs" else "depth RMSE after alignment (cm)"})
     return NetworkSource(net, signal, S.signals.image_size)
 
 
@@ -119,30 +172,135 @@ def make_source(spec: str, scale: str | Scale = "small", category: str = "shoe",
     raise ValueError(f"unknown signal source {spec!r}")
 
 
+def unseen_views(scale: str | Scale, categories: list[str], splits: tuple[str, ...] = ("train", "test")) -> list[dict]:
+    """Up to `eval_instance_views` views (in a seeded random order, two views a pair) of every
+    instance of `categories` in the scale's `splits` pair sets (those of the seen categories,
+    or of the unseen ones, as rendered for the matchers): instances below `instance_start`,
+    which no signal network trains on. Each view carries its category and instance."""
+    S = get_scale(scale)
+    group = list(SEEN_CATEGORIES) if set(categories) <= set(SEEN_CATEGORIES) else list(UNSEEN_CATEGORIES)
+    k = S.signals.eval_instance_views
+    per: dict[tuple, list] = {}
+    for split in splits:
+        pairs = ensure_pairs(S, split, group, progress=False)
+        category, instance = pairs.column("category"), pairs.column("instance")
+        rng = np.random.default_rng(S.seed)
+        chosen = []
+        for key in sorted(set(zip(category, instance))):
+            if key[0] in categories:
+                have = len(per.setdefault((str(key[0]), int(key[1])), []))
+                same = np.flatnonzero((category == key[0]) & (instance == key[1]))
+                chosen += list(rng.permutation(same)[: max(0, -(-(k - have) // 2))])
+        for i in sorted(chosen):                 # shard order: each shard is read once
+            pair = pairs[int(i)]
+            views = per[(pair["category"], pair["instance"])]
+            views += pair_views(pair)[: k - len(views)]
+    return [v for key in sorted(per) for v in per[key]]
+
+
+def view_elevation(view: dict) -> float:
+    """Elevation (degrees) of the view's camera seen from the object centre (the world origin)."""
+    return elevation_deg(geometry.camera_center(np.asarray(view["cam_from_world"])))
+
+
+def view_keypoints(views: list[dict], extractor: str, max_keypoints: int) -> list[np.ndarray]:
+    """The matcher's keypoints (N_k,2) of each view: `features.extract` inside the view's mask."""
+    return [extract(v["rgb"], v.get("mask"), extractor, max_keypoints)["keypoints"] for v in views]
+
+
+def nocs_error_sums(source, views: list[dict], keypoints: list[np.ndarray] | None = None) -> dict:
+    """Per-view sums of NOCS errors (cm) over the pixels valid in both prediction and truth:
+    `pixels (N,5)` = [L2, |dx|, |dy|, |dz|, 1] summed, and with `keypoints` (one (N_k,2) array
+    a view) the same at them, both maps sampled as the matcher samples its signal
+    (`featurepairs.keypoint_signal`), in `keypoints (N,5)`; `instance (N,)`, `elevation (N,)`."""
+    pix, kps = [], []
+    for j, view in enumerate(views):
+        gt, gt_valid = oracle_map(view, "nocs")
+        pred, valid = source(view)
+        both = valid & gt_valid
+        err = np.abs(pred[both] - gt[both]) * NOCS_EXTENT_CM
+        pix.append(np.r_[nocs_errors_cm(pred, gt, both).sum(), err.sum(0), both.sum()])
+        if keypoints is not None:
+            kp = keypoints[j]
+            e = (keypoint_signal(pred, both, kp) - keypoint_signal(gt, both, kp)) * NOCS_EXTENT_CM
+            kps.append(np.r_[np.linalg.norm(e, axis=1).sum(), np.abs(e).sum(0), len(kp)])
+    out = {"pixels": np.array(pix).reshape(-1, 5), "instance": np.array([v["instance"] for v in views]),
+           "elevation": np.array([view_elevation(v) for v in views])}
+    if keypoints is not None:
+        out["keypoints"] = np.array(kps).reshape(-1, 5)
+    return out
+
+
+def pooled_row(sums: np.ndarray, instance: np.ndarray, seed: int = 0) -> dict:
+    """Mean NOCS errors of per-view `sums (N,5)` pooled over pixels, with the 95% cluster
+    bootstrap over instances (`metrics.cluster_bootstrap_mean`): {nocs_cm, x_cm, y_cm, z_cm,
+    nocs_cm_lo, nocs_cm_hi, pixels, instances}."""
+    ids = np.unique(instance)
+    per = np.array([sums[instance == i].sum(0) for i in ids])           # (I, 5)
+    mean, lo, hi = cluster_bootstrap_mean(per[:, :4], per[:, 4], seed=seed)
+    return {"nocs_cm": float(mean[0]), "nocs_cm_lo": float(lo[0]), "nocs_cm_hi": float(hi[0]),
+            "x_cm": float(mean[1]), "y_cm": float(mean[2]), "z_cm": float(mean[3]),
+            "pixels": int(per[:, 4].sum()), "instances": len(ids)}
+
+
 def evaluate_nocs(scale: str | Scale, category: str = "shoe", source=None) -> dict[str, dict]:
-    """NOCS error (cm) of the category's net on `eval_views` views of unseen (test) instances and
-    of training instances, beside the mean-NOCS baseline: {row name: metrics}."""
+    """NOCS error (cm) on views of every unseen instance of the category (`unseen_views`) of
+    the net and of the mean-NOCS baseline, over object pixels and at the keypoints of the
+    scale's extractor, then the net's error by elevation band (`ELEVATION_BANDS`): {row: metrics}."""
     S = get_scale(scale)
     source = source or ensure_nocs_net(S, category)
-    test = split_views(S, "test", [category], S.signals.eval_views, S.seed)
-    train = split_views(S, "train", [category], S.signals.eval_views, S.seed + 1)
-    return {"nocs_net, unseen instances": evaluate_source(source, test, "nocs"),
-            "nocs_net, training instances": evaluate_source(source, train, "nocs"),
-            "mean-NOCS baseline, unseen instances": evaluate_source(mean_nocs_baseline(S, category), test, "nocs")}
+    views = unseen_views(S, [category])
+    keypoints = view_keypoints(views, S.features.extractor, S.features.max_keypoints)
+    net = nocs_error_sums(source, views, keypoints)
+    base = nocs_error_sums(mean_nocs_baseline(S, category), views, keypoints)
+    rows = {"nocs_net, unseen instances": pooled_row(net["pixels"], net["instance"], S.seed),
+            "mean-NOCS baseline, unseen instances": pooled_row(base["pixels"], base["instance"], S.seed),
+            "nocs_net, unseen instances, at keypoints": pooled_row(net["keypoints"], net["instance"], S.seed),
+            "mean-NOCS baseline, unseen instances, at keypoints": pooled_row(base["keypoints"], base["instance"],
+                                                                              S.seed)}
+    for lo, hi in ELEVATION_BANDS:
+        pick = (net["elevation"] >= lo) & (net["elevation"] < hi if hi < 90 else net["elevation"] <= hi)
+        if pick.any():
+            rows[f"nocs_net, elevation {lo:+.0f} to {hi:+.0f} deg"] = pooled_row(net["pixels"][pick],
+                                                                               net["instance"][pick], S.seed)
+    return rows
+
+
+def depth_rows(source, views: list[dict]) -> dict:
+    """Depth metrics of `source` on `views` beside a constant prediction, over the pixels valid
+    in both prediction and truth: rmse_cm (pooled over pixels, depth after scale-and-shift
+    alignment of inverse depth), rel_rmse = rmse_cm / the constant's, absrel and delta1 (mean
+    over views); the constant's own under const_*."""
+    const = ConstantSource((1.0,), "inverse_depth")
+    acc = {"net": [], "const": []}
+    for view in views:
+        gt, gt_valid = oracle_map(view, "inverse_depth")
+        pred, valid = source(view)
+        both = valid & gt_valid
+        if not both.any():
+            continue
+        depth = np.asarray(view["depth"])
+        for name, p in (("net", pred), ("const", const(view)[0])):
+            acc[name].append({**depth_metrics(p[..., 0], depth, both), "n": int(both.sum())})
+
+    def pooled(ms):
+        n = np.array([m["n"] for m in ms])
+        return {"rmse_cm": float(np.sqrt(np.sum(np.array([m["rmse_cm"] for m in ms]) ** 2 * n) / n.sum())),
+                "absrel": float(np.mean([m["absrel"] for m in ms])), "delta1": float(np.mean([m["delta1"] for m in ms]))}
+
+    net, base = pooled(acc["net"]), pooled(acc["const"])
+    return {**net, "rel_rmse": net["rmse_cm"] / base["rmse_cm"], **{f"const_{k}": v for k, v in base.items()},
+            "views": len(acc["net"])}
 
 
 def evaluate_depth(scale: str | Scale, source=None) -> dict[str, dict]:
-    """AbsRel and delta<1.25 of the depth net on unseen instances of the seen categories and on
-    the unseen categories, beside a constant inverse depth: {row name: metrics}."""
+    """The depth net on every unseen instance of the seen categories (`unseen_views`: the pair
+    sets' instances, below the network's range) and on the unseen categories' test instances
+    (`depth_rows`): {row name: metrics}."""
     S = get_scale(scale)
     source = source or ensure_depth_net(S)
-    seen = split_views(S, "test", list(SEEN_CATEGORIES), S.signals.eval_views, S.seed)
-    unseen = split_views(S, "test", list(UNSEEN_CATEGORIES), S.signals.eval_views, S.seed)
-    const = ConstantSource((1.0,), "inverse_depth")
-    return {"depth_net, seen categories (unseen instances)": evaluate_source(source, seen, "inverse_depth"),
-            "depth_net, unseen categories": evaluate_source(source, unseen, "inverse_depth"),
-            "constant baseline, seen categories": evaluate_source(const, seen, "inverse_depth"),
-            "constant baseline, unseen categories": evaluate_source(const, unseen, "inverse_depth")}
+    return {"depth_net, seen categories (unseen instances)": depth_rows(source, unseen_views(S, list(SEEN_CATEGORIES))),
+            "depth_net, unseen categories": depth_rows(source, unseen_views(S, list(UNSEEN_CATEGORIES), ("test",)))}
 
 
 def metrics_markdown(rows: dict[str, dict], columns: dict[str, str]) -> str:

@@ -222,7 +222,9 @@ optical axes. Real photographs: the Middlebury temple ring (`data/templeSparseRi
 test, {t.max_keypoints} in training); SG-MegaDepth → the pretrained ALIKED LightGlue
 ("2D matcher (pretrained)"); SuperGlue finetuning → its first {m.layers} layers finetuned
 for {t.stage2_steps} steps (batch {t.batch_size}); the paper's NOCS U-Net and DPT → small
-U-Nets trained on our renders (`lfm3d.signals`); Objectron → held-out renders and the temple.
+U-Nets trained on single crops rendered for them (`lfm3d.signaldata`: {S.signals.instances}
+instances of their own id range, {S.signals.train_crops} crops, {S.signals.steps} steps; no pair-set
+instance among them); Objectron → held-out renders and the temple.
 LoFTR and the official SuperPoint/SuperGlue weights are not available offline: those rows
 are absent.
 

@@ -73,17 +73,30 @@ class TrainScale:
 class SignalScale:
     nocs_width: int = 16             # U-Net base channels
     depth_width: int = 16
-    train_views: int = 1024
-    steps: int = 800                 # small: NOCS + depth nets ~5 min on 2 idle cores (0.19 s/step)
+    # Training data (lfm3d.signaldata): `train_crops` single rendered crops of instances
+    # [instance_start + val_instances, + instances) of the class (depth: of every seen class),
+    # the validation crops (`val_crops`, inference-like) of the held-out first `val_instances`
+    # of that range. Every pair set uses instances below instance_start: the networks never see
+    # a test instance.
+    instance_start: int = 1000
+    instances: int = 256             # training instances per category
+    train_crops: int = 4096          # all categories together
+    val_instances: int = 8
+    val_crops: int = 256
+    steps: int = 800
     batch_size: int = 16
     image_size: int = 64             # network input (tight square crop around the mask)
     mults: tuple[int, ...] = (1, 2, 4, 8, 8)  # U-Net channel multiplier per level (4x4 bottleneck)
     blocks: int = 1                  # residual blocks per level
     heads: int = 0                   # bottleneck self-attention heads (0 = none)
     lr: float = 2e-3
+    loss: str = "l1"                 # NOCS loss (signalnet.nocs_loss)
     mask_head: bool = False          # NOCS net also predicts the object mask
     mask_input: bool = True          # grey out the crop's background (the mask is given)
-    eval_views: int = 64             # held-out views per evaluation
+    coord_input: bool = False        # add the crop's pixel coordinates to the input (CoordConv)
+    eval_every: int = 200            # validation error every this many steps (train.json curve)
+    eval_views: int = 64             # held-out views per evaluation (signal-noise table)
+    eval_instance_views: int = 8     # views per unseen instance in the NOCS / depth evaluation
 
 
 @dataclass(frozen=True)
@@ -108,8 +121,8 @@ SCALES: dict[str, Scale] = {
                              sinkhorn_iterations=10),
         train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2, val_every=3,
                          max_keypoints=128),
-        signals=SignalScale(nocs_width=4, depth_width=4, train_views=8, steps=3, batch_size=2,
-                            image_size=32, eval_views=4),
+        signals=SignalScale(nocs_width=4, depth_width=4, instances=2, train_crops=8, val_instances=1, val_crops=4,
+                            steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
     ),
     "small": Scale(name="small"),
     "paper": Scale(
@@ -123,9 +136,10 @@ SCALES: dict[str, Scale] = {
         train=TrainScale(homography_steps=900_000, stage1_steps=900_000, stage2_steps=750_000,
                          batch_size=56, lr=8e-5, stage1_lr=1e-4, signal_lr_factor=1.0, grad_clip=0.0, val_every=5000,
                          max_keypoints=1024),
-        signals=SignalScale(nocs_width=104, depth_width=64, train_views=163_500, steps=300_000,
-                            batch_size=96, image_size=256, mults=(1, 2, 3, 4), blocks=2, heads=4,
-                            lr=3e-4, eval_views=1000, mask_input=False),  # NOCS U-Net: 28.4M parameters
+        signals=SignalScale(nocs_width=104, depth_width=64, instances=320, train_crops=160_000, val_instances=7,
+                            val_crops=1000, steps=300_000, batch_size=96, image_size=256, mults=(1, 2, 3, 4),
+                            blocks=2, heads=4, lr=3e-4, eval_every=5000, eval_views=1000, eval_instance_views=40,
+                            mask_input=False),  # NOCS U-Net: 28.4M parameters; 327 models x 500 renders
     ),
 }
 
