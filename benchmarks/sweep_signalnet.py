@@ -71,8 +71,13 @@ def main():
     curve, t1 = [], time.process_time()
     for until in list(range(a.eval_every, a.steps, a.eval_every)) + [a.steps]:
         signalnet.train_network(net, a.signal, train, tcfg, ckpt, progress=False, until=until)
-        err = signals.crop_error(signals.NetworkSource(net, a.signal, a.size), val, a.signal)
-        curve.append({"step": until, "val_cm": round(err, 3), "train_cpu_s": round(time.process_time() - t1, 1)})
+        t_eval = time.process_time()
+        source = signals.NetworkSource(net, a.signal, a.size)
+        err = signals.crop_error(source, val, a.signal)
+        fit = signals.crop_error(source, {k: v[::len(v) // 256 or 1][:256] for k, v in train.items()}, a.signal)
+        t1 += time.process_time() - t_eval                     # evaluation is not training time
+        curve.append({"step": until, "val_cm": round(err, 3), "train_cm": round(fit, 3),
+                      "train_cpu_s": round(time.process_time() - t1, 1)})
         print(json.dumps(curve[-1]), flush=True)
         net.train()
     ckpt.unlink(missing_ok=True)

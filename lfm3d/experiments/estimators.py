@@ -56,12 +56,13 @@ def network_categories(signal: str, categories: list[str]) -> list[str]:
 
 def crops_config(scale: str | Scale, signal: str, categories: list[str], split: str) -> CropSetConfig:
     """The signal network's crops (lfm3d.signaldata): split "train" (the training distribution
-    over instances [instance_start + val_instances, + instances)) or "val" (inference-like
-    crops of the held-out [instance_start, instance_start + val_instances))."""
+    over instances [instance_start + val_instances, + instances / len(categories)) of each
+    category) or "val" (inference-like crops of the held-out [instance_start, + val_instances))."""
     S = get_scale(scale)
     sig = S.signals
+    per = max(1, sig.instances // len(categories))
     if split == "train":
-        first, n, count, cameras, seed = sig.instance_start + sig.val_instances, sig.instances, sig.train_crops, None, S.seed
+        first, n, count, cameras, seed = sig.instance_start + sig.val_instances, per, sig.train_crops, None, S.seed
     elif split == "val":
         first, n, count, cameras, seed = sig.instance_start, sig.val_instances, sig.val_crops, EVAL_CROPS, S.seed + 1
     else:

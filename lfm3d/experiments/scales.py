@@ -1,5 +1,6 @@
 """Scale presets of the experiments: `smoke` (tests), `small` (default, `make figures` on a
-2-core CPU), `paper` (the paper's sizes, for a GPU).
+2-core CPU), `release` (`small` with the signal networks' longer recipe, 1-2 CPU-hours each),
+`paper` (the paper's sizes, for a GPU).
 
 Each experiment step reads its own frozen section (`scale.data`, `scale.features`, ...); the
 library modules never see a preset. Artefacts go under `runs/<scale>/` (lfm3d.experiments.cache).
@@ -71,22 +72,24 @@ class TrainScale:
 
 @dataclass(frozen=True)
 class SignalScale:
+    # Defaults = `small`: NOCS and depth nets each ~10 CPU-minutes (rendering 8192 crops ~1.5,
+    # 4500 steps at 0.105 s ~8; one thread), chosen by `benchmarks/sweep_signalnet.py` (README).
     nocs_width: int = 16             # U-Net base channels
     depth_width: int = 16
-    # Training data (lfm3d.signaldata): `train_crops` single rendered crops of instances
-    # [instance_start + val_instances, + instances) of the class (depth: of every seen class),
-    # the validation crops (`val_crops`, inference-like) of the held-out first `val_instances`
-    # of that range. Every pair set uses instances below instance_start: the networks never see
-    # a test instance.
+    # Training data (lfm3d.signaldata): `train_crops` single rendered crops of
+    # `instances / len(categories)` instances per category from instance_start + val_instances
+    # on (NOCS: the class; depth: every seen class), and the validation crops (`val_crops`,
+    # inference-like) of the held-out first `val_instances` of that range. Every pair set uses
+    # instances below instance_start: the networks never see a test instance.
     instance_start: int = 1000
-    instances: int = 256             # training instances per category
-    train_crops: int = 4096          # all categories together
+    instances: int = 512             # training instances, all categories together
+    train_crops: int = 8192          # all categories together
     val_instances: int = 8
     val_crops: int = 256
-    steps: int = 800
+    steps: int = 4500
     batch_size: int = 16
-    image_size: int = 64             # network input (tight square crop around the mask)
-    mults: tuple[int, ...] = (1, 2, 4, 8, 8)  # U-Net channel multiplier per level (4x4 bottleneck)
+    image_size: int = 32             # network input (tight square crop around the mask)
+    mults: tuple[int, ...] = (1, 2, 4, 8)  # U-Net channel multiplier per level (4x4 bottleneck)
     blocks: int = 1                  # residual blocks per level
     heads: int = 0                   # bottleneck self-attention heads (0 = none)
     lr: float = 2e-3
@@ -94,9 +97,14 @@ class SignalScale:
     mask_head: bool = False          # NOCS net also predicts the object mask
     mask_input: bool = True          # grey out the crop's background (the mask is given)
     coord_input: bool = False        # add the crop's pixel coordinates to the input (CoordConv)
-    eval_every: int = 200            # validation error every this many steps (train.json curve)
+    eval_every: int = 500            # validation error every this many steps (train.json curve)
     eval_views: int = 64             # held-out views per evaluation (signal-noise table)
     eval_instance_views: int = 8     # views per unseen instance in the NOCS / depth evaluation
+
+
+# The signal networks' `release` recipe (1-2 CPU-hours each): the `small` network with 4x the
+# instances and crops and ~7x the steps (README: measured curve and its extrapolation).
+RELEASE_SIGNALS = SignalScale(instances=2048, train_crops=32768, steps=30_000, eval_every=2500)
 
 
 @dataclass(frozen=True)
@@ -125,6 +133,9 @@ SCALES: dict[str, Scale] = {
                             steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
     ),
     "small": Scale(name="small"),
+    # `small` everywhere but the signal networks (lfm3d.experiments.estimators), which get
+    # their release recipe: `ensure_nocs_net("release")`.
+    "release": Scale(name="release", signals=RELEASE_SIGNALS),
     "paper": Scale(
         name="paper",
         data=DataScale(image_size=640, train_instances=300, test_instances=27,
