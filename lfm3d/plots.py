@@ -255,3 +255,18 @@ def photo_matches_figure(image0: np.ndarray, image1: np.ndarray, result: dict, t
                 a.set_title(f"inverse depth used (normalized), view {c}", fontsize=8)
             a.set_xticks([]), a.set_yticks([])
     return fig
+
+
+def validation_curve_figure(curves: dict[str, list[dict]], ylabel: str, baseline: float | None = None,
+                            baseline_label: str = "baseline"):
+    """Validation error against training steps: `curves` = {label: [{"step", "val_cm"}, ...]}
+    (a network's train.json curve), `baseline` a dashed horizontal line."""
+    fig, ax = plt.subplots(figsize=(4.6, 3.2))
+    for label, curve in curves.items():
+        ax.plot([c["step"] for c in curve], [c["val_cm"] for c in curve], "o-", ms=3, label=label)
+    if baseline is not None:
+        ax.axhline(baseline, color="grey", ls="--", lw=1, label=baseline_label)
+    ax.set_xlabel("training steps"), ax.set_ylabel(ylabel)
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=7)
+    return fig
