@@ -154,18 +154,9 @@ def _match(args) -> int:
         _check_writable(args.out, "--out")
         if args.json:
             _check_writable(args.json, "--json", "out.json")
-        views = []
-        for i, path in enumerate((args.image0, args.image1)):
-            rgb = matching.read_image(path)
-            mask_path, box, K = getattr(args, f"mask{i}"), getattr(args, f"box{i}"), getattr(args, f"K{i}")
-            if mask_path and box:
-                raise ValueError(f"give --mask{i} or --box{i}, not both")
-            mask = (matching.read_mask(mask_path, rgb.shape, f"--mask{i}") if mask_path
-                    else matching.mask_from_box(rgb, box, name=f"--box{i}") if box else None)
-            K = None if K is None else matching.intrinsics(K, rgb.shape, f"--K{i}")
-            if args.resize:
-                rgb, mask, K = matching.resize_view(rgb, mask, K, args.resize)
-            views.append((rgb, mask, K))
+        views = [matching.load_view(path, getattr(args, f"mask{i}"), getattr(args, f"box{i}"), getattr(args, f"K{i}"),
+                                    args.resize, (f"--mask{i}", f"--box{i}", f"--K{i}"))
+                 for i, path in enumerate((args.image0, args.image1))]
     except ValueError as e:
         print(f"lfm3d match: {e}", file=sys.stderr)
         return 2

@@ -84,6 +84,19 @@ def intrinsics(values, shape: tuple[int, ...], name: str = "K") -> np.ndarray:
     return metrics.check_intrinsics(v.reshape(3, 3), name)
 
 
+def load_view(image: str | Path, mask: str | Path | None = None, box=None, K=None, resize: int | None = None,
+              names: tuple[str, str, str] = ("mask", "box", "K")) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(rgb, mask or None, K or None) of one photo: the object from a mask file or a box (GrabCut),
+    not both; K from 9 numbers or a focal length; optionally resized (`resize_view`). `names`
+    are the inputs' names in the errors (e.g. the CLI's "--mask0")."""
+    if mask and box:
+        raise ValueError(f"give {names[0]} or {names[1]}, not both")
+    rgb = read_image(image)
+    m = read_mask(mask, rgb.shape, names[0]) if mask else mask_from_box(rgb, box, name=names[1]) if box else None
+    K = None if K is None else intrinsics(K, rgb.shape, names[2])
+    return resize_view(rgb, m, K, resize) if resize else (rgb, m, K)
+
+
 def resize_view(rgb: np.ndarray, mask: np.ndarray | None, K: np.ndarray | None, longer_side: int
                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """The view scaled so that its longer side is `longer_side` pixels, the mask (nearest) and

@@ -1,6 +1,7 @@
 """The networks behind the 3D signal estimators (paper Sec. 4.2): a U-Net in the spirit of
 Imagen's, its losses (masked L1 for NOCS, the scale-and-shift-invariant loss of MiDaS for
-inverse depth) and a resumable training loop over crops (`signals.training_crops`).
+inverse depth) and a resumable training loop over crops (`signaldata.render_crops`, or
+`signals.training_crops` of views you have).
 `signals.NetworkSource` turns a trained net into a signal source.
 """
 from __future__ import annotations

@@ -345,13 +345,15 @@ def crop_error(source: "NetworkSource", crops: dict[str, np.ndarray], signal: st
     pred = crop_predictions(source, crops["rgb"], crops["mask"])
     if signal == "nocs":
         return float(nocs_errors_cm(pred, crops["target"], crops["mask"]).mean())
-    sq, n = 0.0, 0
-    for p, t, m in zip(pred, crops["target"], crops["mask"]):
-        if m.any():
-            depth = np.where(m, 1.0 / np.maximum(t[..., 0], 1e-9), 0.0)
-            e = depth_metrics(p[..., 0], depth, m)
-            sq, n = sq + e["rmse_cm"] ** 2 * int(m.sum()), n + int(m.sum())
-    return float(np.sqrt(sq / n)) if n else float("nan")
+    per_crop = [(depth_metrics(p[..., 0], np.where(m, 1.0 / np.maximum(t[..., 0], 1e-9), 0.0), m)["rmse_cm"],
+                 int(m.sum())) for p, t, m in zip(pred, crops["target"], crops["mask"]) if m.any()]
+    return pooled_rmse_cm(*zip(*per_crop)) if per_crop else float("nan")
+
+
+def pooled_rmse_cm(rmse_cm, pixels) -> float:
+    """The RMSE over all pixels of images whose own RMSEs (K,) over `pixels` (K,) are given."""
+    rmse, n = np.asarray(rmse_cm, float), np.asarray(pixels, float)
+    return float(np.sqrt(np.sum(rmse ** 2 * n) / n.sum()))
 
 
 

@@ -44,14 +44,9 @@ from lfm3d import matching, plots
 from lfm3d.experiments import photos
 from lfm3d.experiments.cache import REPO_ROOT
 
-
-def view(image, mask, box, K):
-    rgb = matching.read_image(REPO_ROOT / image)
-    m = matching.read_mask(REPO_ROOT / mask, rgb.shape) if mask else matching.mask_from_box(rgb, box) if box else None
-    return rgb, m, None if K is None else matching.intrinsics(K, rgb.shape)
-
-
-(rgb0, m0, k0), (rgb1, m1, k1) = view(image0, mask0, box0, K0), view(image1, mask1, box1, K1)
+# relative paths are taken from the repository root
+(rgb0, m0, k0), (rgb1, m1, k1) = (matching.load_view(REPO_ROOT / image, mask and REPO_ROOT / mask, box, K)
+                                  for image, mask, box, K in ((image0, mask0, box0, K0), (image1, mask1, box1, K1)))
 
 # %% [markdown]
 # ## The pretrained 2D matcher, then LFM-3D

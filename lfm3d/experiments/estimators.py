@@ -22,7 +22,7 @@ from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 from lfm3d.signaldata import EVAL_CROPS, CropSetConfig, load_crops, write_crops
 from lfm3d.signalnet import NetTrainConfig, UNet, UNetConfig, count_parameters, train_network
 from lfm3d.signals import (NOCS_EXTENT_CM, SIGNAL_DIMS, ConstantSource, NetworkSource, NoisyOracle, Oracle, crop_error,
-                           depth_metrics, nocs_errors_cm, oracle_map)
+                           depth_metrics, nocs_errors_cm, oracle_map, pooled_rmse_cm)
 
 from .cache import Artefact, seeded
 from .datasets import ensure_pairs
@@ -108,8 +108,9 @@ def ensure_network(scale: str | Scale, signal: str, categories: list[str], progr
         net = UNet(net_config(S, signal))
     cfg = train_config(S)
     ckpt, log = folder / "net.pt", folder / "train.json"
-    if ckpt.exists() and log.exists() and int(load_checkpoint(ckpt)["step"]) >= cfg.steps:
-        net.load_state_dict(load_checkpoint(ckpt)["model"])
+    state = load_checkpoint(ckpt) if ckpt.exists() and log.exists() else None
+    if state is not None and int(state["step"]) >= cfg.steps:
+        net.load_state_dict(state["model"])
         return NetworkSource(net, signal, S.signals.image_size)
     t0 = time.process_time()
     data = ensure_crops(S, signal, categories, "train", progress=progress)
@@ -285,8 +286,7 @@ def depth_rows(source, views: list[dict]) -> dict:
             acc[name].append({**depth_metrics(p[..., 0], depth, both), "n": int(both.sum())})
 
     def pooled(ms):
-        n = np.array([m["n"] for m in ms])
-        return {"rmse_cm": float(np.sqrt(np.sum(np.array([m["rmse_cm"] for m in ms]) ** 2 * n) / n.sum())),
+        return {"rmse_cm": pooled_rmse_cm([m["rmse_cm"] for m in ms], [m["n"] for m in ms]),
                 "absrel": float(np.mean([m["absrel"] for m in ms])), "delta1": float(np.mean([m["delta1"] for m in ms]))}
 
     net, base = pooled(acc["net"]), pooled(acc["const"])
