@@ -22,6 +22,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from . import baselines, features, geometry, groundtruth, metrics
+from .signals import memoized_source
 
 # features of one pair: (feats0, feats1, labels (gt0, gt1) or None); feats = {keypoints (N,2),
 # scores (N,), descriptors (N,C)}
@@ -46,16 +47,14 @@ def oracle_nocs(pair: dict, i: int) -> np.ndarray:
 
 def source_nocs(source: Callable) -> Callable:
     """`nocs_maps` from a signal source of `lfm3d.signals` (view dict {rgb, mask} -> (map (H,W,3),
-    valid (H,W))), e.g. `experiments.estimators.ensure_nocs_net(scale, "shoe")`: NaN where not valid. The maps
-    of the current pair are memoized (methods of one pair share them)."""
-    memo: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    valid (H,W))), e.g. `experiments.estimators.ensure_nocs_net(scale, "shoe")`: NaN where not
+    valid. The maps of the current pair are memoized (`signals.memoized_source`: methods of one
+    pair share them)."""
+    cached = memoized_source(source)
 
     def nocs_maps(pair: dict, i: int) -> np.ndarray:
-        rgb = pair[f"rgb{i}"]
-        if i not in memo or memo[i][0] is not rgb:
-            values, valid = source({"rgb": rgb, "mask": pair.get(f"mask{i}")})
-            memo[i] = (rgb, np.where(valid[..., None], values, np.nan).astype(np.float32))
-        return memo[i][1]
+        values, valid = cached({"rgb": pair[f"rgb{i}"], "mask": pair.get(f"mask{i}")})
+        return np.where(valid[..., None], values, np.nan).astype(np.float32)
 
     return nocs_maps
 
