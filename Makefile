@@ -11,7 +11,7 @@ export OMP_NUM_THREADS ?= 2
 # Headless OpenGL through EGL with Mesa's software rasterizer (llvmpipe).
 GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0
 
-.PHONY: setup test unit notebooks figures bench lab clean
+.PHONY: setup test unit notebooks figures train bench lab clean
 setup: $(VENV)/.installed
 
 # Headless OpenGL (EGL, Mesa llvmpipe) from Debian when run as root and missing; then the venv,
@@ -42,6 +42,10 @@ notebooks: setup
 
 figures: setup
 	$(PY) -m lfm3d.experiments.nbrun --scale $(SCALE)
+
+# The release models, from scratch (resumable), into models/ with their cards.
+train: setup
+	$(PY) -m lfm3d.experiments.release
 
 # JupyterLab is not a dependency of the package: installed into the venv on first use.
 lab: setup

@@ -115,15 +115,21 @@ def read_json(path: str | Path, required: tuple[str, ...] = ()) -> Any:
     return value
 
 
+def config_differences(saved: dict, current: dict, labels: tuple[str, str] = ("checkpoint", "now")) -> list[str]:
+    """Every field of two config dicts (dataclass dicts; tuples and lists compare equal) that
+    differs, as "field: saved (label) vs current (label)"; "<absent>" for a field only one has."""
+    norm = lambda d: json.loads(json.dumps(d, sort_keys=True, default=str))   # tuples -> lists
+    saved, current = norm(saved or {}), norm(current)
+    absent = "<absent>"
+    return [f"{k}: {saved.get(k, absent)} ({labels[0]}) vs {current.get(k, absent)} ({labels[1]})"
+            for k in sorted(set(saved) | set(current)) if saved.get(k, absent) != current.get(k, absent)]
+
+
 def check_same_config(path: str | Path, saved: dict, current: dict, what: str = "config") -> None:
     """Resuming the checkpoint `path` (written with `saved`) under `current` (dataclass dicts)
     must not silently mix two runs: any field that differs is a ValueError naming them all,
     checkpoint value vs current value."""
-    norm = lambda d: json.loads(json.dumps(d, sort_keys=True, default=str))   # tuples -> lists
-    saved, current = norm(saved or {}), norm(current)
-    absent = "<absent>"
-    diffs = [f"{k}: {saved.get(k, absent)} (checkpoint) vs {current.get(k, absent)} (now)"
-             for k in sorted(set(saved) | set(current)) if saved.get(k, absent) != current.get(k, absent)]
+    diffs = config_differences(saved, current)
     if diffs:
         raise ValueError(f"{path} was written with another {what}; {'; '.join(diffs)}: resume with the same "
                          f"{what}, or write to another folder")

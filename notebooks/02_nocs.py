@@ -23,11 +23,18 @@
 # the network), with 95% intervals from a bootstrap over instances, beside the trivial baseline
 # that predicts the mean training NOCS everywhere. The mask is the rendered one (the paper uses
 # an off-the-shelf instance segmenter).
+#
+# At scale `release` (what `make figures` runs) the network is the committed release model,
+# loaded, not trained: `models/nocs-shoe.safetensors` with its card `models/nocs-shoe.json` (recipe,
+# training data key, steps, wall time, machine, commit, sha256, validation curve); `make train`
+# retrains it, and so does this notebook with `retrain=True`.
 
 # %% tags=["parameters"]
 scale = "small"
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
+retrain = False          # scale `release`: train the network again (`make train`'s recipe) instead of
+                         # loading the committed one from models/
 category = "shoe"
 
 # %%
@@ -36,15 +43,13 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-import json
-
 from lfm3d import plots, report, signalnet, signals
 from lfm3d.experiments import datasets, estimators
 
-source = estimators.ensure_nocs_net(S, category)
-log = json.loads((estimators.network_artefact(S, "nocs", [category]).folder / "train.json").read_text())
+source = estimators.ensure_nocs_net(S, category, retrain=retrain)
+log = estimators.network_log(S, "nocs", [category], retrained=retrain)   # the card of a released model
 print("network:", source.net.cfg, f"{signalnet.count_parameters(source.net) / 1e6:.2f}M parameters")
-print("training:", {k: v for k, v in log.items() if k != "curve"})
+print("training:", {k: v for k, v in log.items() if k not in ("curve", "code", "recipe", "architecture")})
 
 # %% [markdown]
 # ## Validation curve (held-out training-range instances, inference-like crops)

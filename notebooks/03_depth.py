@@ -23,11 +23,18 @@
 # of the seen categories and on the unseen categories. Objects of 30 cm seen from 0.5–1.2 m
 # span a narrow depth range, so the constant already scores well on δ<1.25; RMSE relative to
 # the constant separates the sources better.
+#
+# At scale `release` (what `make figures` runs) the network is the committed release model,
+# loaded, not trained: `models/inverse-depth-seen.safetensors` with its card `models/inverse-depth-seen.json` (recipe,
+# training data key, steps, wall time, machine, commit, sha256, validation curve); `make train`
+# retrains it, and so does this notebook with `retrain=True`.
 
 # %% tags=["parameters"]
 scale = "small"
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
+retrain = False          # scale `release`: train the network again (`make train`'s recipe) instead of
+                         # loading the committed one from models/
 
 # %%
 from lfm3d.experiments.notebook import notebook_setup
@@ -35,16 +42,14 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-import json
-
 from lfm3d import plots, report, signalnet, signals
 from lfm3d.experiments import datasets, estimators
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 
-source = estimators.ensure_depth_net(S)
-log = json.loads((estimators.network_artefact(S, "inverse_depth", list(SEEN_CATEGORIES)).folder / "train.json").read_text())
+source = estimators.ensure_depth_net(S, retrain=retrain)
+log = estimators.network_log(S, "inverse_depth", list(SEEN_CATEGORIES), retrained=retrain)   # the card of a released model
 print("network:", source.net.cfg, f"{signalnet.count_parameters(source.net) / 1e6:.2f}M parameters")
-print("training:", {k: v for k, v in log.items() if k != "curve"})
+print("training:", {k: v for k, v in log.items() if k not in ("curve", "code", "recipe", "architecture")})
 fig = plots.validation_curve_figure({f"depth_net ({S.name})": log["curve"]}, "depth RMSE, validation (cm)")
 plots.save_figure(fig, out / f"03_depth_curve_{S.name}.png")
 print(" | ".join(f"{c['step']}: {c['val_cm']:.2f} cm" for c in log["curve"]))

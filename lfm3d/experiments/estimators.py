@@ -1,7 +1,9 @@
 """The 3D signal estimators of a scale preset: the class-specific NOCS network and the
 class-agnostic inverse-depth network (U-Nets of lfm3d.signalnet), trained once on single crops rendered for
 them (lfm3d.signaldata, instances of their own range, `SignalScale.instance_start` and up) and
-cached as `Artefact`s with their validation curve; the sources by name; their evaluation on every
+cached as `Artefact`s with their validation curve, or, where the scale says `released`, loaded
+from the committed release models (`experiments.models`, `release_network` writes them); the
+sources by name; their evaluation on every
 pair-set instance (all unseen by the networks): NOCS error in cm over pixels and at keypoints
 with a bootstrap over instances, depth RMSE after alignment against a constant.
 """
@@ -9,6 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 
@@ -24,7 +27,8 @@ from lfm3d.signalnet import NetTrainConfig, UNet, UNetConfig, count_parameters, 
 from lfm3d.signals import (NOCS_EXTENT_CM, SIGNAL_DIMS, ConstantSource, NetworkSource, NoisyOracle, Oracle, crop_error,
                            depth_metrics, nocs_errors_cm, oracle_map, pooled_rmse_cm)
 
-from .cache import Artefact, seeded
+from . import models
+from .cache import Artefact, run_dir, seeded, slug
 from .datasets import ensure_pairs
 from .scales import Scale, get_scale
 
@@ -85,34 +89,63 @@ def ensure_crops(scale: str | Scale, signal: str, categories: list[str], split: 
     return load_crops(write_crops(artefact.folder, crops_config(scale, signal, categories, split), shard, progress))
 
 
-def network_artefact(scale: str | Scale, signal: str, categories: list[str]) -> Artefact:
+def network_name(signal: str, categories: list[str]) -> str:
+    """"nocs-shoe", "inverse-depth-seen": the network's folder and released-model name."""
+    categories = network_categories(signal, categories)
+    return slug(f"{signal}-{'-'.join(categories) if signal == 'nocs' else 'seen'}")
+
+
+def training_artefact(scale: str | Scale, signal: str, categories: list[str]) -> Artefact:
     """The `signal` network trained on the crops of `categories` (depth: every seen category)."""
     S = get_scale(scale)
     categories = network_categories(signal, categories)
     params = {"signal": signal, "categories": categories, "net": asdict(net_config(S, signal)),
               "train": asdict(train_config(S)), "eval_every": S.signals.eval_every, "seed": S.seed}
-    name = f"{signal}-{'-'.join(categories) if signal == 'nocs' else 'seen'}"
     inputs = tuple(crops_artefact(S, signal, categories, split) for split in ("train", "val"))
-    return Artefact(S.name, "signals", name, params, inputs, NETWORK_CODE)
+    return Artefact(S.name, "signals", network_name(signal, categories), params, inputs, NETWORK_CODE)
 
 
-def ensure_network(scale: str | Scale, signal: str, categories: list[str], progress: bool = True) -> NetworkSource:
-    """Train (resuming a partial run) or reuse the `signal` network of `network_artefact`: its
-    folder holds net.pt (checkpoint), mean_target.npy (NOCS: the mean-NOCS baseline) and
-    train.json (CPU seconds of rendering and training, final loss, parameters, and the
-    validation curve: steps -> error on the held-out instances, NOCS cm / depth RMSE cm)."""
+def network_artefact(scale: str | Scale, signal: str, categories: list[str]) -> Artefact:
+    """What the network's consumers (matchers trained on its signal) key on: its
+    `training_artefact`, or, where the scale's networks are `released`, the committed model
+    (its card's sha256): a retrained release model retrains what was made from it."""
+    S = get_scale(scale)
+    if not S.signals.released:
+        return training_artefact(S, signal, categories)
+    name = network_name(signal, categories)
+    return Artefact(S.name, "models", name, {"sha256": models.read_card(name)["sha256"]})
+
+
+def architecture(scale: str | Scale, signal: str) -> dict:
+    """What a released network's card must match: the U-Net config and its input crop size."""
+    S = get_scale(scale)
+    return {**asdict(net_config(S, signal)), "image_size": S.signals.image_size}
+
+
+def ensure_network(scale: str | Scale, signal: str, categories: list[str], progress: bool = True,
+                   retrain: bool = False) -> NetworkSource:
+    """The `signal` network of the scale: where its networks are `released` (and not
+    `retrain`), the committed model (`models.load_model`: card, sha256 and architecture
+    checked); else trained (resuming a partial run) or reused in the folder of
+    `training_artefact`: net.pt (checkpoint), mean_target.npy (NOCS: the mean-NOCS baseline),
+    curve.json and train.json (CPU seconds of rendering and training, wall seconds, machine,
+    commit, final loss, parameters, and the validation curve: steps -> error on the held-out
+    instances, NOCS cm / depth RMSE cm)."""
     S = get_scale(scale)
     categories = network_categories(signal, categories)
-    folder = network_artefact(S, signal, categories).folder
     with seeded(S.seed):
         net = UNet(net_config(S, signal))
+    if S.signals.released and not retrain:
+        models.load_model(network_name(signal, categories), net, architecture(S, signal))
+        return NetworkSource(net, signal, S.signals.image_size)
+    folder = training_artefact(S, signal, categories).folder
     cfg = train_config(S)
     ckpt, log = folder / "net.pt", folder / "train.json"
     state = load_checkpoint(ckpt) if ckpt.exists() and log.exists() else None
     if state is not None and int(state["step"]) >= cfg.steps:
         net.load_state_dict(state["model"])
         return NetworkSource(net, signal, S.signals.image_size)
-    t0 = time.process_time()
+    t0, wall0 = time.process_time(), time.time()
     data = ensure_crops(S, signal, categories, "train", progress=progress)
     val = ensure_crops(S, signal, categories, "val", progress=progress)
     render_s = time.process_time() - t0
@@ -128,27 +161,82 @@ def ensure_network(scale: str | Scale, signal: str, categories: list[str], progr
                                                                    val, signal)})
         write_json(curve_path, {"curve": curve})
     write_json(log, {"render_cpu_s": render_s, "train_cpu_s": time.process_time() - t1, "crops": len(data["rgb"]),
+                     "wall_s": time.time() - wall0, "machine": models.machine(), "commit": models.repo_commit(),
                      "instances": int(len(np.unique(data["instance"]))), "final_loss": float(np.mean(losses[-20:])),
                      "steps": len(losses), "parameters": count_parameters(net), "curve": curve,
                      "metric": "NOCS mean L2 (cm)" if signal == "nocs" else "depth RMSE after alignment (cm)"})
     return NetworkSource(net, signal, S.signals.image_size)
 
 
-def ensure_nocs_net(scale: str | Scale, category: str = "shoe", progress: bool = True) -> NetworkSource:
+def ensure_nocs_net(scale: str | Scale, category: str = "shoe", progress: bool = True,
+                    retrain: bool = False) -> NetworkSource:
     """The class-specific NOCS regressor of `category` (trained on its training instances)."""
-    return ensure_network(scale, "nocs", [category], progress)
+    return ensure_network(scale, "nocs", [category], progress, retrain)
 
 
-def ensure_depth_net(scale: str | Scale, progress: bool = True) -> NetworkSource:
+def ensure_depth_net(scale: str | Scale, progress: bool = True, retrain: bool = False) -> NetworkSource:
     """The class-agnostic inverse-depth network (trained on every SEEN category)."""
-    return ensure_network(scale, "inverse_depth", list(SEEN_CATEGORIES), progress)
+    return ensure_network(scale, "inverse_depth", list(SEEN_CATEGORIES), progress, retrain)
+
+
+def network_log(scale: str | Scale, signal: str, categories: list[str], retrained: bool = False) -> dict:
+    """How the scale's network was made: the released model's card, or (not released, or
+    `retrained`) the train.json of its training folder; both hold "curve" (step -> val_cm),
+    "steps", "train_cpu_s", "wall_s", "machine", "commit"."""
+    S = get_scale(scale)
+    if S.signals.released and not retrained:
+        return models.read_card(network_name(signal, categories))
+    return read_json(training_artefact(S, signal, categories).folder / "train.json")
 
 
 def mean_nocs_baseline(scale: str | Scale, category: str = "shoe") -> ConstantSource:
     """The trivial NOCS baseline of a class's network: its training crops' mean NOCS everywhere."""
-    ensure_nocs_net(scale, category, progress=False)
-    folder = network_artefact(scale, "nocs", [category]).folder
+    S = get_scale(scale)
+    if S.signals.released:
+        return ConstantSource(tuple(models.read_card(network_name("nocs", [category]))["mean_target"]), "nocs")
+    ensure_nocs_net(S, category, progress=False)
+    folder = training_artefact(S, "nocs", [category]).folder
     return ConstantSource(tuple(float(v) for v in np.load(folder / "mean_target.npy")), "nocs")
+
+
+def release_network(scale: str | Scale, signal: str, categories: list[str], folder: Path | None = None,
+                    **facts) -> dict:
+    """Write the trained network of `folder` (default: the scale's `training_artefact`, trained
+    first if needed) to models/ with its card (`models.save_model`): fp16 when that moves the
+    validation error by < 0.01 cm (both errors in the card's "precision"). `facts` override
+    train.json's (e.g. wall_s, commit, machine of a run whose train.json predates them)."""
+    S = get_scale(scale)
+    categories = network_categories(signal, categories)
+    if folder is None:
+        ensure_network(S, signal, categories, retrain=True)
+        folder = training_artefact(S, signal, categories).folder
+    folder = Path(folder)
+    made = read_json(folder / "artefact.json", required=("params", "from", "code"))
+    log = {**read_json(folder / "train.json", required=("curve", "steps", "train_cpu_s")), **facts}
+    with seeded(S.seed):
+        net = UNet(net_config(S, signal))
+    net.load_state_dict(load_checkpoint(folder / "net.pt", required=("model",))["model"])
+    val_name = crops_artefact(S, signal, categories, "val").name        # the crops it validated on
+    val = load_crops(run_dir(S.name, "crops", f"{slug(val_name)}-{made['from']['crops/' + val_name]}"))
+    errors = {}
+    for dtype in ("float32", "float16"):
+        copy = UNet(net_config(S, signal))
+        copy.load_state_dict({k: v.half().float() if dtype == "float16" and v.is_floating_point() else v
+                              for k, v in net.state_dict().items()})
+        errors[dtype] = crop_error(NetworkSource(copy, signal, S.signals.image_size), val, signal)
+    half = abs(errors["float16"] - errors["float32"]) < 0.01
+    extra = {"mean_target": [float(v) for v in np.load(folder / "mean_target.npy")]} if signal == "nocs" else {}
+    card = {"kind": f"{signal} network", "architecture": architecture(S, signal),
+            "recipe": {"scale": S.name, "seed": S.seed, **made["params"]},
+            "data": {"network_key": folder.name.rsplit("-", 1)[-1], **made["from"],
+                     "crops": log.get("crops"), "instances": log.get("instances")},
+            "code": made["code"], "steps": log["steps"], "train_cpu_s": log["train_cpu_s"],
+            "render_cpu_s": log.get("render_cpu_s"), "wall_s": log.get("wall_s"), "machine": log.get("machine"),
+            "commit": log.get("commit"), "curve": log["curve"], "metric": log.get("metric"),
+            "parameters": count_parameters(net), "precision": {f"val_cm_{k}": v for k, v in errors.items()},
+            "reproduce": f"make train  (python -m lfm3d.experiments.release --only {network_name(signal, categories)})",
+            **extra}
+    return models.save_model(network_name(signal, categories), net, card, half)
 
 
 def source_artefact(spec: str, scale: str | Scale, category: str = "shoe") -> Artefact | None:

@@ -1,0 +1,79 @@
+"""Release models: the committed cards and weights, and the write / load / check path on a
+network trained here at smoke scale."""
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from lfm3d.experiments import estimators, models, release
+from lfm3d.experiments.scales import get_scale
+from lfm3d.io import CorruptFileError
+from lfm3d.signalnet import UNet
+from lfm3d.signals import Oracle
+
+
+def released_smoke():
+    """The smoke preset with released signal networks."""
+    S = get_scale("smoke")
+    return dataclasses.replace(S, signals=dataclasses.replace(S.signals, released=True))
+
+
+@pytest.mark.parametrize("name", sorted(release.NETWORKS))
+def test_every_committed_card_matches_its_weights_and_architecture(name):
+    if not models.released(name):
+        pytest.skip(f"{name} is not released (models/ has no card)")
+    card = models.read_card(name)                      # every field present, sha256 of the file
+    assert card["sha256"] == models.sha256_file(models.weights_path(name))
+    signal, cats = release.NETWORKS[name]
+    assert card["architecture"] == json.loads(json.dumps(estimators.architecture("release", signal)))
+    net = UNet(estimators.net_config("release", signal))
+    models.load_model(name, net, estimators.architecture("release", signal))
+    assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"]
+    assert card["commit"] and card["machine"] and card["wall_s"] > 0
+    assert models.weights_path(name).stat().st_size == card["bytes"]
+
+
+def test_all_released_weights_stay_under_60_mb():
+    total = sum(p.stat().st_size for p in models.models_dir().glob("*.safetensors"))
+    assert total <= 60e6
+
+
+def test_a_released_network_loads_predicts_as_trained_and_fails_clearly_when_damaged(monkeypatch, tmp_path):
+    monkeypatch.setenv("LFM3D_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
+    S, R = get_scale("smoke"), released_smoke()
+    with pytest.raises(FileNotFoundError, match="make train"):
+        estimators.ensure_nocs_net(R, progress=False)
+    trained = estimators.ensure_nocs_net(S, progress=False)
+    card = estimators.release_network(S, "nocs", ["shoe"])
+    assert set(models.CARD_KEYS) <= set(card) and card["steps"] == S.signals.steps
+    assert card["precision"]["val_cm_float32"] == pytest.approx(card["curve"][-1]["val_cm"], abs=1e-6)
+
+    loaded = estimators.ensure_nocs_net(R, progress=False)
+    for k, v in trained.net.state_dict().items():       # fp16 or fp32: the trained weights
+        tol = 1e-3 * max(1.0, float(v.abs().max())) if card["dtype"] == "float16" else 0
+        assert torch.allclose(loaded.net.state_dict()[k].float(), v.float(), atol=tol), k
+    assert estimators.network_artefact(R, "nocs", ["shoe"]).params == {"sha256": card["sha256"]}
+    assert estimators.network_log(R, "nocs", ["shoe"])["curve"] == card["curve"]
+    assert estimators.mean_nocs_baseline(R).value == pytest.approx(tuple(card["mean_target"]))
+    rgb = np.full((32, 32, 3), 120, np.uint8)
+    mask = np.zeros((32, 32), bool)
+    mask[8:24, 8:24] = True
+    assert np.isfinite(loaded({"rgb": rgb, "mask": mask})[0]).all()
+
+    other = dataclasses.replace(R, signals=dataclasses.replace(R.signals, nocs_width=8))
+    with pytest.raises(models.ModelMismatchError, match=r"width: 4 \(card\) vs 8 \(code\)"):
+        estimators.ensure_nocs_net(other, progress=False)
+    weights = models.weights_path("nocs-shoe")
+    weights.write_bytes(weights.read_bytes()[:-8] + b"\0" * 8)
+    with pytest.raises(CorruptFileError, match="sha256.*damaged or replaced"):
+        estimators.ensure_nocs_net(R, progress=False)
+    weights.unlink()
+    with pytest.raises(CorruptFileError, match="missing"):
+        estimators.ensure_nocs_net(R, progress=False)
+
+
+def test_oracles_need_no_released_model():
+    assert isinstance(estimators.make_source("oracle_nocs", released_smoke()), Oracle)
