@@ -8,7 +8,7 @@ trained matcher plugs in. `nocs_filter=d` filters a method's matches by NOCS dis
 (appendix Table 2). NOCS comes from `nocs_maps(pair, i) -> (H,W,3)`; by default the rendered
 NOCS of the pair (an oracle, until a NOCS network is used).
 
-Per-pair records: method, pair index, name, category, angle, rot_err, t_err (degrees, 180 for
+Per-pair records: method, pair index, name, category, instance ("category/id", "" for a real pair), angle, rot_err, t_err (degrees, 180 for
 failures), n_matches, seconds (matching + pose, not features), and where ground truth exists
 (rendered depth) the match counts predicted / correct / gt with precision and recall
 (`metrics.precision_recall`: NaN where undefined).
@@ -85,6 +85,16 @@ def _match(method: Method, pair: dict, f0: dict, f1: dict) -> tuple[np.ndarray, 
     raise ValueError(f"{method.name}: unknown matcher {method.matcher!r}")
 
 
+def ground_truth_matches(labels) -> tuple[np.ndarray, np.ndarray]:
+    """Matcher "ground_truth": every ground-truth match of the features (gt0 >= 0), score 1:
+    (matches0 (N0,), scores0 (N0,)), the upper bound of any matcher on these keypoints."""
+    if labels is None:
+        raise ValueError("the ground-truth matcher needs the features' labels (a rendered pair)")
+    gt0 = np.asarray(labels[0])
+    matches0 = np.where(gt0 >= 0, gt0, -1)
+    return matches0, (matches0 >= 0).astype(np.float32)
+
+
 def _nocs_at(pair: dict, i: int, kp: np.ndarray, nocs_maps: Callable) -> np.ndarray:
     values, _ = features.sample_map(nocs_maps(pair, i), kp, pair.get(f"mask{i}"))
     return values
@@ -99,6 +109,7 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
     keep_matches: also store matches0, scores0 and gt0 (for `statistics.pr_counts`)."""
     T_gt = geometry.relative_pose(pair["cam_from_world0"], pair["cam_from_world1"])
     rec = {"method": method.name, "name": str(pair.get("name", "")), "category": str(pair.get("category", "")),
+           "instance": f"{pair['category']}/{int(pair['instance'])}" if "instance" in pair else "",
            "angle": float(pair.get("angle", geometry.optical_axis_angle(pair["cam_from_world0"],
                                                                         pair["cam_from_world1"]))),
            "n_matches": np.nan, "predicted": np.nan, "correct": np.nan, "gt": np.nan,
@@ -118,6 +129,8 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
         R, t = (T[:3, :3], T[:3, 3]) if T is not None else (None, None)
     else:
         f0, f1 = feats
+        if matches is None and method.matcher == "ground_truth":
+            matches = ground_truth_matches(labels)
         matches0, scores0 = matches if matches is not None else _match(method, pair, f0, f1)
         if method.nocs_filter is not None:
             matches0, scores0 = baselines.nocs_filter(
@@ -186,6 +199,8 @@ def evaluate_pairs(pairs: Iterable[dict], methods: Iterable[Method], max_keypoin
                 if method.extractor not in feats:
                     feats[method.extractor] = features_of(k, pair, method.extractor)
                 f0, f1, labels = feats[method.extractor]
+            if method.matcher == "ground_truth" and labels is None:
+                continue                                  # a real pair: no ground-truth matches
             key = (method.extractor, method.matcher)
             if method.matcher in ("mnn", "ratio", "lightglue") and key not in matched:
                 start = time.perf_counter()

@@ -167,12 +167,23 @@ def pose_auc(errors: np.ndarray, threshold_deg: float) -> float:
     return 100.0 * float(np.trapezoid(r, x=e) / threshold_deg)
 
 
-def bootstrap_indices(n: int, n_boot: int = 1000, seed: int | np.random.Generator = 0) -> np.ndarray:
+def bootstrap_indices(n: int, n_boot: int = 1000, seed: int | np.random.Generator = 0,
+                      clusters: np.ndarray | None = None) -> np.ndarray | list[np.ndarray]:
     """(n_boot, n) row indices of the percentile bootstrap's resamples of n pairs, fixed by
-    `seed` (or drawn from a Generator, which advances) so that tables are reproducible. The one
-    resampler of the project."""
+    `seed` (or drawn from a Generator, which advances) so that tables are reproducible. With
+    `clusters (n,)` (a label per pair, e.g. its object instance) the cluster bootstrap: a
+    resample draws as many clusters as there are, with replacement, and takes every pair of
+    each: a list of n_boot index arrays (their lengths vary). The one resampler of the project."""
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
-    return rng.integers(0, n, size=(n_boot, n))
+    if clusters is None:
+        return rng.integers(0, n, size=(n_boot, n))
+    labels = np.asarray(clusters)
+    if len(labels) != n:
+        raise ValueError(f"clusters: {len(labels)} labels for {n} pairs")
+    _, inverse = np.unique(labels, return_inverse=True)
+    members = [np.flatnonzero(inverse == c) for c in range(inverse.max() + 1 if n else 0)]
+    draws = rng.integers(0, len(members), size=(n_boot, len(members)))
+    return [np.concatenate([members[c] for c in d]) if len(d) else np.zeros(0, int) for d in draws]
 
 
 def percentile_interval(stats: np.ndarray, level: float = 0.95) -> tuple[float, float]:
@@ -202,27 +213,30 @@ def cluster_bootstrap_mean(sums: np.ndarray, counts: np.ndarray, n_boot: int = 1
 
 
 def bootstrap_ci(values: np.ndarray, statistic: Callable[[np.ndarray], float], n_boot: int = 1000,
-                 seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
-    """(statistic(values), low, high): percentile bootstrap over pairs (rows of `values`)."""
+                 seed: int = 0, level: float = 0.95, clusters: np.ndarray | None = None) -> tuple[float, float, float]:
+    """(statistic(values), low, high): percentile bootstrap over pairs (rows of `values`), or
+    over their `clusters` (`bootstrap_indices`)."""
     values = np.asarray(values)
     est = statistic(values)
     if len(values) == 0:
         return est, float("nan"), float("nan")
-    stats = [statistic(values[i]) for i in bootstrap_indices(len(values), n_boot, seed)]
+    stats = [statistic(values[i]) for i in bootstrap_indices(len(values), n_boot, seed, clusters)]
     return (float(est), *percentile_interval(stats, level))
 
 
 def paired_bootstrap_diff(values_a: np.ndarray, values_b: np.ndarray, statistic: Callable[[np.ndarray], float],
-                          n_boot: int = 1000, seed: int = 0, level: float = 0.95) -> tuple[float, float, float]:
-    """statistic(a) - statistic(b) with a 95% interval from resampling the SAME pairs for both
-    methods (paired bootstrap): the interval excludes 0 when the difference is resolved."""
+                          n_boot: int = 1000, seed: int = 0, level: float = 0.95,
+                          clusters: np.ndarray | None = None) -> tuple[float, float, float]:
+    """statistic(a) - statistic(b) with a 95% interval from resampling the SAME pairs (or the
+    same `clusters` of pairs, `bootstrap_indices`) for both methods (paired bootstrap): the
+    interval excludes 0 when the difference is resolved."""
     a, b = np.asarray(values_a), np.asarray(values_b)
     if a.shape != b.shape:
         raise ValueError(f"paired bootstrap needs the same pairs: {a.shape} vs {b.shape}")
     est = statistic(a) - statistic(b)
     if len(a) == 0:
         return est, float("nan"), float("nan")
-    diffs = [statistic(a[i]) - statistic(b[i]) for i in bootstrap_indices(len(a), n_boot, seed)]
+    diffs = [statistic(a[i]) - statistic(b[i]) for i in bootstrap_indices(len(a), n_boot, seed, clusters)]
     return (float(est), *percentile_interval(diffs, level))
 
 
@@ -244,18 +258,21 @@ def pose_auc_rows(errors: np.ndarray, threshold_deg: float) -> np.ndarray:
     return 100.0 * area / threshold_deg
 
 
-def pose_summary(errors: np.ndarray, n_boot: int = 1000, seed: int = 0, level: float = 0.95
-                 ) -> dict[str, tuple[float, float, float]]:
+def pose_summary(errors: np.ndarray, n_boot: int = 1000, seed: int = 0, level: float = 0.95,
+                 clusters: np.ndarray | None = None) -> dict[str, tuple[float, float, float]]:
     """Acc@5/10/15 and AUC@5/10/20 of per-pair errors (degrees), each (value, low, high), with
-    the percentile bootstrap of `bootstrap_ci` (same resampled pairs, vectorized). A non-finite
-    error (NaN, inf) is a pose failure and counts as 180 deg (`failures_as_180`)."""
+    the percentile bootstrap of `bootstrap_ci` (same resampled pairs, vectorized; over the
+    pairs' `clusters` when given). A non-finite error (NaN, inf) is a pose failure and counts
+    as 180 deg (`failures_as_180`)."""
     errors = failures_as_180(errors)
     stats = {f"Acc@{t:g}": (lambda e, t=t: 100.0 * np.mean(e < t, axis=-1)) for t in ACC_THRESHOLDS}
     stats.update({f"AUC@{t:g}": (lambda e, t=t: pose_auc_rows(np.atleast_2d(e), t)) for t in AUC_THRESHOLDS})
     if len(errors) == 0:
         return {k: (float("nan"),) * 3 for k in stats}
-    resampled = errors[bootstrap_indices(len(errors), n_boot, seed)]
-    return {name: (float(np.ravel(fn(errors[None]))[0]), *percentile_interval(fn(resampled), level))
+    idx = bootstrap_indices(len(errors), n_boot, seed, clusters)
+    boot = ({name: fn(errors[idx]) for name, fn in stats.items()} if clusters is None else
+            {name: np.array([np.ravel(fn(errors[i][None]))[0] for i in idx]) for name, fn in stats.items()})
+    return {name: (float(np.ravel(fn(errors[None]))[0]), *percentile_interval(boot[name], level))
             for name, fn in stats.items()}
 
 

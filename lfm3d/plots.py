@@ -216,6 +216,26 @@ def noise_curve_figure(rows: list[dict], columns: tuple[str, ...] = ("Acc@10", "
     return fig
 
 
+def angle_band_figure(rows: list[dict], column: str = "Acc@15"):
+    """`column` against the angle between the views: one line per method over the band centres
+    (`statistics.band_rows`), 95% intervals as error bars, pairs per band on the top axis."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    for i, name in enumerate(methods):
+        rs = [r for r in rows if r["method"] == name]
+        x = np.array([(r["lo_deg"] + r["hi_deg"]) / 2 for r in rs]) + (i - (len(methods) - 1) / 2) * 1.5
+        y = np.array([r[column] for r in rs])
+        err = np.array([[r[column] - r[f"{column}_lo"], r[f"{column}_hi"] - r[column]] for r in rs]).T
+        ax.errorbar(x, y, yerr=np.nan_to_num(err), fmt="o-", ms=4, capsize=2, label=name)
+    first = [r for r in rows if r["method"] == methods[0]]
+    ax.set_xticks([(r["lo_deg"] + r["hi_deg"]) / 2 for r in first],
+                  [f"{r['band']}\n{r['pairs']} pairs" for r in first], fontsize=7)
+    ax.set_xlabel("angle between the views"), ax.set_ylabel(f"{column} (%)"), ax.set_ylim(-3, 103)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
 def photo_matches_figure(image0: np.ndarray, image1: np.ndarray, result: dict, title: str = "",
                          max_lines: int = 300):
     """Matches of `matching.match_images` on two photos, coloured by confidence (viridis, a

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import atomic_write_bytes, write_json
-from .statistics import ACC_COLUMNS, AUC_COLUMNS, FIG4_STATS, paired_differences, summarize
+from .statistics import ACC_COLUMNS, AUC_COLUMNS, FIG4_STATS, clusters_of, paired_differences, summarize
 
 KEY = ("table", "row", "split", "metric", "scale", "seed")
 
@@ -140,12 +140,14 @@ def write_results(splits: dict[str, list[dict]], out_dir: str | Path, stem: str,
         angles = [r["angle"] for r in records]
         md.append(f"## {split}\n")
         if angles:
-            md.append(f"{len(set(r['pair'] for r in records))} pairs, optical-axis angle "
-                      f"{min(angles):.0f}–{max(angles):.0f}°. Rotation errors; 95% bootstrap intervals over pairs.\n")
+            instances = len(set(clusters_of(records)))
+            md.append(f"{len(set(r['pair'] for r in records))} pairs of {instances} clusters (object instances; a "
+                      f"real pair is its own), optical-axis angle {min(angles):.0f}–{max(angles):.0f}°. Rotation "
+                      "errors; 95% bootstrap intervals over those clusters.\n")
         md.append(summary_table(rows))
         diffs = paired_differences(records, reference, "Acc@10", n_boot, seed) if reference else []
         if diffs:
-            md.append(f"\nAcc@10 minus that of {reference} on the same pairs (paired bootstrap):\n")
+            md.append(f"\nAcc@10 minus that of {reference} on the same pairs (paired bootstrap over instances):\n")
             md.append("| method | difference | 95% interval |\n| --- | --- | --- |")
             md.extend(f"| {d['method']} | {d['difference']:+.1f} | [{d['lo']:+.1f}, {d['hi']:+.1f}] |" for d in diffs)
             md.append("")

@@ -1,5 +1,6 @@
 """Per-pair records (`lfm3d.evaluation`) -> table rows: Acc@N / AUC with bootstrap intervals
-over pairs, pooled match precision / recall, paired differences between two methods on the
+over object instances (the cluster bootstrap: a pair's errors are not independent of its
+instance's other pairs; `clusters_of`), pooled match precision / recall, paired differences between two methods on the
 same pairs, and the precision / recall curves of Fig. 4 with its two statistics.
 
 Precision with nothing predicted is undefined: NaN (the convention of `lfm3d.metrics`), in a
@@ -22,16 +23,23 @@ def _pooled(rows: np.ndarray) -> tuple[float, float]:
     return metrics.pooled_precision_recall(dict(zip(("predicted", "correct", "gt"), rows.sum(0))))
 
 
+def clusters_of(records: list[dict]) -> np.ndarray:
+    """The bootstrap cluster of each record: its object instance ("category/instance") for a
+    rendered pair, else the pair itself (a real photograph pair has no instance)."""
+    return np.array([r.get("instance") or f"pair {r.get('pair', r.get('name', i))}" for i, r in enumerate(records)])
+
+
 def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[dict]:
     """One row per method (in order of appearance): pairs, Acc@5/10/15 and AUC@5/10/20 of the
-    rotation error with 95% bootstrap intervals (`<col>_lo`, `<col>_hi`), median rotation error,
+    rotation error with 95% cluster-bootstrap intervals (`<col>_lo`, `<col>_hi`), median rotation error,
     mean matches, pooled match precision / recall with intervals (rendered pairs)."""
     rows = []
     for name in dict.fromkeys(r["method"] for r in records):
         rs = [r for r in records if r["method"] == name]
         err = np.array([r["rot_err"] for r in rs])
-        row = {"method": name, "pairs": len(rs)}
-        for col, (v, lo, hi) in metrics.pose_summary(err, n_boot, seed).items():
+        clusters = clusters_of(rs)
+        row = {"method": name, "pairs": len(rs), "instances": len(np.unique(clusters))}
+        for col, (v, lo, hi) in metrics.pose_summary(err, n_boot, seed, clusters=clusters).items():
             row[col], row[f"{col}_lo"], row[f"{col}_hi"] = v, lo, hi
         row["median_rot_err"] = float(np.median(err))
         n = np.array([r["n_matches"] for r in rs], float)
@@ -39,7 +47,7 @@ def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[di
         counts = np.array([[r["predicted"], r["correct"], r["gt"]] for r in rs], float)
         for col, stat in (("precision", lambda c: _pooled(c)[0]), ("recall", lambda c: _pooled(c)[1])):
             if np.isfinite(counts).all() and len(counts):
-                v, lo, hi = metrics.bootstrap_ci(counts, stat, n_boot, seed)
+                v, lo, hi = metrics.bootstrap_ci(counts, stat, n_boot, seed, clusters=clusters)
                 row[col], row[f"{col}_lo"], row[f"{col}_hi"] = 100 * v, 100 * lo, 100 * hi
             else:
                 row[col] = row[f"{col}_lo"] = row[f"{col}_hi"] = float("nan")
@@ -47,14 +55,36 @@ def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[di
     return rows
 
 
+def band_rows(records: list[dict], bands: tuple[tuple[float, float], ...], column: str = "Acc@15",
+              n_boot: int = 1000, seed: int = 0) -> list[dict]:
+    """`column` of each method within each band of the angle between the views (lo <= angle <
+    hi, the last band closed), with its 95% cluster-bootstrap interval: rows {method, band,
+    lo_deg, hi_deg, pairs, instances, <column>, <column>_lo, <column>_hi}; bands without pairs
+    are left out."""
+    out = []
+    for name in dict.fromkeys(r["method"] for r in records):
+        for k, (lo, hi) in enumerate(bands):
+            last = k == len(bands) - 1
+            rs = [r for r in records if r["method"] == name and lo <= r["angle"] and (r["angle"] < hi or
+                                                                                      (last and r["angle"] <= hi))]
+            if not rs:
+                continue
+            clusters = clusters_of(rs)
+            v, v_lo, v_hi = metrics.pose_summary(np.array([r["rot_err"] for r in rs]), n_boot, seed,
+                                                 clusters=clusters)[column]
+            out.append({"method": name, "band": f"{lo:.0f}–{hi:.0f}°", "lo_deg": lo, "hi_deg": hi, "pairs": len(rs),
+                        "instances": len(np.unique(clusters)), column: v, f"{column}_lo": v_lo, f"{column}_hi": v_hi})
+    return out
+
+
 def paired_differences(records: list[dict], reference: str, column: str = "Acc@10", n_boot: int = 1000,
                        seed: int = 0) -> list[dict]:
     """For each method other than `reference`: its `column` minus the reference's, on the same
-    pairs, with a 95% paired-bootstrap interval."""
+    pairs, with a 95% paired cluster-bootstrap interval (the same instances for both)."""
     thresholds = {f"Acc@{t:g}": (metrics.accuracy_at, t) for t in metrics.ACC_THRESHOLDS}
     thresholds.update({f"AUC@{t:g}": (metrics.pose_auc, t) for t in metrics.AUC_THRESHOLDS})
     fn, t = thresholds[column]
-    by = {}
+    by, cluster = {}, dict(zip((r["pair"] for r in records), clusters_of(records)))
     for r in records:
         by.setdefault(r["method"], {})[r["pair"]] = r["rot_err"]
     if reference not in by:
@@ -66,8 +96,10 @@ def paired_differences(records: list[dict], reference: str, column: str = "Acc@1
         common = sorted(set(errs) & set(by[reference]))
         a = np.array([errs[p] for p in common])
         b = np.array([by[reference][p] for p in common])
-        d, lo, hi = metrics.paired_bootstrap_diff(a, b, lambda e: fn(e, t), n_boot, seed)
+        clusters = np.array([cluster[p] for p in common])
+        d, lo, hi = metrics.paired_bootstrap_diff(a, b, lambda e: fn(e, t), n_boot, seed, clusters=clusters)
         out.append({"method": name, "reference": reference, "metric": column, "pairs": len(common),
+                    "instances": len(np.unique(clusters)),
                     "difference": d, "lo": lo, "hi": hi})
     return out
 
@@ -137,7 +169,7 @@ def fig4_statistics(precision: np.ndarray, recall: np.ndarray, ref_precision: np
 def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: int = 0,
                thresholds: np.ndarray | None = None) -> dict:
     """Pooled PR curves per method (records from `evaluation.evaluate_pairs(..., keep_matches=True)`) and the Fig. 4
-    statistics of each against `reference`, with 95% bootstrap intervals over pairs (the same
+    statistics of each against `reference`, with 95% bootstrap intervals over instances (the same
     resampled pairs for a method and the reference). Returns {"curves": {method: {thresholds,
     precision, recall}}, "rows": [{method, <stat>, <stat>_lo, <stat>_hi, ...}]}."""
     t = np.linspace(0.0, 1.0, 101) if thresholds is None else np.asarray(thresholds, float)
@@ -148,6 +180,7 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
     counts = {n: pr_counts(rs, t) for n, rs in by_method.items()}
     curves = {n: pr_curve(rs, t) for n, rs in by_method.items()}
     ref = counts[reference]
+    cluster = dict(zip((r["pair"] for r in records), clusters_of(records)))
     rng = np.random.default_rng(seed)             # one stream: each method its own resamples
     rows = []
     for n in names:
@@ -158,7 +191,7 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
         row = {"method": n, "pairs": len(common)}
         point = fig4_statistics(*_curve(c, ia), *_curve(ref, ib))
         boots = [fig4_statistics(*_curve(c, ia[k]), *_curve(ref, ib[k]))
-                 for k in metrics.bootstrap_indices(len(common), n_boot, rng)]
+                 for k in metrics.bootstrap_indices(len(common), n_boot, rng, np.array([cluster[p] for p in common]))]
         for stat, v in point.items():
             lo, hi = metrics.percentile_interval([b[stat] for b in boots])
             row[stat], row[f"{stat}_lo"], row[f"{stat}_hi"] = v, lo, hi

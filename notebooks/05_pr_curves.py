@@ -17,7 +17,7 @@
 # pretrained 2D matcher, the 2D finetuned one, + 3D without positional encoding, and LFM-3D;
 # on shoes also the LFM-3D trained and tested with the rendered NOCS (the upper bound).
 # The paper's two numbers (recall gain over the finetuned 2D model; precision at the finetuned
-# model's maximum recall) with 95% bootstrap intervals over pairs.
+# model's maximum recall) with 95% bootstrap intervals over object instances.
 
 # %% tags=["parameters"]
 scale = "small"

@@ -19,7 +19,10 @@
 # SuperPoint) with mutual nearest neighbours and Lowe's ratio test, pretrained LightGlue
 # (standing in for SG-MegaDepth), and NOCS + sparse / dense PnP with the rendered NOCS (an
 # oracle upper bound) and, for shoes as in the paper, with the trained NOCS network of 02.
-# Pose AUC@5/10/20 (SuperGlue's convention) and 95% bootstrap intervals sit beside. Then the
+# Pose AUC@5/10/20 (SuperGlue's convention) and 95% intervals from a bootstrap over object
+# instances (the cluster bootstrap; a real pair is its own cluster) sit beside. An upper-bound
+# row, ALIKED with *all* its ground-truth matches, says whether this regime (image size,
+# keypoints) can resolve a pose at all. Then the
 # learned rows (pretrained 2D matcher, 2D finetuned, LFM-3D), LFM-3D minus the finetuned 2D
 # matcher on the same pairs, Table 2 (NOCS filtering), Table 3 (per unseen class) and the
 # learned generic models on the temple photographs.
@@ -35,7 +38,7 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
-from lfm3d import report
+from lfm3d import plots, report
 from lfm3d.experiments import paper, rows, tables
 
 summaries = tables.first_results_table(S, out, seed=seed, network_nocs=True)
@@ -104,3 +107,19 @@ print(report.records_table(records, paper.ACC, tuple(learned["table3"]), paper.T
 # %%
 report.update_results(out / "results.json", report.summary_records(learned["temple"], "temple", S.name, seed))
 print((out / "table1_temple_learned.md").read_text())
+
+# %% [markdown]
+# ## Acc@15 by the angle between the views (beyond the paper)
+#
+# Shoe pairs of the test instances at 0–180° (5% co-visible pixels suffice): where 2D matching
+# breaks, and how far the 3D signal (estimated or rendered NOCS) carries LFM-3D beyond it.
+
+# %%
+band_rows = tables.angle_band_experiment(S, seed=seed)
+plots.save_figure(plots.angle_band_figure(band_rows), out / "angle_bands.png")
+table = tables.angle_band_markdown(band_rows, S)
+(out / "angle_bands.md").write_text(table)
+print(table)
+report.update_results(out / "results.json", [
+    report.Record("angle_bands", r["method"], r["band"], "acc@15", r["Acc@15"], report.finite_or_none(r["Acc@15_lo"]),
+                  report.finite_or_none(r["Acc@15_hi"]), S.name, seed) for r in band_rows])

@@ -3,6 +3,7 @@ import pytest
 
 from lfm3d import evaluation, geometry, metrics, report, statistics
 from lfm3d.experiments import rows
+from lfm3d.experiments.rows import GT_MATCHES
 
 
 def test_precision_of_planted_outliers():
@@ -119,6 +120,11 @@ def test_evaluate_pipeline_on_planted_matches(tmp_path):
     assert good["rot_err"] < 0.05 and good["precision"] == 1.0 and good["recall"] == 1.0
     assert bad["rot_err"] == 180.0 and bad["n_matches"] == 0 and bad["recall"] == 0.0
     assert np.isnan(bad["precision"])            # nothing predicted: precision undefined
+    truth = evaluation.evaluate_pair(pair, GT_MATCHES, feats, labels)   # the labels as matches
+    assert truth["rot_err"] < 0.05 and truth["precision"] == 1.0 and truth["recall"] == 1.0
+    assert truth["n_matches"] == len(perm)
+    with pytest.raises(ValueError, match="needs the features' labels"):
+        evaluation.evaluate_pair(pair, GT_MATCHES, feats, None)
 
     records = []
     for k, err in enumerate([1.0, 3.0, 10.0, 180.0]):
@@ -247,3 +253,35 @@ def test_cluster_bootstrap_pools_pixels_of_resampled_instances():
     assert abs((stats == 0.1).mean() - 0.5) < 0.03
     one = metrics.cluster_bootstrap_mean(np.array([[2.0]]), np.array([4]))
     assert one[0][0] == one[1][0] == one[2][0] == 0.5           # one instance: no spread
+
+
+def test_cluster_bootstrap_of_pairs_resamples_whole_instances():
+    # 4 instances of 16 pairs, each instance all successes or all failures: a pair-level
+    # bootstrap believes in 64 independent pairs; the cluster bootstrap sees 4 instances, and
+    # with equal cluster sizes it is exactly the bootstrap of the 4 instance means (same draws).
+    clusters = np.repeat(["shoe/0", "shoe/1", "shoe/2", "shoe/3"], 16)
+    errors = np.repeat([1.0, 1.0, 90.0, 1.0], 16)
+    for idx in metrics.bootstrap_indices(64, 50, 0, clusters):
+        taken = np.bincount(idx, minlength=64).reshape(4, 16)
+        assert (taken == taken[:, :1]).all()                  # every pair of a drawn instance, as often
+        assert len(idx) % 16 == 0
+    acc = metrics.pose_summary(errors, 2000, 0, clusters=clusters)["Acc@10"]
+    by_instance = metrics.pose_summary(np.array([1.0, 1.0, 90.0, 1.0]), 2000, 0)["Acc@10"]
+    assert acc == pytest.approx(by_instance)
+    assert acc[0] == 75.0 and acc[1] == 25.0 and acc[2] == 100.0
+    pairs = metrics.pose_summary(errors, 2000, 0)["Acc@10"]
+    assert pairs[2] - pairs[1] < 0.5 * (acc[2] - acc[1])       # pair bootstrap: far too narrow
+    with pytest.raises(ValueError, match="3 labels for 64 pairs"):
+        metrics.bootstrap_indices(64, 5, 0, clusters[:3])
+
+
+def test_summaries_bootstrap_over_the_records_instances():
+    recs = [{"method": m, "pair": k, "name": f"p{k}", "instance": f"shoe/{k // 8}", "rot_err": e, "n_matches": 10,
+             "predicted": 10, "correct": 5, "gt": 10}
+            for m, bad in (("a", 2), ("b", -1)) for k, e in enumerate(np.where(np.arange(32) // 8 == bad, 90.0, 1.0))]
+    row = {r["method"]: r for r in statistics.summarize(recs)}
+    assert row["a"]["instances"] == 4 and row["a"]["Acc@10"] == 75.0 and row["a"]["Acc@10_lo"] == 25.0
+    diff = statistics.paired_differences(recs, "b", "Acc@10")[0]
+    assert diff["instances"] == 4 and diff["difference"] == -25.0 and diff["hi"] == 0.0
+    real = [{**r, "instance": ""} for r in recs]
+    assert statistics.summarize(real)[0]["instances"] == 32            # real pairs: each its own cluster

@@ -33,7 +33,9 @@ TEMPLE_BANDS = ((90.0, 120.0), (60.0, 90.0), (30.0, 60.0), (0.0, 30.0))
 def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | list[str]) -> PairSetConfig:
     """The pair dataset of a scale preset: split "train" uses instances [0, train_instances)
     and `train_angle`; "test" the held-out [train_instances, train_instances + test_instances)
-    and `test_angle`. Pairs per category come from `train_pairs` / `test_pairs`."""
+    and `test_angle`; "bands" the test instances at 0-180 deg (`band_pairs` a category; 5%
+    co-visible pixels suffice: views 150-180 deg apart rarely share 10%). Pairs per category
+    come from `train_pairs` / `test_pairs`."""
     S = get_scale(scale)
     d = S.data
     if split == "train":
@@ -41,12 +43,15 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
     elif split == "test":
         instances = range(d.train_instances, d.train_instances + d.test_instances)
         angle, per_cat, seed = d.test_angle, d.test_pairs, S.seed + 1
+    elif split == "bands":
+        instances = range(d.train_instances, d.train_instances + d.test_instances)
+        angle, per_cat, seed = (0.0, 180.0), d.band_pairs, S.seed + 2
     else:
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        raise ValueError(f"split must be 'train', 'test' or 'bands', got {split!r}")
     categories = tuple(categories)
     return PairSetConfig(categories=categories, instances=tuple(instances), n_pairs=per_cat * len(categories),
                          angle_range=tuple(angle), image_size=d.image_size, seed=seed,
-                         pairs_per_shard=d.pairs_per_shard)
+                         pairs_per_shard=d.pairs_per_shard, min_covisible=0.05 if split == "bands" else 0.1)
 
 
 def pairs_artefact(scale: str | Scale, split: str, categories=None) -> Artefact:
@@ -134,14 +139,18 @@ def stored_features(feature_pairs: list[dict]):
 # --------------------------------------------------------------------------- test splits
 def eval_split(scale: str | Scale, split: str) -> tuple[Artefact, PairDataset, tuple[int, ...]]:
     """One of the paper's Table-1 column groups on rendered 90-120 deg test pairs: "shoe",
-    "camera" (from the seen-category test set) or "unseen" (the unseen categories pooled),
-    capped at the scale's `features.eval_pairs_per_split`: (pair-set artefact, dataset,
-    indices of the split's pairs in it)."""
+    "camera" (from the seen-category test set) or "unseen" (the unseen categories pooled), or
+    "shoe-bands" (the shoe test instances at 0-180 deg, pair split "bands"), capped at the
+    scale's `features.eval_pairs_per_split`: (pair-set artefact, dataset, indices of the
+    split's pairs in it)."""
     S = get_scale(scale)
     cap = S.features.eval_pairs_per_split or None
+    if split == "shoe-bands":
+        artefact, dataset = pairs_artefact(S, "bands", ("shoe",)), ensure_pairs(S, "bands", ("shoe",), progress=False)
+        return artefact, dataset, tuple(range(len(dataset)))[:cap]
     categories = UNSEEN_CATEGORIES if split == "unseen" else SEEN_CATEGORIES
     if split not in ("unseen",) + tuple(SEEN_CATEGORIES):
-        raise ValueError(f"unknown test split {split!r}; choose 'unseen' or one of {SEEN_CATEGORIES}")
+        raise ValueError(f"unknown test split {split!r}; choose 'unseen', 'shoe-bands' or one of {SEEN_CATEGORIES}")
     artefact = pairs_artefact(S, "test", categories)
     dataset = ensure_pairs(S, "test", categories, progress=False)
     category = dataset.column("category")

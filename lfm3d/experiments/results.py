@@ -203,11 +203,14 @@ def results_header(scale, seed: int) -> str:
     """RESULTS.md's opening: how it was made, the scale, seed, data sources and stand-ins."""
     S = get_scale(scale)
     d, f, m, t = S.data, S.features, S.matcher, S.train
+    released = ("; the committed release models of `models/`, loaded, not trained: each card says how it "
+                "was made") if S.signals.released else ""
     return f"""# Results at scale `{S.name}`, seed {seed}
 
 Written by `make figures` (`python -m lfm3d.experiments.nbrun --scale {S.name} --seed {seed}`) from
 `figures/results.json`; every number below is a record there. Intervals are 95% bootstrap
-intervals over test pairs (1000 resamples); italic rows are the paper's numbers. The paper
+intervals over the test pairs' object instances (the cluster bootstrap, 1000 resamples; a
+real photograph pair is its own cluster); italic rows are the paper's numbers. The paper
 evaluates on Objectron and GSO renders; our numbers are on different data, so compare the
 *orderings and gaps*, not the absolute values.
 
@@ -224,7 +227,7 @@ test, {t.max_keypoints} in training); SG-MegaDepth → the pretrained ALIKED Lig
 for {t.stage2_steps} steps (batch {t.batch_size}); the paper's NOCS U-Net and DPT → small
 U-Nets trained on single crops rendered for them (`lfm3d.signaldata`: {S.signals.instances}
 instances of their own id range, {S.signals.train_crops} crops, {S.signals.steps} steps; no pair-set
-instance among them); Objectron → held-out renders and the temple.
+instance among them{released}); Objectron → held-out renders and the temple.
 LoFTR and the official SuperPoint/SuperGlue weights are not available offline: those rows
 are absent.
 

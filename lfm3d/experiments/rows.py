@@ -16,9 +16,11 @@ ALIKED_RATIO = Method("ALIKED + NN/Ratio", "aliked", "ratio")
 ALIKED_LIGHTGLUE = Method("ALIKED + LightGlue (pretrained)", "aliked", "lightglue")
 SPARSE_PNP = Method("NOCS (oracle) + Sparse-PnP", "aliked", "sparse_pnp")
 DENSE_PNP = Method("NOCS (oracle) + Dense-PnP", None, "dense_pnp")
+# beyond the paper: can this test regime (image size, keypoints) resolve a pose at all?
+GT_MATCHES = Method("ALIKED + all ground-truth matches (upper bound)", "aliked", "ground_truth")
 
 
-TABLE1_METHODS = (SIFT_MNN, SIFT_RATIO, ALIKED_MNN, ALIKED_RATIO, ALIKED_LIGHTGLUE, SPARSE_PNP, DENSE_PNP)
+TABLE1_METHODS = (SIFT_MNN, SIFT_RATIO, ALIKED_MNN, ALIKED_RATIO, ALIKED_LIGHTGLUE, SPARSE_PNP, DENSE_PNP, GT_MATCHES)
 
 
 # the paper's row each of ours stands in for (lfm3d.experiments.paper.TABLE1 names)
@@ -85,6 +87,11 @@ def table4_paper_rows(scale) -> dict[str, str]:
     """Our Table-4 row -> the paper's (1024/2048/4096 in the same ratio)."""
     return {ours.format(n): paper_row.format(p) for n, p in zip(keypoint_counts(scale), (1024, 2048, 4096))
             for ours, paper_row in TABLE4_PAPER_ROWS.items()}
+
+
+# Acc@15 by the angle between the views (beyond the paper): bands and rows
+ANGLE_BANDS = tuple((float(a), float(a + 30)) for a in range(0, 180, 30))
+ANGLE_BAND_ROWS = (PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", REFERENCE_3D)
 
 
 # the signal-noise curve (beyond the paper): std of the Gaussian noise added to the rendered NOCS

@@ -1,5 +1,5 @@
 """Scale presets of the experiments: `smoke` (tests), `small` (default, `make figures` on a
-2-core CPU), `release` (`small` with the signal networks' longer recipe, 1-2 CPU-hours each),
+2-core CPU), `release` (`small` with the committed release signal networks, `make train` trains them),
 `paper` (the paper's sizes, for a GPU).
 
 Each experiment step reads its own frozen section (`scale.data`, `scale.features`, ...); the
@@ -21,6 +21,7 @@ class DataScale:
     train_angle: tuple[float, float] = (10.0, 120.0)  # optical-axis band for training pairs
     test_angle: tuple[float, float] = (90.0, 120.0)   # the paper's evaluation band
     homography_pairs: int = 512
+    band_pairs: int = 128            # shoe test pairs at 0-180 deg (Acc@15 by angle band, beyond the paper)
 
 
 @dataclass(frozen=True)
@@ -100,11 +101,14 @@ class SignalScale:
     eval_every: int = 500            # validation error every this many steps (train.json curve)
     eval_views: int = 64             # held-out views per evaluation (signal-noise table)
     eval_instance_views: int = 8     # views per unseen instance in the NOCS / depth evaluation
+    # Load the committed release networks (models/, `make train` writes them) instead of
+    # training: `make figures` at scale `release` trains no signal network.
+    released: bool = False
 
 
-# The signal networks' `release` recipe (1-2 CPU-hours each): the `small` network with 4x the
-# instances and crops and ~7x the steps (README: measured curve and its extrapolation).
-RELEASE_SIGNALS = SignalScale(instances=2048, train_crops=32768, steps=30_000, eval_every=2500)
+# The signal networks' `release` recipe (~1 CPU-hour each): the `small` network with 4x the
+# instances and crops and ~7x the steps, trained by `make train` and committed (models/).
+RELEASE_SIGNALS = SignalScale(instances=2048, train_crops=32768, steps=30_000, eval_every=2500, released=True)
 
 
 @dataclass(frozen=True)
@@ -122,7 +126,7 @@ SCALES: dict[str, Scale] = {
     "smoke": Scale(
         name="smoke",
         data=DataScale(image_size=128, train_instances=2, test_instances=1, train_pairs=8,
-                       test_pairs=4, pairs_per_shard=4, homography_pairs=8),
+                       test_pairs=4, pairs_per_shard=4, homography_pairs=8, band_pairs=6),
         features=FeatureScale(max_keypoints=128, extractor="sift", real_max_keypoints=256,
                               real_image_scale=0.5, real_pairs_per_band=1, eval_pairs_per_split=4),
         matcher=MatcherScale(backbone="lightglue", dim=32, layers=1, heads=2, keypoint_encoder=(16, 32),
@@ -133,9 +137,10 @@ SCALES: dict[str, Scale] = {
                             steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
     ),
     "small": Scale(name="small"),
-    # `small` everywhere but the signal networks (lfm3d.experiments.estimators), which get
-    # their release recipe: `ensure_nocs_net("release")`.
-    "release": Scale(name="release", signals=RELEASE_SIGNALS),
+    # `small` but the signal networks (lfm3d.experiments.estimators: their release recipe,
+    # loaded from models/; `retrain=True` trains it) and 16 test instances per category (the
+    # same number of test pairs), for the bootstrap over instances.
+    "release": Scale(name="release", data=DataScale(test_instances=16), signals=RELEASE_SIGNALS),
     "paper": Scale(
         name="paper",
         data=DataScale(image_size=640, train_instances=300, test_instances=27,

@@ -15,13 +15,13 @@ from lfm3d.io import atomic_write_bytes
 from lfm3d.report import Record, finite_or_none, format_cell, write_results
 from lfm3d.shapes import UNSEEN_CATEGORIES
 from lfm3d.signals import NoisyOracle, evaluate_source
-from lfm3d.statistics import ACC_COLUMNS, FIG4_STATS, paired_differences, pr_summary, summarize
+from lfm3d.statistics import ACC_COLUMNS, FIG4_STATS, band_rows, paired_differences, pr_summary, summarize
 
 from .datasets import EVAL_SPLITS, TEMPLE_BANDS, eval_features, eval_split, split_views, temple_evaluation_pairs
 from .estimators import ensure_nocs_net
 from .methods import learned_method
 from .paper import FIG4
-from .rows import (ALIKED_LIGHTGLUE, FIG4_SPLITS, LFM3D_REFERENCES, NOISE_SIGMAS, PRETRAINED_2D, REFERENCE_3D,
+from .rows import (ALIKED_LIGHTGLUE, ANGLE_BAND_ROWS, ANGLE_BANDS, FIG4_SPLITS, LFM3D_REFERENCES, NOISE_SIGMAS, PRETRAINED_2D, REFERENCE_3D,
                    TABLE1_LEARNED, TABLE1_METHODS, UNAVAILABLE_ROWS, keypoint_counts)
 from .scales import get_scale
 
@@ -160,7 +160,7 @@ def learned_tables(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000
                                    "90–120° test pairs", reference=PRETRAINED_2D, n_boot=n_boot, seed=seed, notes=note)}
     out["differences"] = {split: lfm3d_differences(rs, n_boot, seed) for split, rs in records.items()}
     atomic_write_bytes(Path(out_dir) / "table1_lfm3d_vs_2d.md",
-                       ("# LFM-3D minus the finetuned 2D matcher (paired bootstrap over pairs)\n\n"
+                       ("# LFM-3D minus the finetuned 2D matcher (paired bootstrap over instances)\n\n"
                         + differences_markdown(out["differences"])).encode())
 
     # Table 2: NOCS filtering of the finetuned shoe matcher (network NOCS), LFM-3D beside
@@ -265,9 +265,33 @@ def signal_noise_curve(scale, sigmas: Iterable[float] = NOISE_SIGMAS, n_boot: in
     return rows, baseline
 
 
+def angle_band_experiment(scale, n_boot: int = 1000, seed: int = 0, progress: bool = False) -> list[dict]:
+    """Acc@15 by the angle between the views (`ANGLE_BANDS`, beyond the paper) of the pretrained
+    and finetuned 2D matchers and LFM-3D with estimated and with rendered NOCS (`ANGLE_BAND_ROWS`)
+    on the shoe test instances at 0-180 deg (split "shoe-bands"): `statistics.band_rows`."""
+    S = get_scale(scale)
+    methods = [learned_method(S, name, progress=progress) for name in ANGLE_BAND_ROWS]
+    return band_rows(evaluate_split(S, "shoe-bands", methods, progress=progress), ANGLE_BANDS, "Acc@15", n_boot, seed)
+
+
+def angle_band_markdown(rows: list[dict], scale) -> str:
+    """The `angle_band_experiment` rows as a Markdown table: one row per method, a column per band."""
+    S = get_scale(scale)
+    bands = list(dict.fromkeys(r["band"] for r in rows))
+    pairs = {r["band"]: r["pairs"] for r in rows}
+    lines = ["| method | " + " | ".join(f"{b} ({pairs[b]} pairs)" for b in bands) + " |",
+             "| --- |" + " --- |" * len(bands)]
+    for name in dict.fromkeys(r["method"] for r in rows):
+        cells = {r["band"]: format_cell(r, "Acc@15") for r in rows if r["method"] == name}
+        lines.append(f"| {name} | " + " | ".join(cells.get(b, "–") for b in bands) + " |")
+    return ("\n".join(lines) + f"\n\nAcc@15 (%) on rendered shoe pairs of the {S.data.test_instances} test instances "
+            f"at 0–180° (scale `{S.name}`, seed {S.seed}, {S.features.max_keypoints} keypoints a view); 95% "
+            "intervals from a bootstrap over instances. Beyond the paper.\n")
+
+
 def pr_markdown(rows_by_split: dict[str, list[dict]], reference: str) -> str:
     """Markdown of the Fig. 4 statistics per split, the paper's (lfm3d.experiments.paper.FIG4) beside."""
-    lines = [f"Reference: {reference}. Percent; 95% bootstrap intervals over pairs.\n",
+    lines = [f"Reference: {reference}. Percent; 95% bootstrap intervals over instances.\n",
              "| split | method | pairs | max recall | recall gain | precision @ ref. max recall | precision gain |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for split, rows in rows_by_split.items():
