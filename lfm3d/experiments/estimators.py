@@ -203,7 +203,9 @@ def release_network(scale: str | Scale, signal: str, categories: list[str], fold
                     **facts) -> dict:
     """Write the trained network of `folder` (default: the scale's `training_artefact`, trained
     first if needed) to models/ with its card (`models.save_model`): fp16 when that moves the
-    validation error by < 0.01 cm (both errors in the card's "precision"). `facts` override
+    validation error by < 0.01 cm (both errors in the card's "precision"), and its error on as
+    many of its own training crops as it has validation crops ("fit_cm": a gap says
+    overfitting, none says capacity or steps). `facts` override
     train.json's (e.g. wall_s, commit, machine of a run whose train.json predates them)."""
     S = get_scale(scale)
     categories = network_categories(signal, categories)
@@ -216,15 +218,20 @@ def release_network(scale: str | Scale, signal: str, categories: list[str], fold
     with seeded(S.seed):
         net = UNet(net_config(S, signal))
     net.load_state_dict(load_checkpoint(folder / "net.pt", required=("model",))["model"])
-    val_name = crops_artefact(S, signal, categories, "val").name        # the crops it validated on
-    val = load_crops(run_dir(S.name, "crops", f"{slug(val_name)}-{made['from']['crops/' + val_name]}"))
+    crops = {}
+    for split in ("train", "val"):                                     # the crops it trained / validated on
+        name = crops_artefact(S, signal, categories, split).name
+        crops[split] = load_crops(run_dir(S.name, "crops", f"{slug(name)}-{made['from']['crops/' + name]}"))
     errors = {}
     for dtype in ("float32", "float16"):
         copy = UNet(net_config(S, signal))
         copy.load_state_dict({k: v.half().float() if dtype == "float16" and v.is_floating_point() else v
                               for k, v in net.state_dict().items()})
-        errors[dtype] = crop_error(NetworkSource(copy, signal, S.signals.image_size), val, signal)
+        errors[dtype] = crop_error(NetworkSource(copy, signal, S.signals.image_size), crops["val"], signal)
     half = abs(errors["float16"] - errors["float32"]) < 0.01
+    seen = {k: v[:len(crops["val"]["rgb"])] for k, v in crops["train"].items()}   # fit: seen vs held-out crops
+    fit = {"train_crops": crop_error(NetworkSource(net, signal, S.signals.image_size), seen, signal),
+           "val_crops": errors["float32"], "crops": len(seen["rgb"])}
     extra = {"mean_target": [float(v) for v in np.load(folder / "mean_target.npy")]} if signal == "nocs" else {}
     card = {"kind": f"{signal} network", "architecture": architecture(S, signal),
             "recipe": {"scale": S.name, "seed": S.seed, **made["params"]},
@@ -234,6 +241,7 @@ def release_network(scale: str | Scale, signal: str, categories: list[str], fold
             "render_cpu_s": log.get("render_cpu_s"), "wall_s": log.get("wall_s"), "machine": log.get("machine"),
             "commit": log.get("commit"), "curve": log["curve"], "metric": log.get("metric"),
             "parameters": count_parameters(net), "precision": {f"val_cm_{k}": v for k, v in errors.items()},
+            "fit_cm": fit,
             "reproduce": f"make train  (python -m lfm3d.experiments.release --only {network_name(signal, categories)})",
             **extra}
     return models.save_model(network_name(signal, categories), net, card, half)
