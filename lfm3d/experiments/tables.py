@@ -17,7 +17,8 @@ from lfm3d.shapes import UNSEEN_CATEGORIES
 from lfm3d.signals import NoisyOracle, evaluate_source
 from lfm3d.statistics import ACC_COLUMNS, FIG4_STATS, band_rows, paired_differences, pr_summary, summarize
 
-from .datasets import EVAL_SPLITS, TEMPLE_BANDS, eval_features, eval_split, split_views, temple_evaluation_pairs
+from .datasets import (EVAL_SPLITS, TEMPLE_BANDS, ensure_features, eval_features, eval_split, split_views,
+                       temple_evaluation_pairs)
 from .estimators import ensure_nocs_net
 from .methods import learned_method
 from .paper import FIG4
@@ -198,14 +199,26 @@ def keypoint_table(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000
     """Table 4: the shoe finetuned 2D matcher and LFM-3D (NOCS) with `keypoint_counts` keypoints
     per view at test time, no retraining (`table4.*`). Returns {"shoe": summary rows}."""
     S = get_scale(scale)
-    records = []
+    records, detected = [], {}
     for n in keypoint_counts(S):
         methods = [learned_method(S, "SG-Finetuned (shoe)", label=f"SG-Finetuned ({n})", progress=progress),
                    learned_method(S, "LFM-3D NOCS (shoe)", label=f"LFM-3D ({n})", progress=progress)]
         records += evaluate_split(S, "shoe", methods, n, progress=progress)
+        detected[n] = detected_keypoints(S, "shoe", n)
+    binding = "; ".join(f"{n}: median {np.median(d):.0f} detected per view, {np.mean(d >= n):.0%} of views at the cap"
+                        for n, d in detected.items())
     return write_results({"shoe": records}, out_dir, "table4", "Table 4: keypoints per view at test time (shoe)",
                          reference=None, n_boot=n_boot, seed=seed,
-                         notes=f"Trained with {S.train.max_keypoints} keypoints per view; no retraining.")
+                         notes=f"Trained with {S.train.max_keypoints} keypoints per view; no retraining. Cap {binding} "
+                               f"({S.features.extractor}, {S.data.image_size} px): a cap no view reaches changes nothing.")
+
+
+def detected_keypoints(scale, split: str, max_keypoints: int) -> np.ndarray:
+    """Keypoints per view (2P,) in the stored features of the test `split` at `max_keypoints`."""
+    S = get_scale(scale)
+    artefact, dataset, indices = eval_split(S, split)
+    pairs = ensure_features(artefact, dataset, S.features.extractor, max_keypoints, indices, progress=False)
+    return np.array([len(fp[f"keypoints{side}"]) for fp in pairs for side in "01"])
 
 
 def qualitative_matches(scale, pair: dict, names: Iterable[str], features_of=None, k: int = 0,
