@@ -3,6 +3,7 @@ artefacts it was made from and the code that makes it, so a changed input retrai
 unchanged recipe reuses."""
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from lfm3d import io, train
@@ -91,3 +92,27 @@ def test_stored_test_features_give_the_records_of_extraction():
     features_of = datasets.eval_features(SMOKE, "shoe")
     with pytest.raises(ValueError, match="not in the same order"):
         features_of(0, pairs[1], "sift")
+
+
+def test_an_interrupted_feature_extraction_resumes_at_the_missing_shard(monkeypatch, tmp_path):
+    """Features are stored in shards: a lost shard is extracted again, and only its pairs."""
+    monkeypatch.setenv("LFM3D_RUNS", str(tmp_path))
+    monkeypatch.setattr(datasets, "FEATURES_PER_SHARD", 3)
+    pairs = datasets.pairs_artefact(SMOKE, "train", ["shoe"])
+    dataset = datasets.ensure_pairs(SMOKE, "train", ["shoe"], progress=False)
+    first = datasets.ensure_features(pairs, dataset, "sift", 64, progress=False)
+    assert len(first) == len(dataset) == 8
+    calls = []
+    real = datasets.featurepairs.feature_pair_from_rendered
+
+    def counting(pair, *args):
+        calls.append(pair["instance"])
+        return real(pair, *args)
+
+    monkeypatch.setattr(datasets.featurepairs, "feature_pair_from_rendered", counting)
+    folder = datasets.features_artefact(pairs, "sift", 64).folder / "shards"
+    (folder / sorted(p.name for p in folder.glob("*.npz"))[1]).unlink()
+    again = datasets.ensure_features(pairs, dataset, "sift", 64, progress=False)
+    assert len(calls) == 3
+    for a, b in zip(first, again):
+        assert a.keys() == b.keys() and all(np.array_equal(np.asarray(a[k]), np.asarray(b[k])) for k in a)

@@ -10,7 +10,6 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from lfm3d import featurepairs, realdata
 from lfm3d.data import HomographySetConfig, PairDataset, PairSetConfig, write_homography_pairs, write_pairs
@@ -18,15 +17,16 @@ from lfm3d.evaluation import PairFeatures
 from lfm3d.featurepairs import pair_views
 from lfm3d.groundtruth import GTConfig
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
-from lfm3d.shards import ShardDataset
+from lfm3d.shards import ShardDataset, write_shards
 
-from .cache import Artefact, cached_file
+from .cache import Artefact
 from .scales import Scale, get_scale
 
 PAIR_CODE = ("geometry", "meshes", "shapes", "textures", "render", "shards", "data")
 HOMOGRAPHY_CODE = ("geometry", "textures", "shards", "data")
 FEATURE_CODE = ("features", "groundtruth", "featurepairs", "experiments.datasets")
 TEMPLE_BANDS = ((90.0, 120.0), (60.0, 90.0), (30.0, 60.0), (0.0, 30.0))
+FEATURES_PER_SHARD = 64
 
 
 # ------------------------------------------------------------------------------- pair sets
@@ -106,19 +106,22 @@ def extractor_versions(extractor: str) -> dict[str, str]:
 def ensure_features(pairs: Artefact, dataset, extractor: str, max_keypoints: int,
                     indices: tuple[int, ...] | None = None, progress: bool = True) -> list[dict]:
     """The feature pairs of `features_artefact` (lfm3d.featurepairs: keypoints0, scores0,
-    descriptors0, image_size0, gt_matches0 and the same with 1), extracted once and stored.
+    descriptors0, image_size0, gt_matches0 and the same with 1), extracted once and stored in
+    shards of `FEATURES_PER_SHARD` pairs (`shards.write_shards`: an interrupted extraction
+    resumes at the first incomplete shard).
     `dataset` is the pair set `pairs` names (`ensure_pairs` / `ensure_homography_pairs`)."""
     artefact = features_artefact(pairs, extractor, max_keypoints, indices)
     picked = range(len(dataset)) if indices is None else indices
     make = (featurepairs.feature_pair_from_homography if pairs.kind == "homography"
             else featurepairs.feature_pair_from_rendered)
 
-    def build():
-        return [make(dataset[int(i)], extractor, max_keypoints)
-                for i in tqdm(picked, desc=f"features {artefact.name}", disable=not progress, leave=False)]
+    def make_items(rng, positions: range) -> list[dict]:
+        return [make(dataset[int(picked[j])], extractor, max_keypoints) for j in positions]
 
-    return cached_file(artefact.folder / "pairs.npz", build, featurepairs.save_feature_pairs,
-                       featurepairs.load_feature_pairs)
+    root = write_shards(artefact.folder / "shards", "features", {**artefact.params, "seed": 0}, len(picked),
+                        FEATURES_PER_SHARD, make_items, progress=progress)
+    stored = ShardDataset(root)
+    return [stored[i] for i in range(len(stored))]
 
 
 def stored_features(feature_pairs: list[dict]):
