@@ -163,12 +163,15 @@ class PairDataset(ShardDataset):
 @dataclass(frozen=True)
 class PairSetConfig:
     """Everything a rendered pair dataset depends on. Pair j shows category
-    `categories[j % C]`, instance `instances[(j // C) % I]` (made with `object_seed`)."""
+    `categories[j % C]`, instance `instances[(j // C) % I]` (made with `object_seed`), at an
+    angle in `angle_range`, or, with `angle_bands`, in band `angle_bands[j % B]` (as many
+    pairs in each band, whatever each band's acceptance rate)."""
 
     categories: tuple[str, ...]
     instances: tuple[int, ...]
     n_pairs: int
     angle_range: tuple[float, float] = (90.0, 120.0)
+    angle_bands: tuple[tuple[float, float], ...] = ()
     image_size: int = 256
     seed: int = 0
     pairs_per_shard: int = 32
@@ -204,6 +207,13 @@ def background_images() -> tuple[np.ndarray, ...]:
     return background_photos() + tuple(procedural)
 
 
+def pair_angle_range(config: PairSetConfig, j: int) -> tuple[float, float]:
+    """The band of angles pair j of `config` is drawn in."""
+    if config.angle_bands:
+        return tuple(map(float, config.angle_bands[j % len(config.angle_bands)]))
+    return tuple(map(float, config.angle_range))
+
+
 def write_pairs(root: str | Path, config: PairSetConfig, shard: tuple[int, int] | None = None,
                 progress: bool = True) -> Path:
     """Render the pair dataset `config` into `root` (shards + manifest; resumable, see module)."""
@@ -218,7 +228,7 @@ def write_pairs(root: str | Path, config: PairSetConfig, shard: tuple[int, int] 
         with Renderer() as renderer:
             return [sample_pair(cached_object(config.categories[j % C], config.instances[(j // C) % I],
                                               config.object_seed),
-                                rng, tuple(config.angle_range), renderer, config.image_size, config.cameras,
+                                rng, pair_angle_range(config, j), renderer, config.image_size, config.cameras,
                                 config.min_covisible, photos=photos)
                     for j in indices]
 

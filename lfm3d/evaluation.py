@@ -8,10 +8,11 @@ trained matcher plugs in. `nocs_filter=d` filters a method's matches by NOCS dis
 (appendix Table 2). NOCS comes from `nocs_maps(pair, i) -> (H,W,3)`; by default the rendered
 NOCS of the pair (an oracle, until a NOCS network is used).
 
-Per-pair records: method, pair index, name, category, instance ("category/id", "" for a real pair), angle, rot_err, t_err (degrees, 180 for
-failures), n_matches, seconds (matching + pose, not features), and where ground truth exists
-(rendered depth) the match counts predicted / correct / gt with precision and recall
-(`metrics.precision_recall`: NaN where undefined).
+Per-pair records: method, pair index, name, category, instance ("category/id" of a rendered
+pair, "" for a real one), angle, rot_err, t_err (degrees, 180 for failures), n_matches, seconds
+(matching + pose, not features), and where ground truth exists (rendered depth) the match
+counts predicted / correct / gt with precision and recall (`metrics.precision_recall`: NaN
+where undefined).
 """
 from __future__ import annotations
 
@@ -109,7 +110,7 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
     keep_matches: also store matches0, scores0 and gt0 (for `statistics.pr_counts`)."""
     T_gt = geometry.relative_pose(pair["cam_from_world0"], pair["cam_from_world1"])
     rec = {"method": method.name, "name": str(pair.get("name", "")), "category": str(pair.get("category", "")),
-           "instance": f"{pair['category']}/{int(pair['instance'])}" if "instance" in pair else "",
+           "instance": f"{pair['category']}/{int(pair['instance'])}" if "instance" in pair and "depth0" in pair else "",
            "angle": float(pair.get("angle", geometry.optical_axis_angle(pair["cam_from_world0"],
                                                                         pair["cam_from_world1"]))),
            "n_matches": np.nan, "predicted": np.nan, "correct": np.nan, "gt": np.nan,
@@ -183,8 +184,8 @@ def evaluate_pairs(pairs: Iterable[dict], methods: Iterable[Method], max_keypoin
     """Records of every method on every pair (keep_matches: see `evaluate_pair`). Features come
     from `features_of(k, pair, extractor)` (default `extracting_features(max_keypoints)`; the
     experiments pass features stored on disk), once per pair and extractor; matches once per
-    extractor and named matcher. Methods that need NOCS are skipped on pairs without it (real
-    photographs)."""
+    extractor and named matcher. Methods that need NOCS are skipped on pairs without it, and
+    the "ground_truth" matcher on pairs without labels (real photographs)."""
     methods = list(methods)
     features_of = features_of or extracting_features(max_keypoints)
     records = []

@@ -6,7 +6,8 @@ A feature pair (numpy arrays or tensors):
     in view 1, -1 unmatched, -2 ignored), and the same with 1.
 
 Built from rendered pairs (`feature_pair_from_rendered`) or homography pairs
-(`feature_pair_from_homography`), stored in one deterministic npz (`save_feature_pairs`),
+(`feature_pair_from_homography`), stored in one deterministic npz (`save_feature_pairs`; the
+experiments store theirs in shards, `experiments.datasets.ensure_features`),
 batched with padding and a mask (`collate_pairs`); `synthetic_pairs` plants a known answer.
 """
 from __future__ import annotations

@@ -186,6 +186,12 @@ def bootstrap_indices(n: int, n_boot: int = 1000, seed: int | np.random.Generato
     return [np.concatenate([members[c] for c in d]) if len(d) else np.zeros(0, int) for d in draws]
 
 
+def in_band(values, lo: float, hi: float, closed: bool = False) -> np.ndarray:
+    """lo <= values < hi, or <= hi when `closed` (the last of a run of bands): bool, values' shape."""
+    v = np.asarray(values, float)
+    return (v >= lo) & ((v <= hi) if closed else (v < hi))
+
+
 def percentile_interval(stats: np.ndarray, level: float = 0.95) -> tuple[float, float]:
     """The central `level` interval of bootstrap statistics (B,), ignoring NaN (undefined
     resamples); (NaN, NaN) when every resample is undefined."""

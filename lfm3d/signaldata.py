@@ -194,14 +194,18 @@ def write_crops(root: str | Path, config: CropSetConfig, shard: tuple[int, int] 
                         shard, progress, schema=crop_schema(config.size, config.signal))
 
 
-def load_crops(root: str | Path) -> dict[str, np.ndarray]:
-    """All crops of a folder written by `write_crops`, stacked (module docstring's arrays)."""
+def load_crops(root: str | Path, limit: int | None = None) -> dict[str, np.ndarray]:
+    """The crops of a folder written by `write_crops` (the first `limit` of them, shards read
+    only as far as needed; default all), stacked (module docstring's arrays)."""
     root = Path(root)
     manifest = io.read_json(root / "manifest.json")
     crops: dict[str, list] = {k: [] for k in CROP_KEYS}
     for name in manifest["shards"]:
+        if limit is not None and len(crops["rgb"]) >= limit:
+            break
         arrays = io.load_npz(root / name)
         for i in range(int(arrays["count"])):
             for k in CROP_KEYS:
                 crops[k].append(arrays[f"{i:04d}_{k}"])
-    return stack_crops([{k: crops[k][i] for k in CROP_KEYS} for i in range(len(crops["rgb"]))])
+    n = len(crops["rgb"]) if limit is None else min(limit, len(crops["rgb"]))
+    return stack_crops([{k: crops[k][i] for k in CROP_KEYS} for i in range(n)])

@@ -63,10 +63,10 @@ def band_rows(records: list[dict], bands: tuple[tuple[float, float], ...], colum
     are left out."""
     out = []
     for name in dict.fromkeys(r["method"] for r in records):
+        mine = [r for r in records if r["method"] == name]
         for k, (lo, hi) in enumerate(bands):
-            last = k == len(bands) - 1
-            rs = [r for r in records if r["method"] == name and lo <= r["angle"] and (r["angle"] < hi or
-                                                                                      (last and r["angle"] <= hi))]
+            inside = metrics.in_band([r["angle"] for r in mine], lo, hi, closed=k == len(bands) - 1)
+            rs = [r for r, keep in zip(mine, inside) if keep]
             if not rs:
                 continue
             clusters = clusters_of(rs)

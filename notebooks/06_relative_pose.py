@@ -111,13 +111,14 @@ print((out / "table1_temple_learned.md").read_text())
 # %% [markdown]
 # ## Acc@15 by the angle between the views (beyond the paper)
 #
-# Shoe pairs of the test instances at 0–180° (5% co-visible pixels suffice): where 2D matching
+# Shoe pairs of the test instances, as many in each 30° band from 0 to 150° (5% co-visible
+# pixels suffice; 150–180° pairs sharing that much are too rare to render): where 2D matching
 # breaks, and how far the 3D signal (estimated or rendered NOCS) carries LFM-3D beyond it.
 
 # %%
 band_rows = tables.angle_band_experiment(S, seed=seed)
 plots.save_figure(plots.angle_band_figure(band_rows), out / "angle_bands.png")
-table = tables.angle_band_markdown(band_rows, S)
+table = tables.angle_band_markdown(band_rows, S, seed)
 (out / "angle_bands.md").write_text(table)
 print(table)
 report.update_results(out / "results.json", [

@@ -285,3 +285,29 @@ def test_summaries_bootstrap_over_the_records_instances():
     assert diff["instances"] == 4 and diff["difference"] == -25.0 and diff["hi"] == 0.0
     real = [{**r, "instance": ""} for r in recs]
     assert statistics.summarize(real)[0]["instances"] == 32            # real pairs: each its own cluster
+
+
+def test_band_rows_split_records_at_band_edges_and_close_the_last_band():
+    recs = [{"method": "m", "pair": k, "instance": f"shoe/{k % 2}", "angle": a, "rot_err": e}
+            for k, (a, e) in enumerate([(0.0, 1.0), (29.9, 90.0), (30.0, 1.0), (60.0, 1.0), (61.0, 90.0)])]
+    rows = statistics.band_rows(recs, ((0.0, 30.0), (100.0, 110.0), (30.0, 60.0)), "Acc@15", n_boot=50)
+    by = {r["band"]: r for r in rows}
+    assert list(by) == ["0–30°", "30–60°"]                      # empty band left out; 60.0 in the closed last...
+    assert by["0–30°"]["pairs"] == 2 and by["0–30°"]["Acc@15"] == 50.0 and by["0–30°"]["instances"] == 2
+    assert by["30–60°"]["pairs"] == 2 and by["30–60°"]["Acc@15"] == 100.0   # ...band, 61 in none
+    assert metrics.in_band([0, 30, 60], 30, 60).tolist() == [False, True, False]
+    assert metrics.in_band([0, 30, 60], 30, 60, closed=True).tolist() == [False, True, True]
+
+
+def test_the_ground_truth_row_is_skipped_on_real_pairs_and_real_pairs_are_their_own_clusters():
+    rng = np.random.default_rng(5)
+    K, cams, (uv0, uv1) = synthetic_scene(rng)
+    real = {"rgb0": np.zeros((240, 256, 3), np.uint8), "rgb1": np.zeros((240, 256, 3), np.uint8), "K0": K, "K1": K,
+            "cam_from_world0": cams[0], "cam_from_world1": cams[1], "name": "photo", "category": "temple",
+            "instance": 0}
+    feats = ({"keypoints": uv0.astype(np.float32), "descriptors": np.eye(len(uv0), dtype=np.float32)},
+             {"keypoints": uv1.astype(np.float32), "descriptors": np.eye(len(uv1), dtype=np.float32)})
+    recs = evaluation.evaluate_pairs([real, real], [GT_MATCHES, evaluation.Method("mnn", "x", "mnn")], 64,
+                                     features_of=lambda k, pair, extractor: (*feats, None))
+    assert [r["method"] for r in recs] == ["mnn", "mnn"]
+    assert [r["instance"] for r in recs] == ["", ""] and statistics.summarize(recs)[0]["instances"] == 2

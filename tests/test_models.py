@@ -47,10 +47,13 @@ def test_a_released_network_loads_predicts_as_trained_and_fails_clearly_when_dam
     with pytest.raises(FileNotFoundError, match="make train"):
         estimators.ensure_nocs_net(R, progress=False)
     trained = estimators.ensure_nocs_net(S, progress=False)
-    card = estimators.release_network(S, "nocs", ["shoe"])
+    card = release.release_network(S, "nocs", ["shoe"])
     assert set(models.CARD_KEYS) <= set(card) and card["steps"] == S.signals.steps
     assert card["precision"]["val_cm_float32"] == pytest.approx(card["curve"][-1]["val_cm"], abs=1e-6)
 
+    nocs_folder = estimators.training_artefact(S, "nocs", ["shoe"]).folder
+    with pytest.raises(ValueError, match="holds another network.*signal: nocs \\(folder\\) vs inverse_depth"):
+        release.release_network(S, "inverse_depth", ["shoe"], folder=nocs_folder)
     loaded = estimators.ensure_nocs_net(R, progress=False)
     for k, v in trained.net.state_dict().items():       # fp16 or fp32: the trained weights
         tol = 1e-3 * max(1.0, float(v.abs().max())) if card["dtype"] == "float16" else 0
@@ -68,7 +71,7 @@ def test_a_released_network_loads_predicts_as_trained_and_fails_clearly_when_dam
         estimators.ensure_nocs_net(other, progress=False)
     weights = models.weights_path("nocs-shoe")
     weights.write_bytes(weights.read_bytes()[:-8] + b"\0" * 8)
-    with pytest.raises(CorruptFileError, match="sha256.*damaged or replaced"):
+    with pytest.raises(CorruptFileError, match="sha256.*damaged, replaced"):
         estimators.ensure_nocs_net(R, progress=False)
     weights.unlink()
     with pytest.raises(CorruptFileError, match="missing"):
@@ -77,3 +80,11 @@ def test_a_released_network_loads_predicts_as_trained_and_fails_clearly_when_dam
 
 def test_oracles_need_no_released_model():
     assert isinstance(estimators.make_source("oracle_nocs", released_smoke()), Oracle)
+
+
+def test_run_facts_need_the_run_they_describe(capsys):
+    with pytest.raises(SystemExit) as e:
+        release.main(["--commit", "abc"])
+    assert e.value.code == 2 and "--from" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        release.main(["--from", "runs/x"])                    # --from needs exactly one --only

@@ -72,10 +72,17 @@ class Artefact:
     @property
     def folder(self) -> Path:
         """runs/<scale>/<kind>/<name>-<key>/, created, with artefact.json written once."""
-        path = run_dir(self.scale, self.kind, f"{slug(self.name)}-{self.key}")
+        path = artefact_folder(self.scale, self.kind, self.name, self.key)
+        path.mkdir(parents=True, exist_ok=True)
         if not (path / "artefact.json").exists():
             io.write_json(path / "artefact.json", {"kind": self.kind, "name": self.name, **self.recipe})
         return path
+
+
+def artefact_folder(scale_name: str, kind: str, name: str, key: str) -> Path:
+    """Where the artefact `kind`/`name` of key `key` lives (not created): the folder of an
+    artefact made earlier, found from the key its consumer recorded."""
+    return runs_root() / scale_name / kind / f"{slug(name)}-{key}"
 
 
 def slug(text: str) -> str:

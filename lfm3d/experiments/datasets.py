@@ -20,6 +20,7 @@ from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 from lfm3d.shards import ShardDataset, write_shards
 
 from .cache import Artefact
+from .rows import ANGLE_BANDS
 from .scales import Scale, get_scale
 
 PAIR_CODE = ("geometry", "meshes", "shapes", "textures", "render", "shards", "data")
@@ -33,9 +34,9 @@ FEATURES_PER_SHARD = 64
 def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | list[str]) -> PairSetConfig:
     """The pair dataset of a scale preset: split "train" uses instances [0, train_instances)
     and `train_angle`; "test" the held-out [train_instances, train_instances + test_instances)
-    and `test_angle`; "bands" the test instances at 0-180 deg (`band_pairs` a category; 5%
-    co-visible pixels suffice: views 150-180 deg apart rarely share 10%). Pairs per category
-    come from `train_pairs` / `test_pairs`."""
+    and `test_angle`; "bands" the test instances in each of `rows.ANGLE_BANDS` in turn
+    (`band_pairs` a category; 5% co-visible pixels suffice). Pairs per category come from
+    `train_pairs` / `test_pairs`."""
     S = get_scale(scale)
     d = S.data
     if split == "train":
@@ -45,13 +46,14 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
         angle, per_cat, seed = d.test_angle, d.test_pairs, S.seed + 1
     elif split == "bands":
         instances = range(d.train_instances, d.train_instances + d.test_instances)
-        angle, per_cat, seed = (0.0, 180.0), d.band_pairs, S.seed + 2
+        angle, per_cat, seed = (ANGLE_BANDS[0][0], ANGLE_BANDS[-1][1]), d.band_pairs, S.seed + 2
     else:
         raise ValueError(f"split must be 'train', 'test' or 'bands', got {split!r}")
     categories = tuple(categories)
     return PairSetConfig(categories=categories, instances=tuple(instances), n_pairs=per_cat * len(categories),
                          angle_range=tuple(angle), image_size=d.image_size, seed=seed,
-                         pairs_per_shard=d.pairs_per_shard, min_covisible=0.05 if split == "bands" else 0.1)
+                         pairs_per_shard=d.pairs_per_shard, min_covisible=0.05 if split == "bands" else 0.1,
+                         angle_bands=ANGLE_BANDS if split == "bands" else ())
 
 
 def pairs_artefact(scale: str | Scale, split: str, categories=None) -> Artefact:
@@ -108,12 +110,15 @@ def ensure_features(pairs: Artefact, dataset, extractor: str, max_keypoints: int
     """The feature pairs of `features_artefact` (lfm3d.featurepairs: keypoints0, scores0,
     descriptors0, image_size0, gt_matches0 and the same with 1), extracted once and stored in
     shards of `FEATURES_PER_SHARD` pairs (`shards.write_shards`: an interrupted extraction
-    resumes at the first incomplete shard).
+    redoes only the shards it did not finish). No pairs: [].
     `dataset` is the pair set `pairs` names (`ensure_pairs` / `ensure_homography_pairs`)."""
     artefact = features_artefact(pairs, extractor, max_keypoints, indices)
     picked = range(len(dataset)) if indices is None else indices
     make = (featurepairs.feature_pair_from_homography if pairs.kind == "homography"
             else featurepairs.feature_pair_from_rendered)
+
+    if not len(picked):
+        return []
 
     def make_items(rng, positions: range) -> list[dict]:
         return [make(dataset[int(picked[j])], extractor, max_keypoints) for j in positions]
@@ -143,7 +148,7 @@ def stored_features(feature_pairs: list[dict]):
 def eval_split(scale: str | Scale, split: str) -> tuple[Artefact, PairDataset, tuple[int, ...]]:
     """One of the paper's Table-1 column groups on rendered 90-120 deg test pairs: "shoe",
     "camera" (from the seen-category test set) or "unseen" (the unseen categories pooled), or
-    "shoe-bands" (the shoe test instances at 0-180 deg, pair split "bands"), capped at the
+    "shoe-bands" (the shoe test instances in `ANGLE_BANDS`, pair split "bands"), capped at the
     scale's `features.eval_pairs_per_split`: (pair-set artefact, dataset, indices of the
     split's pairs in it)."""
     S = get_scale(scale)

@@ -2,16 +2,14 @@
 class-agnostic inverse-depth network (U-Nets of lfm3d.signalnet), trained once on single crops rendered for
 them (lfm3d.signaldata, instances of their own range, `SignalScale.instance_start` and up) and
 cached as `Artefact`s with their validation curve, or, where the scale says `released`, loaded
-from the committed release models (`experiments.models`, `release_network` writes them); the
-sources by name; their evaluation on every
-pair-set instance (all unseen by the networks): NOCS error in cm over pixels and at keypoints
+from the committed release models (`experiments.models`; `experiments.release` writes them);
+the sources by name; their evaluation on every pair-set instance (all unseen by the networks): NOCS error in cm over pixels and at keypoints
 with a bootstrap over instances, depth RMSE after alignment against a constant.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import asdict
-from pathlib import Path
 
 import numpy as np
 
@@ -19,7 +17,7 @@ from lfm3d import geometry
 from lfm3d.featurepairs import keypoint_signal, pair_views
 from lfm3d.features import extract
 from lfm3d.io import load_checkpoint, read_json, write_json
-from lfm3d.metrics import cluster_bootstrap_mean
+from lfm3d.metrics import cluster_bootstrap_mean, in_band
 from lfm3d.render import elevation_deg
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 from lfm3d.signaldata import EVAL_CROPS, CropSetConfig, load_crops, write_crops
@@ -28,7 +26,7 @@ from lfm3d.signals import (NOCS_EXTENT_CM, SIGNAL_DIMS, ConstantSource, NetworkS
                            depth_metrics, nocs_errors_cm, oracle_map, pooled_rmse_cm)
 
 from . import models
-from .cache import Artefact, run_dir, seeded, slug
+from .cache import Artefact, seeded, slug
 from .datasets import ensure_pairs
 from .scales import Scale, get_scale
 
@@ -128,9 +126,9 @@ def ensure_network(scale: str | Scale, signal: str, categories: list[str], progr
     `retrain`), the committed model (`models.load_model`: card, sha256 and architecture
     checked); else trained (resuming a partial run) or reused in the folder of
     `training_artefact`: net.pt (checkpoint), mean_target.npy (NOCS: the mean-NOCS baseline),
-    curve.json and train.json (CPU seconds of rendering and training, wall seconds, machine,
-    commit, final loss, parameters, and the validation curve: steps -> error on the held-out
-    instances, NOCS cm / depth RMSE cm)."""
+    curve.json and train.json (CPU seconds of rendering and training and wall seconds of
+    training, summed over resumed sessions, their machines and commits, final loss, parameters,
+    and the validation curve: steps -> error on the held-out instances, NOCS cm / depth RMSE cm)."""
     S = get_scale(scale)
     categories = network_categories(signal, categories)
     with seeded(S.seed):
@@ -145,23 +143,33 @@ def ensure_network(scale: str | Scale, signal: str, categories: list[str], progr
     if state is not None and int(state["step"]) >= cfg.steps:
         net.load_state_dict(state["model"])
         return NetworkSource(net, signal, S.signals.image_size)
-    t0, wall0 = time.process_time(), time.time()
+    t0 = time.process_time()
     data = ensure_crops(S, signal, categories, "train", progress=progress)
     val = ensure_crops(S, signal, categories, "val", progress=progress)
     render_s = time.process_time() - t0
     if signal == "nocs":
         np.save(folder / "mean_target.npy", data["target"][data["mask"]].mean(0).astype(np.float32))
+    # curve.json: the validation curve and the training cost summed over every (resumed) session
     curve_path = folder / "curve.json"
-    curve = read_json(curve_path)["curve"] if curve_path.exists() and ckpt.exists() else []
-    t1, losses = time.process_time(), []
-    every = S.signals.eval_every
+    done = read_json(curve_path) if curve_path.exists() and ckpt.exists() else {}
+    curve, cost = done.get("curve", []), {k: done.get(k, 0.0) for k in ("train_cpu_s", "wall_s")}
+    sessions = done.get("sessions", [])
+    here = {"commit": models.repo_commit(), "machine": models.machine()}
+    sessions += [here] if here not in sessions else []
+    losses, every = [], S.signals.eval_every
     for until in range(every * (len(curve) + 1), cfg.steps + every, every):
+        cpu, wall = time.process_time(), time.time()
         losses = train_network(net, signal, data, cfg, ckpt, progress=progress, until=min(until, cfg.steps))
+        cost["train_cpu_s"] += time.process_time() - cpu
+        cost["wall_s"] += time.time() - wall
         curve.append({"step": len(losses), "val_cm": crop_error(NetworkSource(net, signal, S.signals.image_size),
                                                                    val, signal)})
-        write_json(curve_path, {"curve": curve})
-    write_json(log, {"render_cpu_s": render_s, "train_cpu_s": time.process_time() - t1, "crops": len(data["rgb"]),
-                     "wall_s": time.time() - wall0, "machine": models.machine(), "commit": models.repo_commit(),
+        write_json(curve_path, {"curve": curve, **cost, "sessions": sessions})
+    if not losses:                           # every segment was done before train.json was written
+        losses = list(load_checkpoint(ckpt, ("losses",))["losses"])
+    write_json(log, {"render_cpu_s": render_s, **cost, "crops": len(data["rgb"]),
+                     "machine": "; ".join(s["machine"] for s in sessions),
+                     "commit": ", ".join(dict.fromkeys(s["commit"] for s in sessions)),
                      "instances": int(len(np.unique(data["instance"]))), "final_loss": float(np.mean(losses[-20:])),
                      "steps": len(losses), "parameters": count_parameters(net), "curve": curve,
                      "metric": "NOCS mean L2 (cm)" if signal == "nocs" else "depth RMSE after alignment (cm)"})
@@ -193,58 +201,11 @@ def mean_nocs_baseline(scale: str | Scale, category: str = "shoe") -> ConstantSo
     """The trivial NOCS baseline of a class's network: its training crops' mean NOCS everywhere."""
     S = get_scale(scale)
     if S.signals.released:
-        return ConstantSource(tuple(models.read_card(network_name("nocs", [category]))["mean_target"]), "nocs")
+        card = models.read_card(network_name("nocs", [category]), required=("mean_target",))
+        return ConstantSource(tuple(card["mean_target"]), "nocs")
     ensure_nocs_net(S, category, progress=False)
     folder = training_artefact(S, "nocs", [category]).folder
     return ConstantSource(tuple(float(v) for v in np.load(folder / "mean_target.npy")), "nocs")
-
-
-def release_network(scale: str | Scale, signal: str, categories: list[str], folder: Path | None = None,
-                    **facts) -> dict:
-    """Write the trained network of `folder` (default: the scale's `training_artefact`, trained
-    first if needed) to models/ with its card (`models.save_model`): fp16 when that moves the
-    validation error by < 0.01 cm (both errors in the card's "precision"), and its error on as
-    many of its own training crops as it has validation crops ("fit_cm": a gap says
-    overfitting, none says capacity or steps). `facts` override
-    train.json's (e.g. wall_s, commit, machine of a run whose train.json predates them)."""
-    S = get_scale(scale)
-    categories = network_categories(signal, categories)
-    if folder is None:
-        ensure_network(S, signal, categories, retrain=True)
-        folder = training_artefact(S, signal, categories).folder
-    folder = Path(folder)
-    made = read_json(folder / "artefact.json", required=("params", "from", "code"))
-    log = {**read_json(folder / "train.json", required=("curve", "steps", "train_cpu_s")), **facts}
-    with seeded(S.seed):
-        net = UNet(net_config(S, signal))
-    net.load_state_dict(load_checkpoint(folder / "net.pt", required=("model",))["model"])
-    crops = {}
-    for split in ("train", "val"):                                     # the crops it trained / validated on
-        name = crops_artefact(S, signal, categories, split).name
-        crops[split] = load_crops(run_dir(S.name, "crops", f"{slug(name)}-{made['from']['crops/' + name]}"))
-    errors = {}
-    for dtype in ("float32", "float16"):
-        copy = UNet(net_config(S, signal))
-        copy.load_state_dict({k: v.half().float() if dtype == "float16" and v.is_floating_point() else v
-                              for k, v in net.state_dict().items()})
-        errors[dtype] = crop_error(NetworkSource(copy, signal, S.signals.image_size), crops["val"], signal)
-    half = abs(errors["float16"] - errors["float32"]) < 0.01
-    seen = {k: v[:len(crops["val"]["rgb"])] for k, v in crops["train"].items()}   # fit: seen vs held-out crops
-    fit = {"train_crops": crop_error(NetworkSource(net, signal, S.signals.image_size), seen, signal),
-           "val_crops": errors["float32"], "crops": len(seen["rgb"])}
-    extra = {"mean_target": [float(v) for v in np.load(folder / "mean_target.npy")]} if signal == "nocs" else {}
-    card = {"kind": f"{signal} network", "architecture": architecture(S, signal),
-            "recipe": {"scale": S.name, "seed": S.seed, **made["params"]},
-            "data": {"network_key": folder.name.rsplit("-", 1)[-1], **made["from"],
-                     "crops": log.get("crops"), "instances": log.get("instances")},
-            "code": made["code"], "steps": log["steps"], "train_cpu_s": log["train_cpu_s"],
-            "render_cpu_s": log.get("render_cpu_s"), "wall_s": log.get("wall_s"), "machine": log.get("machine"),
-            "commit": log.get("commit"), "curve": log["curve"], "metric": log.get("metric"),
-            "parameters": count_parameters(net), "precision": {f"val_cm_{k}": v for k, v in errors.items()},
-            "fit_cm": fit,
-            "reproduce": f"make train  (python -m lfm3d.experiments.release --only {network_name(signal, categories)})",
-            **extra}
-    return models.save_model(network_name(signal, categories), net, card, half)
 
 
 def source_artefact(spec: str, scale: str | Scale, category: str = "shoe") -> Artefact | None:
@@ -357,7 +318,7 @@ def evaluate_nocs(scale: str | Scale, category: str = "shoe", source=None) -> di
             "mean-NOCS baseline, unseen instances, at keypoints": pooled_row(base["keypoints"], base["instance"],
                                                                               S.seed)}
     for lo, hi in ELEVATION_BANDS:
-        pick = (net["elevation"] >= lo) & (net["elevation"] < hi if hi < 90 else net["elevation"] <= hi)
+        pick = in_band(net["elevation"], lo, hi, closed=hi >= 90)
         if pick.any():
             rows[f"nocs_net, elevation {lo:+.0f} to {hi:+.0f} deg"] = pooled_row(net["pixels"][pick],
                                                                                net["instance"][pick], S.seed)

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from lfm3d.io import CorruptFileError, atomic_write_bytes, config_differences, read_json, write_json
+from lfm3d.io import CorruptFileError, config_differences, read_json, write_json
 
 from .cache import REPO_ROOT
 
@@ -98,29 +98,32 @@ def save_model(name: str, module: torch.nn.Module, card: dict, half: bool) -> di
     path = weights_path(name)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    save_file(state_tensors(module, half), str(tmp))
-    atomic_write_bytes(path, tmp.read_bytes())
-    tmp.unlink()
+    try:
+        save_file(state_tensors(module, half), str(tmp))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     card = {**card, "name": name, "dtype": "float16" if half else "float32", "sha256": sha256_file(path),
             "bytes": path.stat().st_size}
     write_json(card_path(name), card)
     return card
 
 
-def read_card(name: str) -> dict:
-    """The card of a released model, checked: every CARD_KEYS field present, the weights file
-    there with the card's sha256 (else CorruptFileError naming both)."""
+def read_card(name: str, required: tuple[str, ...] = ()) -> dict:
+    """The card of a released model, checked: every CARD_KEYS field and the `required` ones
+    present, the weights file there with the card's sha256 (else CorruptFileError naming both)."""
     path = card_path(name)
     if not path.exists():
         raise FileNotFoundError(f"no released model {name!r}: {path} is missing (`make train` trains it)")
-    card = read_json(path, required=CARD_KEYS)
+    card = read_json(path, required=CARD_KEYS + tuple(required))
     weights = weights_path(name)
     if not weights.exists():
         raise CorruptFileError(f"{path} describes {weights}, which is missing")
     digest = sha256_file(weights)
     if digest != card["sha256"]:
         raise CorruptFileError(f"{weights} has sha256 {digest[:12]}..., its card {path} says "
-                               f"{card['sha256'][:12]}...: damaged or replaced; restore it or retrain (`make train`)")
+                               f"{card['sha256'][:12]}...: damaged, replaced, or written by an interrupted "
+                               f"`make train`; restore both from git or retrain (`make train`)")
     return card
 
 

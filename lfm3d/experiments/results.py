@@ -158,6 +158,7 @@ def results_markdown(records: list[dict], header: str) -> str:
               "temple": ("Real photographs: the Middlebury temple ring, by optical-axis angle", None),
               "fig4": ("Fig. 4: match precision / recall against the finetuned 2D matcher (%)", None),
               "signal_noise": ("Beyond the paper: LFM-3D against the error of its NOCS input (shoe)", None),
+              "angle_bands": ("Beyond the paper: Acc@15 by the angle between the views (shoe)", None),
               "nocs": ("NOCS network (Sec. 4.2; paper: 1.4 cm on unseen shoes)", None),
               "depth": ("Inverse-depth network (scale/shift-aligned)", None)}
     for name, (title, paper_table) in titles.items():
@@ -210,7 +211,8 @@ def results_header(scale, seed: int) -> str:
 Written by `make figures` (`python -m lfm3d.experiments.nbrun --scale {S.name} --seed {seed}`) from
 `figures/results.json`; every number below is a record there. Intervals are 95% bootstrap
 intervals over the test pairs' object instances (the cluster bootstrap, 1000 resamples; a
-real photograph pair is its own cluster); italic rows are the paper's numbers. The paper
+real photograph pair is its own cluster; with {d.test_instances} test instances a category the
+intervals are coarse); italic rows are the paper's numbers. The paper
 evaluates on Objectron and GSO renders; our numbers are on different data, so compare the
 *orderings and gaps*, not the absolute values.
 

@@ -89,8 +89,9 @@ def table4_paper_rows(scale) -> dict[str, str]:
             for ours, paper_row in TABLE4_PAPER_ROWS.items()}
 
 
-# Acc@15 by the angle between the views (beyond the paper): bands and rows
-ANGLE_BANDS = tuple((float(a), float(a + 30)) for a in range(0, 180, 30))
+# Acc@15 by the angle between the views (beyond the paper): bands and rows. No 150-180 band:
+# 128 shoe pairs drawn at 0-180 deg with >= 5% co-visible pixels gave none there.
+ANGLE_BANDS = tuple((float(a), float(a + 30)) for a in range(0, 150, 30))
 ANGLE_BAND_ROWS = (PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", REFERENCE_3D)
 
 

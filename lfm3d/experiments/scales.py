@@ -21,7 +21,7 @@ class DataScale:
     train_angle: tuple[float, float] = (10.0, 120.0)  # optical-axis band for training pairs
     test_angle: tuple[float, float] = (90.0, 120.0)   # the paper's evaluation band
     homography_pairs: int = 512
-    band_pairs: int = 128            # shoe test pairs at 0-180 deg (Acc@15 by angle band, beyond the paper)
+    band_pairs: int = 120            # shoe test pairs, as many in each angle band (Acc@15 by band, beyond the paper)
 
 
 @dataclass(frozen=True)
@@ -126,7 +126,7 @@ SCALES: dict[str, Scale] = {
     "smoke": Scale(
         name="smoke",
         data=DataScale(image_size=128, train_instances=2, test_instances=1, train_pairs=8,
-                       test_pairs=4, pairs_per_shard=4, homography_pairs=8, band_pairs=6),
+                       test_pairs=4, pairs_per_shard=4, homography_pairs=8, band_pairs=5),
         features=FeatureScale(max_keypoints=128, extractor="sift", real_max_keypoints=256,
                               real_image_scale=0.5, real_pairs_per_band=1, eval_pairs_per_split=4),
         matcher=MatcherScale(backbone="lightglue", dim=32, layers=1, heads=2, keypoint_encoder=(16, 32),

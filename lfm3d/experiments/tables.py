@@ -287,7 +287,7 @@ def angle_band_experiment(scale, n_boot: int = 1000, seed: int = 0, progress: bo
     return band_rows(evaluate_split(S, "shoe-bands", methods, progress=progress), ANGLE_BANDS, "Acc@15", n_boot, seed)
 
 
-def angle_band_markdown(rows: list[dict], scale) -> str:
+def angle_band_markdown(rows: list[dict], scale, seed: int = 0) -> str:
     """The `angle_band_experiment` rows as a Markdown table: one row per method, a column per band."""
     S = get_scale(scale)
     bands = list(dict.fromkeys(r["band"] for r in rows))
@@ -298,7 +298,7 @@ def angle_band_markdown(rows: list[dict], scale) -> str:
         cells = {r["band"]: format_cell(r, "Acc@15") for r in rows if r["method"] == name}
         lines.append(f"| {name} | " + " | ".join(cells.get(b, "–") for b in bands) + " |")
     return ("\n".join(lines) + f"\n\nAcc@15 (%) on rendered shoe pairs of the {S.data.test_instances} test instances "
-            f"at 0–180° (scale `{S.name}`, seed {S.seed}, {S.features.max_keypoints} keypoints a view); 95% "
+            f"in each band (scale `{S.name}`, seed {seed}, {S.features.max_keypoints} keypoints a view); 95% "
             "intervals from a bootstrap over instances. Beyond the paper.\n")
 
 
