@@ -4,7 +4,7 @@ continues from the last checkpoint in runs/release/) and write it with its card 
 
     python -m lfm3d.experiments.release [--only NAME ...] [--list]
     python -m lfm3d.experiments.release --only nocs-shoe --from runs/release/signals/nocs-shoe-KEY \
-        [--commit C] [--wall-s S]     # write a network trained earlier, with the facts its log lacks
+        [--commit C] [--wall-s S] [--machine M]   # a network trained earlier, with the facts its log lacks
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def release_network(scale: str | Scale, signal: str, categories: list[str], fold
     "precision"); "fit_cm": its error on as many of its own training crops as it has
     validation crops, beside the validation error (a gap mixes overfitting with the shift from
     training crops to inference-like crops of held-out instances; none says capacity or steps).
-    `facts` override train.json's (wall_s, commit of a run whose train.json predates them)."""
+    `facts` override train.json's (wall_s, commit, machine of a run whose train.json predates them)."""
     S = get_scale(scale)
     categories = estimators.network_categories(signal, categories)
     if folder is None:
@@ -90,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--from", dest="folder", help="write the network trained in this runs/ folder (one --only)")
     p.add_argument("--commit", help="the commit that trained --from (when its train.json lacks it)")
     p.add_argument("--wall-s", type=float, help="the wall seconds of --from's training (when its train.json lacks it)")
+    p.add_argument("--machine", help="the machine that trained --from, in words (when its train.json lacks it)")
     args = p.parse_args(argv)
     if args.list:
         for name in NETWORKS:
@@ -99,9 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     names = args.only or sorted(NETWORKS)
     if args.folder and len(names) != 1:
         p.error("--from needs exactly one --only NAME")
-    if (args.commit or args.wall_s is not None) and not args.folder:
-        p.error("--commit and --wall-s describe a run given by --from")
-    facts = {k: v for k, v in (("commit", args.commit), ("wall_s", args.wall_s)) if v is not None}
+    facts = {k: v for k, v in (("commit", args.commit), ("wall_s", args.wall_s), ("machine", args.machine))
+             if v is not None}
+    if facts and not args.folder:
+        p.error("--commit, --wall-s and --machine describe a run given by --from")
     for name in names:
         t0 = time.time()
         signal, cats = NETWORKS[name]
