@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 PIP := $(VENV)/bin/pip
-SCALE ?= small
+SCALE ?= release
 export PYOPENGL_PLATFORM ?= egl
 # Two threads: the machines this targets have two cores; more threads only contend.
 export OMP_NUM_THREADS ?= 2

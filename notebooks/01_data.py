@@ -21,7 +21,7 @@
 # truth, and the distribution of pair angles of the training and evaluation sets.
 
 # %% tags=["parameters"]
-scale = "small"
+scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 gallery_instances = 6

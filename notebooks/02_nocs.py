@@ -30,7 +30,7 @@
 # retrains it, and so does this notebook with `retrain=True`.
 
 # %% tags=["parameters"]
-scale = "small"
+scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 retrain = False          # scale `release`: train the network again (`make train`'s recipe) instead of

@@ -19,7 +19,7 @@
 # `runs/<scale>/matcher/`; this notebook trains what is missing and draws the curves.
 
 # %% tags=["parameters"]
-scale = "small"
+scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 

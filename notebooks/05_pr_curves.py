@@ -20,7 +20,7 @@
 # model's maximum recall) with 95% bootstrap intervals over object instances.
 
 # %% tags=["parameters"]
-scale = "small"
+scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 

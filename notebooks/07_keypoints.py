@@ -17,7 +17,7 @@
 # retraining, on the rendered 90–120° shoe test pairs.
 
 # %% tags=["parameters"]
-scale = "small"
+scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 

@@ -19,7 +19,7 @@
 # rotation errors) and a temple photograph pair (no ground truth: random colours).
 
 # %% tags=["parameters"]
-scale = "small"
+scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 

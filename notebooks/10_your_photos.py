@@ -20,7 +20,7 @@
 # `python -m lfm3d match IMAGE0 IMAGE1 --out matches.png ...`.
 
 # %% tags=["parameters"]
-scale = "small"
+scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
 output_dir = "figures"   # relative paths are taken from the repository root
 image0 = "data/templeSparseRing/templeSR0001.png"

@@ -22,8 +22,8 @@ def released_smoke():
 
 @pytest.mark.parametrize("name", sorted(release.NETWORKS))
 def test_every_committed_card_matches_its_weights_and_architecture(name):
-    if not models.released(name):
-        pytest.skip(f"{name} is not released (models/ has no card)")
+    assert get_scale("release").signals.released
+    assert models.released(name), f"scale release loads {name} from models/, which has no card: run make train"
     card = models.read_card(name)                      # every field present, sha256 of the file
     assert card["sha256"] == models.sha256_file(models.weights_path(name))
     signal, cats = release.NETWORKS[name]

@@ -78,7 +78,7 @@ def execute(py: Path, scale: str, output_dir: str | Path, seed: int = 0,
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scale", default="small")
+    ap.add_argument("--scale", default="release")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--output-dir", default="figures")
     ap.add_argument("--only", default="", help="comma-separated notebook names or NN prefixes")

@@ -25,7 +25,7 @@ MODELS = {"pretrained": (ALIKED_LIGHTGLUE.name, "ALIKED + the pretrained LightGl
 DEFAULT_MODEL = "lfm3d-depth"
 
 
-def photo_matcher(name: str, scale="small", progress: bool = True):
+def photo_matcher(name: str, scale="release", progress: bool = True):
     """(match callable for `matching.match_images`, its 3D signal source or None) of the model
     `name` (a key of MODELS) at `scale`, trained on first use (a line on stderr says so)."""
     if name not in MODELS:
