@@ -43,9 +43,12 @@ notebooks: setup
 figures: setup
 	$(PY) -m lfm3d.experiments.nbrun --scale $(SCALE)
 
-# The release models, from scratch (resumable), into models/ with their cards.
+# The release models, from scratch (resumable), into models/ with their cards: the two signal
+# networks side by side, one thread each (measured: 54 min wall on 2 cores, README).
 train: setup
-	$(PY) -m lfm3d.experiments.release
+	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only nocs-shoe & nocs=$$!; \
+	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only inverse-depth-seen & depth=$$!; \
+	wait $$nocs && wait $$depth
 
 # JupyterLab is not a dependency of the package: installed into the venv on first use.
 lab: setup

@@ -54,6 +54,16 @@ def update_results(path: str | Path, records: list[Record]) -> list[dict]:
     return merged
 
 
+def drop_other_runs(path: str | Path, scale: str, seed: int) -> int:
+    """Remove from the results JSON at `path` the records of another (scale, seed) than the run
+    about to write there (one results.json, one RESULTS.md, describe one run); returns how many."""
+    records = load_results(path)
+    kept = [r for r in records if (r["scale"], r["seed"]) == (scale, seed)]
+    if len(kept) < len(records):
+        write_json(path, kept)
+    return len(records) - len(kept)
+
+
 def format_value(value: float | None, lo: float | None = None, hi: float | None = None, digits: int = 1) -> str:
     if value is None:
         return "–"

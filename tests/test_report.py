@@ -116,3 +116,13 @@ def test_results_header_comes_from_the_records_not_the_command_line(tmp_path):
     update_results(tmp_path / "results.json", [Record("table1", "x", "shoe", "acc@5", 1.0, 0.0, 2.0, "small", 0)])
     with pytest.raises(SystemExit, match="2 \\(scale, seed\\) combinations"):
         nbrun.main(["--results", "--output-dir", str(tmp_path)])
+
+
+def test_a_run_drops_the_records_of_other_runs_before_writing(tmp_path):
+    path = tmp_path / "results.json"
+    report.update_results(path, [report.Record("t", "a", "shoe", "acc@5", 1.0, None, None, "small", 0),
+                                 report.Record("t", "a", "shoe", "acc@5", 2.0, None, None, "release", 0),
+                                 report.Record("t", "a", "shoe", "acc@5", 3.0, None, None, "release", 1)])
+    assert report.drop_other_runs(path, "release", 0) == 2
+    assert [(r["scale"], r["value"]) for r in report.load_results(path)] == [("release", 2.0)]
+    assert report.drop_other_runs(path, "release", 0) == 0 and report.drop_other_runs(tmp_path / "none.json", "x", 0) == 0

@@ -15,6 +15,8 @@ from pathlib import Path
 import jupytext
 import papermill as pm
 
+from lfm3d import report
+
 from .cache import REPO_ROOT, run_dir
 from .results import write_results_markdown
 from .scales import get_scale
@@ -100,6 +102,9 @@ def main(argv: list[str] | None = None) -> int:
         notebooks = [p for p in notebooks if any(p.stem == w or p.stem.startswith(w) for w in wanted)]
         if not notebooks:
             raise SystemExit(f"no notebook matches {args.only!r}")
+    dropped = report.drop_other_runs(Path(args.output_dir) / "results.json", get_scale(args.scale).name, args.seed)
+    if dropped:
+        print(f"[nbrun] dropped {dropped} records of another scale or seed from {args.output_dir}/results.json")
     total = time.perf_counter()
     for py in notebooks:
         t = time.perf_counter()
