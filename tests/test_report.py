@@ -126,3 +126,11 @@ def test_a_run_drops_the_records_of_other_runs_before_writing(tmp_path):
     assert report.drop_other_runs(path, "release", 0) == 2
     assert [(r["scale"], r["value"]) for r in report.load_results(path)] == [("release", 2.0)]
     assert report.drop_other_runs(path, "release", 0) == 0 and report.drop_other_runs(tmp_path / "none.json", "x", 0) == 0
+
+
+@pytest.mark.parametrize("value, lo, hi, verdict", [(1.45, 1.3, 1.6, "holds"), (1.68, 1.55, 1.8, "close, not reached"),
+                                                    (5.9, 5.5, 6.3, "not reproduced")])
+def test_the_nocs_claim_compares_the_interval_with_the_papers_error(value, lo, hi, verdict):
+    rec = asdict(Record("nocs", "nocs_net, unseen instances", "synthetic", "nocs_cm", value, lo, hi, "release", 0))
+    (claim,) = [c for c in results.claims([rec]) if "NOCS network" in c[0]]
+    assert claim[1].startswith(f"{value:.2f} [{lo:.2f}, {hi:.2f}]") and claim[2].startswith(verdict)

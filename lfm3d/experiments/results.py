@@ -35,8 +35,8 @@ def _find(records: list[dict], table: str, row: str, split: str, metric: str) ->
                 None)
 
 
-def _cell(r: dict | None) -> str:
-    return "–" if r is None else format_value(r["value"], r["ci_low"], r["ci_high"])
+def _cell(r: dict | None, digits: int = 1) -> str:
+    return "–" if r is None else format_value(r["value"], r["ci_low"], r["ci_high"], digits)
 
 
 def _both_zero(a: dict | None, b: dict | None) -> bool:
@@ -125,9 +125,13 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
                     SIGNIFICANT if low else REVERSED))
     nocs = _find(records, "nocs", "nocs_net, unseen instances", "synthetic", "nocs_cm")
     if nocs:
-        out.append((f"Sec. 4.2: the NOCS network reaches {paper.NOCS_ERROR_CM} cm on unseen shoes",
-                    f"{nocs['value']:.2f} cm on unseen shoe instances",
-                    SIGNIFICANT if nocs["value"] <= 1.5 * paper.NOCS_ERROR_CM else "not reproduced at this scale"))
+        lo, target = nocs["ci_low"], paper.NOCS_ERROR_CM
+        reached = lo is not None and lo <= target
+        nocs_verdict = (SIGNIFICANT if reached else
+                        f"close, not reached (the interval lies above {target:g} cm, within 1.5 ×)"
+                        if nocs["value"] <= 1.5 * target else "not reproduced at this scale")
+        out.append((f"Sec. 4.2: the NOCS network reaches {target} cm on unseen shoes",
+                    f"{_cell(nocs, 2)} cm on unseen shoe instances", nocs_verdict))
     return out
 
 
