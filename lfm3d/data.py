@@ -171,7 +171,6 @@ class PairSetConfig:
     instances: tuple[int, ...]
     n_pairs: int
     angle_range: tuple[float, float] = (90.0, 120.0)
-    angle_bands: tuple[tuple[float, float], ...] = ()
     image_size: int = 256
     seed: int = 0
     pairs_per_shard: int = 32
@@ -179,6 +178,7 @@ class PairSetConfig:
     min_covisible: float = 0.1
     backgrounds: str = "images"  # "images": half plain colours, half photos/textures; "plain"
     cameras: CameraDistribution = field(default_factory=CameraDistribution)
+    angle_bands: tuple[tuple[float, float], ...] = ()
 
     def params(self) -> dict:
         """Every parameter, JSON-able (the shard manifest's `params`)."""
