@@ -19,6 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from lfm3d import featurepairs, train  # noqa: E402
 from lfm3d.data import PairDataset, PairSetConfig, write_pairs  # noqa: E402
 from lfm3d.experiments import matchers  # noqa: E402
+from lfm3d.experiments.cache import cached_file  # noqa: E402
 from lfm3d.experiments.scales import get_scale  # noqa: E402
 from lfm3d.matcher import Matcher  # noqa: E402
 
@@ -26,13 +27,10 @@ from lfm3d.matcher import Matcher  # noqa: E402
 def feature_pairs(root: Path, config: PairSetConfig, extractor: str, keypoints: int) -> list[dict]:
     """Rendered pairs of `config` in root/pairs and their features in root/features.npz (cached)."""
     dataset = PairDataset(write_pairs(root / "pairs", config, progress=False))
-    path = root / f"features-{extractor}-{keypoints}.npz"
-    if path.exists():
-        return featurepairs.load_feature_pairs(path)
-    pairs = [featurepairs.feature_pair_from_rendered(dataset[i], extractor, keypoints)
-             for i in tqdm(range(len(dataset)), desc=f"features {root.name}", leave=False)]
-    featurepairs.save_feature_pairs(path, pairs)
-    return pairs
+    return cached_file(root / f"features-{extractor}-{keypoints}.npz",
+                       lambda: [featurepairs.feature_pair_from_rendered(dataset[i], extractor, keypoints)
+                                for i in tqdm(range(len(dataset)), desc=f"features {root.name}", leave=False)],
+                       featurepairs.save_feature_pairs, featurepairs.load_feature_pairs)
 
 
 def main():

@@ -72,9 +72,11 @@ def _image_size(pair: dict, i: int) -> tuple[int, int]:
     return w, h
 
 
-def _match(method: Method, pair: dict, f0: dict, f1: dict) -> tuple[np.ndarray, np.ndarray]:
+def _match(method: Method, pair: dict, f0: dict, f1: dict, labels=None) -> tuple[np.ndarray, np.ndarray]:
     if callable(method.matcher):
         return method.matcher(pair, f0, f1)
+    if method.matcher == "ground_truth":
+        return ground_truth_matches(labels)
     if method.matcher == "mnn":
         return baselines.mutual_nearest_neighbours(f0["descriptors"], f1["descriptors"])
     if method.matcher == "ratio":
@@ -109,8 +111,9 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
     (matches0, scores0) skips the matcher (shared by methods that only filter its output).
     keep_matches: also store matches0, scores0 and gt0 (for `statistics.pr_counts`)."""
     T_gt = geometry.relative_pose(pair["cam_from_world0"], pair["cam_from_world1"])
+    rendered = "instance" in pair and "depth0" in pair
     rec = {"method": method.name, "name": str(pair.get("name", "")), "category": str(pair.get("category", "")),
-           "instance": f"{pair['category']}/{int(pair['instance'])}" if "instance" in pair and "depth0" in pair else "",
+           "instance": f"{pair['category']}/{int(pair['instance'])}" if rendered else "",
            "angle": float(pair.get("angle", geometry.optical_axis_angle(pair["cam_from_world0"],
                                                                         pair["cam_from_world1"]))),
            "n_matches": np.nan, "predicted": np.nan, "correct": np.nan, "gt": np.nan,
@@ -130,9 +133,7 @@ def evaluate_pair(pair: dict, method: Method, feats: tuple[dict, dict] | None, l
         R, t = (T[:3, :3], T[:3, 3]) if T is not None else (None, None)
     else:
         f0, f1 = feats
-        if matches is None and method.matcher == "ground_truth":
-            matches = ground_truth_matches(labels)
-        matches0, scores0 = matches if matches is not None else _match(method, pair, f0, f1)
+        matches0, scores0 = matches if matches is not None else _match(method, pair, f0, f1, labels)
         if method.nocs_filter is not None:
             matches0, scores0 = baselines.nocs_filter(
                 matches0, scores0, _nocs_at(pair, 0, f0["keypoints"], nocs_maps),

@@ -1,7 +1,8 @@
 """Per-pair records (`lfm3d.evaluation`) -> table rows: Acc@N / AUC with bootstrap intervals
 over object instances (the cluster bootstrap: a pair's errors are not independent of its
-instance's other pairs; `clusters_of`), pooled match precision / recall, paired differences between two methods on the
-same pairs, and the precision / recall curves of Fig. 4 with its two statistics.
+instance's other pairs; `clusters_of`), pooled match precision / recall, paired differences
+between two methods on the same pairs, and the precision / recall curves of Fig. 4 with its
+two statistics.
 
 Precision with nothing predicted is undefined: NaN (the convention of `lfm3d.metrics`), in a
 pair's record, in a pooled row and on a curve.
@@ -27,6 +28,11 @@ def clusters_of(records: list[dict]) -> np.ndarray:
     """The bootstrap cluster of each record: its object instance ("category/instance") for a
     rendered pair, else the pair itself (a real photograph pair has no instance)."""
     return np.array([r.get("instance") or f"pair {r.get('pair', r.get('name', i))}" for i, r in enumerate(records)])
+
+
+def _cluster_by_pair(records: list[dict]) -> dict:
+    """pair index -> its bootstrap cluster (`clusters_of`), the same for every method's record."""
+    return dict(zip((r["pair"] for r in records), clusters_of(records)))
 
 
 def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[dict]:
@@ -84,7 +90,7 @@ def paired_differences(records: list[dict], reference: str, column: str = "Acc@1
     thresholds = {f"Acc@{t:g}": (metrics.accuracy_at, t) for t in metrics.ACC_THRESHOLDS}
     thresholds.update({f"AUC@{t:g}": (metrics.pose_auc, t) for t in metrics.AUC_THRESHOLDS})
     fn, t = thresholds[column]
-    by, cluster = {}, dict(zip((r["pair"] for r in records), clusters_of(records)))
+    by, cluster = {}, _cluster_by_pair(records)
     for r in records:
         by.setdefault(r["method"], {})[r["pair"]] = r["rot_err"]
     if reference not in by:
@@ -170,7 +176,7 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
                thresholds: np.ndarray | None = None) -> dict:
     """Pooled PR curves per method (records from `evaluation.evaluate_pairs(..., keep_matches=True)`) and the Fig. 4
     statistics of each against `reference`, with 95% bootstrap intervals over instances (the same
-    resampled pairs for a method and the reference). Returns {"curves": {method: {thresholds,
+    resampled instances for a method and the reference). Returns {"curves": {method: {thresholds,
     precision, recall}}, "rows": [{method, <stat>, <stat>_lo, <stat>_hi, ...}]}."""
     t = np.linspace(0.0, 1.0, 101) if thresholds is None else np.asarray(thresholds, float)
     names = list(dict.fromkeys(r["method"] for r in records))
@@ -180,7 +186,7 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
     counts = {n: pr_counts(rs, t) for n, rs in by_method.items()}
     curves = {n: pr_curve(rs, t) for n, rs in by_method.items()}
     ref = counts[reference]
-    cluster = dict(zip((r["pair"] for r in records), clusters_of(records)))
+    cluster = _cluster_by_pair(records)
     rng = np.random.default_rng(seed)             # one stream: each method its own resamples
     rows = []
     for n in names:

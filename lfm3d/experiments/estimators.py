@@ -3,8 +3,9 @@ class-agnostic inverse-depth network (U-Nets of lfm3d.signalnet), trained once o
 them (lfm3d.signaldata, instances of their own range, `SignalScale.instance_start` and up) and
 cached as `Artefact`s with their validation curve, or, where the scale says `released`, loaded
 from the committed release models (`experiments.models`; `experiments.release` writes them);
-the sources by name; their evaluation on every pair-set instance (all unseen by the networks): NOCS error in cm over pixels and at keypoints
-with a bootstrap over instances, depth RMSE after alignment against a constant.
+the sources by name; their evaluation on every pair-set instance (all unseen by the networks):
+NOCS error in cm over pixels and at keypoints with a bootstrap over instances, depth RMSE
+after alignment against a constant.
 """
 from __future__ import annotations
 

@@ -22,8 +22,8 @@ from .datasets import (EVAL_SPLITS, TEMPLE_BANDS, ensure_features, eval_features
 from .estimators import ensure_nocs_net
 from .methods import learned_method
 from .paper import FIG4
-from .rows import (ALIKED_LIGHTGLUE, ANGLE_BAND_ROWS, ANGLE_BANDS, FIG4_SPLITS, LFM3D_REFERENCES, NOISE_SIGMAS, PRETRAINED_2D, REFERENCE_3D,
-                   TABLE1_LEARNED, TABLE1_METHODS, UNAVAILABLE_ROWS, keypoint_counts)
+from .rows import (ALIKED_LIGHTGLUE, ANGLE_BAND_ROWS, ANGLE_BANDS, FIG4_SPLITS, LFM3D_REFERENCES, NOISE_SIGMAS,
+                   PRETRAINED_2D, REFERENCE_3D, TABLE1_LEARNED, TABLE1_METHODS, UNAVAILABLE_ROWS, keypoint_counts)
 from .scales import get_scale
 
 
@@ -205,8 +205,8 @@ def keypoint_table(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000
                    learned_method(S, "LFM-3D NOCS (shoe)", label=f"LFM-3D ({n})", progress=progress)]
         records += evaluate_split(S, "shoe", methods, n, progress=progress)
         detected[n] = detected_keypoints(S, "shoe", n)
-    binding = "; ".join(f"{n}: median {np.median(d):.0f} detected per view, {np.mean(d >= n):.0%} of views at the cap"
-                        for n, d in detected.items())
+    binding = "; ".join(f"{n}: median {np.median(d):.0f} detected per view, "
+                        f"{np.mean(d >= n):.0%} of views at the cap" for n, d in detected.items())
     return write_results({"shoe": records}, out_dir, "table4", "Table 4: keypoints per view at test time (shoe)",
                          reference=None, n_boot=n_boot, seed=seed,
                          notes=f"Trained with {S.train.max_keypoints} keypoints per view; no retraining. Cap {binding} "
@@ -281,7 +281,8 @@ def signal_noise_curve(scale, sigmas: Iterable[float] = NOISE_SIGMAS, n_boot: in
 def angle_band_experiment(scale, n_boot: int = 1000, seed: int = 0, progress: bool = False) -> list[dict]:
     """Acc@15 by the angle between the views (`ANGLE_BANDS`, beyond the paper) of the pretrained
     and finetuned 2D matchers and LFM-3D with estimated and with rendered NOCS (`ANGLE_BAND_ROWS`)
-    on the shoe test instances at 0-180 deg (split "shoe-bands"): `statistics.band_rows`."""
+    on the shoe test instances, as many pairs in each band (split "shoe-bands"):
+    `statistics.band_rows`."""
     S = get_scale(scale)
     methods = [learned_method(S, name, progress=progress) for name in ANGLE_BAND_ROWS]
     return band_rows(evaluate_split(S, "shoe-bands", methods, progress=progress), ANGLE_BANDS, "Acc@15", n_boot, seed)
