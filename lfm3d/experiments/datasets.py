@@ -36,11 +36,19 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
     and `train_angle`; "test" the held-out [train_instances, train_instances + test_instances)
     and `test_angle`; "bands" the test instances in each of `rows.ANGLE_BANDS` in turn
     (`band_pairs` a category; 5% co-visible pixels suffice). Pairs per category come from
-    `train_pairs` / `test_pairs`."""
+    `train_pairs` / `test_pairs`. "release-train" / "release-val": the release matchers' pair
+    sets (`scales.MatcherReleaseScale`)."""
     S = get_scale(scale)
-    d = S.data
+    d, r = S.data, S.matcher_release
+    size = d.image_size
     if split == "train":
         instances, angle, per_cat, seed = range(d.train_instances), d.train_angle, d.train_pairs, S.seed
+        size = d.train_image_size or d.image_size
+    elif split in ("release-train", "release-val"):
+        size = r.image_size
+        instances, angle, per_cat, seed = ((range(*r.instances), d.train_angle, r.pairs, S.seed + 10)
+                                           if split == "release-train" else
+                                           (range(*r.val_instances), d.test_angle, r.val_pairs, S.seed + 11))
     elif split == "test":
         instances = range(d.train_instances, d.train_instances + d.test_instances)
         angle, per_cat, seed = d.test_angle, d.test_pairs, S.seed + 1
@@ -48,10 +56,10 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
         instances = range(d.train_instances, d.train_instances + d.test_instances)
         angle, per_cat, seed = (ANGLE_BANDS[0][0], ANGLE_BANDS[-1][1]), d.band_pairs, S.seed + 2
     else:
-        raise ValueError(f"split must be 'train', 'test' or 'bands', got {split!r}")
+        raise ValueError(f"split must be 'train', 'test', 'bands', 'release-train' or 'release-val', got {split!r}")
     categories = tuple(categories)
     return PairSetConfig(categories=categories, instances=tuple(instances), n_pairs=per_cat * len(categories),
-                         angle_range=tuple(angle), image_size=d.image_size, seed=seed,
+                         angle_range=tuple(angle), image_size=size, seed=seed,
                          pairs_per_shard=d.pairs_per_shard, min_covisible=0.05 if split == "bands" else 0.1,
                          angle_bands=ANGLE_BANDS if split == "bands" else ())
 

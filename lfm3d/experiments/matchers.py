@@ -20,7 +20,8 @@ from lfm3d.matcher import Matcher, MatcherConfig, lightglue_config
 from lfm3d.shapes import SEEN_CATEGORIES
 from lfm3d.signals import SIGNAL_DIMS
 
-from .cache import Artefact, cached_file, seeded
+from . import models
+from .cache import Artefact, cached_file, seeded, slug
 from .datasets import (ensure_features, ensure_homography_pairs, ensure_pairs, features_artefact, homography_artefact,
                        pairs_artefact)
 from .estimators import make_source, source_artefact
@@ -116,50 +117,52 @@ def variant_config(scale: str | Scale, variant: Variant) -> MatcherConfig:
 
 
 # --------------------------------------------------------------------- training data
-def category_features(scale: str | Scale, category: str, progress: bool = True) -> list[dict]:
-    """Feature pairs with ground truth (no signal) of the training pairs of `category`,
+def category_features(scale: str | Scale, category: str, progress: bool = True, split: str = "train") -> list[dict]:
+    """Feature pairs with ground truth (no signal) of the training pairs of `category` (pair
+    split `split`: "train", or the release matchers' "release-train" / "release-val"),
     `train.max_keypoints` per view (the test features are `datasets.eval_features`)."""
     S = get_scale(scale)
-    dataset = ensure_pairs(S, "train", [category], progress=progress)
-    return ensure_features(pairs_artefact(S, "train", [category]), dataset, S.features.extractor,
+    dataset = ensure_pairs(S, split, [category], progress=progress)
+    return ensure_features(pairs_artefact(S, split, [category]), dataset, S.features.extractor,
                            S.train.max_keypoints, progress=progress)
 
 
-def signals_artefact(scale: str | Scale, category: str, spec: str) -> Artefact:
+def signals_artefact(scale: str | Scale, category: str, spec: str, split: str = "train") -> Artefact:
     """The 3D signal of source `spec` at the keypoints of `category_features`."""
     S = get_scale(scale)
-    features = features_artefact(pairs_artefact(S, "train", [category]), S.features.extractor, S.train.max_keypoints)
+    features = features_artefact(pairs_artefact(S, split, [category]), S.features.extractor, S.train.max_keypoints)
     source = source_artefact(spec, S, category)
-    return Artefact(S.name, "signals_at_keypoints", f"train-{category}-{spec}", {"spec": spec},
+    return Artefact(S.name, "signals_at_keypoints", f"{split}-{category}-{spec}", {"spec": spec},
                     (features,) + ((source,) if source else ()), SIGNAL_CODE)
 
 
-def category_signals(scale: str | Scale, category: str, spec: str, progress: bool = True) -> list[dict]:
+def category_signals(scale: str | Scale, category: str, spec: str, progress: bool = True,
+                     split: str = "train") -> list[dict]:
     """`signal0/1` at the keypoints of `category_features` from the source `spec`
     (`estimators.make_source`: "nocs_net", "depth_net", "oracle_nocs", ...); cached."""
     S = get_scale(scale)
-    pairs = category_features(S, category, progress)
+    pairs = category_features(S, category, progress, split)
 
     def build():
         source = make_source(spec, S, category)
-        dataset = ensure_pairs(S, "train", [category], progress=progress)
+        dataset = ensure_pairs(S, split, [category], progress=progress)
         out = []
         for i in tqdm(range(len(pairs)), desc=f"signals {spec}", disable=not progress, leave=False):
             out.append({f"signal{side}": featurepairs.keypoint_signal(*source(view), pairs[i][f"keypoints{side}"])
                         for side, view in zip("01", pair_views(dataset[i]))})
         return out
 
-    return cached_file(signals_artefact(S, category, spec).folder / "signals.npz", build,
+    return cached_file(signals_artefact(S, category, spec, split).folder / "signals.npz", build,
                        featurepairs.save_feature_pairs, featurepairs.load_feature_pairs)
 
 
-def variant_pairs(scale: str | Scale, variant: Variant, progress: bool = True) -> list[dict]:
-    """The feature pairs a variant trains on, with its signal."""
+def variant_pairs(scale: str | Scale, variant: Variant, progress: bool = True, split: str = "train") -> list[dict]:
+    """The feature pairs a variant trains on (pair split `split`), with its signal."""
     out = []
     for category in variant.categories:
-        pairs = category_features(scale, category, progress)
+        pairs = category_features(scale, category, progress, split)
         if variant.signal is not None:
-            sig = category_signals(scale, category, variant.source_spec, progress)
+            sig = category_signals(scale, category, variant.source_spec, progress, split)
             pairs = [{**p, **q} for p, q in zip(pairs, sig)]
         out += pairs
     return out
@@ -186,8 +189,9 @@ def _matcher_artefact(S: Scale, name: str, config: MatcherConfig, train_config: 
 
 
 def _train_cached(artefact: Artefact, config: MatcherConfig, train_config: train.TrainConfig,
-                  pairs: list[dict], init: Path | None, progress: bool) -> Path:
-    """Train (or resume, or reuse) the model of `artefact`; returns its model.pt."""
+                  pairs: list[dict], init: Path | None, progress: bool, val: list[dict] | None = None) -> Path:
+    """Train (or resume, or reuse) the model of `artefact` on `pairs`, validated on `val`
+    (default: `holdout` of `pairs`); returns its model.pt."""
     done = artefact.folder / "model.pt"
     if done.exists():
         return done
@@ -195,7 +199,7 @@ def _train_cached(artefact: Artefact, config: MatcherConfig, train_config: train
         model = Matcher(config)
     if init is not None:
         train.load_matcher_checkpoint(model, init, allow_2d_into_3d=True)
-    fit, val = holdout(pairs, seed=train_config.seed)
+    fit, val = holdout(pairs, seed=train_config.seed) if val is None else (pairs, val)
     history = train.train_matcher(model, fit, artefact.folder, train_config, val, progress=progress)
     save_checkpoint(done, {"matcher_config": asdict(config), "model": model.cpu().state_dict(),
                            "history": history, "params": artefact.params})
@@ -269,5 +273,68 @@ def stage1_or_pretrained(scale: str | Scale, progress: bool = True) -> Matcher:
     return Matcher(matcher_config_from_scale(scale)).eval() if path is None else train.load_trained(path)
 
 
+# ---------------------------------------------------------------------- release matchers
+def release_training_config(scale: str | Scale, seed: int) -> train.TrainConfig:
+    S = get_scale(scale)
+    return train_config_from_scale(S, "stage2", steps=S.matcher_release.steps, seed=seed)
 
+
+def _variant_inputs(S: Scale, variant: Variant, split: str) -> list[Artefact]:
+    """The training features (and 3D signals) of `variant` on pair split `split`."""
+    out = []
+    for category in variant.categories:
+        out.append(features_artefact(pairs_artefact(S, split, [category]), S.features.extractor,
+                                     S.train.max_keypoints))
+        if variant.signal is not None:
+            out.append(signals_artefact(S, category, variant.source_spec, split))
+    return out
+
+
+def release_artefact(scale: str | Scale, variant: Variant, seed: int) -> Artefact:
+    """The release matcher `variant` of training seed `seed` (`scales.MatcherReleaseScale`):
+    finetuned from the pretrained backbone like `ensure_variant`, on the release pair set,
+    validated on the held-out training-range instances."""
+    S = get_scale(scale)
+    inputs = _variant_inputs(S, variant, "release-train") + _variant_inputs(S, variant, "release-val")
+    return _matcher_artefact(S, f"release-{variant.name}-seed{seed}", variant_config(S, variant),
+                             release_training_config(S, seed), {"variant": asdict(variant)}, tuple(inputs))
+
+
+def train_release_variant(scale: str | Scale, variant: Variant, seed: int, progress: bool = True) -> Path:
+    """Train (resumable) the release matcher of `release_artefact`; returns its model.pt."""
+    S = get_scale(scale)
+    if _stage1_artefacts(S) is not None:
+        raise ValueError("release matchers finetune the pretrained lightglue backbone (no stage 1)")
+    fit, val = (variant_pairs(S, variant, progress, split) for split in ("release-train", "release-val"))
+    return _train_cached(release_artefact(S, variant, seed), variant_config(S, variant),
+                         release_training_config(S, seed), fit, None, progress, val)
+
+
+def release_name(variant: Variant, seed: int) -> str:
+    """models/<name>.safetensors of a release matcher: 'matcher-lfm-3d-nocs-shoe-seed0'."""
+    return f"matcher-{slug(variant.name)}-seed{seed}"
+
+
+def is_released(scale: str | Scale, name: str) -> bool:
+    """Whether `name` (a variant) is one of the scale's release matchers."""
+    return name in get_scale(scale).matcher_release.variants
+
+
+def load_variant(scale: str | Scale, name: str, seed: int | None = None, progress: bool = True) -> Matcher:
+    """The trained matcher of variant `name`: the committed release model of training seed
+    `seed` (default: the first) when the scale releases it (models/, checked against its card),
+    else trained on first use (`ensure_variant`, the scale's seed only)."""
+    S = get_scale(scale)
+    variant = variant_by_name(name)
+    if is_released(S, name):
+        seed = S.matcher_release.seeds[0] if seed is None else seed
+        if seed not in S.matcher_release.seeds:
+            raise ValueError(f"{name!r} is released for seeds {S.matcher_release.seeds}, not {seed}")
+        config = variant_config(S, variant)
+        model = Matcher(config, pretrained=False)
+        models.load_model(release_name(variant, seed), model, asdict(config))
+        return model.eval()
+    if seed not in (None, S.seed):
+        raise ValueError(f"{name!r} is not a release matcher of scale {S.name!r}: only seed {S.seed} is trained")
+    return train.load_trained(ensure_variant(S, variant, progress))
 

@@ -10,7 +10,7 @@ from lfm3d import train
 from lfm3d.evaluation import Method, memoized_matcher
 
 from .estimators import make_source
-from .matchers import Variant, ensure_variant, stage1_or_pretrained, variant_by_name
+from .matchers import Variant, load_variant, stage1_or_pretrained, variant_by_name
 from .rows import PRETRAINED_2D
 from .scales import Scale, get_scale
 
@@ -25,16 +25,17 @@ def variant_source(scale: str | Scale, variant: Variant, source=None):
 
 def learned_method(scale: str | Scale, name: str, source=None, label: str | None = None,
                    nocs_filter: float | None = None, nocs_maps: Callable | None = None,
-                   progress: bool = False) -> Method:
+                   progress: bool = False, seed: int | None = None) -> Method:
     """A Method of a trained matcher on the scale's features: `PRETRAINED_2D` (stage 1, or the
-    pretrained LightGlue backbone) or an `all_variants()` name (trained on first use by
-    `ensure_variant`), with its 3D signal `source` (default: the one it was trained with)."""
+    pretrained LightGlue backbone) or an `all_variants()` name (`matchers.load_variant`: the
+    release model of training seed `seed`, or trained on first use), with its 3D signal
+    `source` (default: the one it was trained with)."""
     S = get_scale(scale)
     if name == PRETRAINED_2D:
         model, src = stage1_or_pretrained(S, progress), None
     else:
         variant = variant_by_name(name)
-        model = train.load_trained(ensure_variant(S, variant, progress))
+        model = load_variant(S, name, seed, progress)
         src = variant_source(S, variant, source)
     return Method(label or name, S.features.extractor, memoized_matcher(train.pair_matcher(model, src)),
                   nocs_filter, nocs_maps)

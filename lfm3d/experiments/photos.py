@@ -9,7 +9,7 @@ import sys
 from lfm3d import baselines, train
 from lfm3d.signals import memoized_source
 
-from .matchers import ensure_variant, variant_artefact, variant_by_name
+from .matchers import is_released, load_variant, variant_artefact, variant_by_name
 from .methods import variant_source
 from .rows import ALIKED_LIGHTGLUE
 from .scales import get_scale
@@ -35,10 +35,10 @@ def photo_matcher(name: str, scale="release", progress: bool = True):
     if row == ALIKED_LIGHTGLUE.name:
         return pretrained_lightglue, None
     variant = variant_by_name(row)
-    if not (variant_artefact(S, variant).folder / "model.pt").exists():
+    if not is_released(S, row) and not (variant_artefact(S, variant).folder / "model.pt").exists():
         print(f"lfm3d: training the `{S.name}` model {row!r} on first use (cached under runs/{S.name}/; "
               "minutes to an hour on a CPU)", file=sys.stderr)
-    model = train.load_trained(ensure_variant(S, variant, progress))
+    model = load_variant(S, row, progress=progress)
     source = memoized_source(variant_source(S, variant))
     return train.pair_matcher(model, source), source
 

@@ -1,6 +1,6 @@
-"""Scale presets of the experiments: `smoke` (tests), `small` (default, `make figures` on a
-2-core CPU), `release` (`small` with the committed release signal networks, `make train` trains them),
-`paper` (the paper's sizes, for a GPU).
+"""Scale presets of the experiments: `smoke` (tests), `small` (every model trained from scratch
+inside `make figures` on a 2-core CPU), `release` (default: the committed release models, which
+`make train` trains, evaluated at 512 px and 1024 keypoints), `paper` (the paper's sizes, for a GPU).
 
 Each experiment step reads its own frozen section (`scale.data`, `scale.features`, ...); the
 library modules never see a preset. Artefacts go under `runs/<scale>/` (lfm3d.experiments.cache).
@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 @dataclass(frozen=True)
 class DataScale:
     image_size: int = 256            # longer image side in pixels (aspect ratio is randomized)
+    train_image_size: int = 0        # the training pairs' (0: image_size)
     train_instances: int = 16        # instances per category used for training
     test_instances: int = 4          # held-out instances per category
     train_pairs: int = 256           # training pairs per category
@@ -112,6 +113,28 @@ RELEASE_SIGNALS = SignalScale(instances=2048, train_crops=32768, steps=30_000, e
 
 
 @dataclass(frozen=True)
+class MatcherReleaseScale:
+    """The release matchers (`make train`, committed under models/, loaded by `make figures`):
+    `variants` (matchers.Variant names, each of one category) trained for every seed in `seeds`
+    on their own pair set, `pairs` pairs (`DataScale.train_angle`) of the class's instances
+    [instances), validated every `TrainScale.val_every` steps on `val_pairs` 90-120 deg pairs of
+    the held-out training-range instances [val_instances): no test instance, no instance of the
+    signal networks (SignalScale.instance_start on)."""
+    variants: tuple[str, ...] = ()
+    seeds: tuple[int, ...] = (0, 1)
+    instances: tuple[int, int] = (100, 164)
+    pairs: int = 2048
+    val_instances: tuple[int, int] = (900, 916)
+    val_pairs: int = 64
+    image_size: int = 256
+    steps: int = 600
+
+
+# The shoe headline rows of Fig. 4 / Table 1, released with two training seeds.
+RELEASE_MATCHERS = MatcherReleaseScale(variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"))
+
+
+@dataclass(frozen=True)
 class Scale:
     name: str
     seed: int = 0
@@ -120,6 +143,7 @@ class Scale:
     matcher: MatcherScale = field(default_factory=MatcherScale)
     train: TrainScale = field(default_factory=TrainScale)
     signals: SignalScale = field(default_factory=SignalScale)
+    matcher_release: MatcherReleaseScale = field(default_factory=MatcherReleaseScale)
 
 
 SCALES: dict[str, Scale] = {
@@ -137,10 +161,13 @@ SCALES: dict[str, Scale] = {
                             steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
     ),
     "small": Scale(name="small"),
-    # `small` but the signal networks (lfm3d.experiments.estimators: their release recipe,
-    # loaded from models/; `retrain=True` trains it) and 16 test instances per category (the
-    # same number of test pairs), for the bootstrap over instances.
-    "release": Scale(name="release", data=DataScale(test_instances=16), signals=RELEASE_SIGNALS),
+    # The paper's regime as far as a 2-core CPU allows: the release signal networks and shoe
+    # matchers (loaded from models/, `make train` trains them; the other variants train as at
+    # `small`, on 256 px pairs), test renders at 512 px with 1024 keypoints per view, 16 test
+    # instances per category (the same number of test pairs) for the bootstrap over instances.
+    "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16),
+                     features=FeatureScale(max_keypoints=1024), signals=RELEASE_SIGNALS,
+                     matcher_release=RELEASE_MATCHERS),
     "paper": Scale(
         name="paper",
         data=DataScale(image_size=640, train_instances=300, test_instances=27,
