@@ -5,6 +5,7 @@ import pytest
 
 from lfm3d import report
 from lfm3d.experiments import results
+from lfm3d.experiments.rows import seed_row
 from lfm3d.report import Record, records_table, update_results
 
 
@@ -72,6 +73,24 @@ def test_claims_read_paired_differences_and_separated_intervals():
                      results.SIGNIFICANT)
     assert found["Table 1: LFM-3D MDE (camera) beats SG-Finetuned (camera) on camera 90–120° pairs (Acc@15)"][1] \
         == results.MISSING
+
+
+def test_claims_need_every_training_seed_to_agree():
+    lfm, ft = "LFM-3D NOCS (shoe)", "SG-Finetuned (shoe)"
+    lfm1, ft1 = seed_row(lfm, 1), seed_row(ft, 1)
+
+    def claim(seed1_interval):
+        records = [as_json("table1", lfm, "shoe", f"acc@15 - {ft}", 20.0, 8.0, 31.0),
+                   as_json("table1", lfm1, "shoe", f"acc@15 - {ft1}", 5.0, *seed1_interval)]
+        records += [as_json("table1", n, "shoe", "acc@15", 10.0, 5.0, 15.0) for n in (lfm, ft, lfm1, ft1)]
+        found = {c: (e, v) for c, e, v in results.claims(records)}
+        return found[f"Table 1: {lfm} beats {ft} on shoe 90–120° pairs (Acc@15)"]
+
+    evidence, verdict = claim((1.0, 9.0))          # both seeds' intervals above 0
+    assert verdict == results.SIGNIFICANT + " (each of 2 training seeds)"
+    assert evidence.startswith("training seed 0: ") and "; training seed 1: " in evidence and "5.0 [1.0, 9.0]" in evidence
+    _, verdict = claim((-2.0, 9.0))                # seed 1 contains 0: the claim does not stand
+    assert verdict.startswith("not resolved here (the training seeds disagree")
 
 
 def test_results_markdown_puts_every_table_beside_the_paper(tmp_path):

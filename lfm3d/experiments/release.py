@@ -90,6 +90,14 @@ def release_network(scale: str | Scale, signal: str, categories: list[str], fold
     return models.save_model(name, net, card, half=abs(errors["float16"] - errors["float32"]) < 0.01)
 
 
+def _window_means(train_log: list[dict], width: int) -> list[dict]:
+    """The training loss averaged over consecutive windows of `width` steps: [{step (the
+    window's last), loss}]."""
+    return [{"step": train_log[i:i + width][-1]["step"],
+             "loss": float(np.mean([r["loss"] for r in train_log[i:i + width]]))}
+            for i in range(0, len(train_log), width)]
+
+
 def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
     """Train (resumable) the release matcher `variant` of training seed `seed` and write it to
     models/ with its card. CPU and wall seconds are summed over resumed sessions (cost.json in
@@ -131,6 +139,7 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
             "code": made["code"], "steps": len(history["train"]), "train_cpu_s": cost["train_cpu_s"],
             "wall_s": cost["wall_s"], "machine": sessions[-1].get("machine"), "commit": sessions[-1].get("commit"),
             "curve": [{k: v[k] for k in ("step", "loss", "precision", "recall")} for v in history["val"]],
+            "train_loss": _window_means(history["train"], 25),
             "metric": "pooled match precision / recall on the release-val pairs (90-120 deg, held-out "
                       "training-range instances)",
             "parameters": sum(p.numel() for p in model.parameters()), "precision": scores,

@@ -12,7 +12,7 @@ from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 
 from . import paper
 from .rows import (LEARNED_PAPER_ROWS, LFM3D_REFERENCES, LFM3D_SPLITS, PAPER_ROWS, PRETRAINED_2D, REFERENCE_3D,
-                   TABLE2_PAPER_ROWS)
+                   TABLE2_PAPER_ROWS, seed_row)
 from .scales import get_scale
 
 SPLIT_ORDER = ("shoe", "camera", "unseen")
@@ -63,19 +63,46 @@ def _below_paper(r: dict | None, paper_value: float | None) -> str:
     return f"; smaller than the paper's (+{paper_value:g} lies above the interval)"
 
 
+def _seeds(records: list[dict], *rows: str) -> list[tuple[str, ...]]:
+    """`rows` at the first training seed and at every other seed all of them have records of
+    (`rows.seed_row`): one tuple of row names a seed."""
+    names = {r["row"] for r in records}
+    out = [rows]
+    for s in range(1, 10):
+        if all(seed_row(row, s) in names for row in rows if row != PRETRAINED_2D):
+            out.append(tuple(row if row == PRETRAINED_2D else seed_row(row, s) for row in rows))
+    return out
+
+
+def _over_seeds(parts: list[tuple[str, str]]) -> tuple[str, str]:
+    """(evidence, verdict) from one (evidence, verdict) a training seed: a verdict stands only
+    when every seed's instance-bootstrap verdict is the same (the seed spread counts)."""
+    if len(parts) == 1:
+        return parts[0]
+    evidence = "; ".join(f"training seed {i}: {e}" for i, (e, _) in enumerate(parts))
+    verdicts = list(dict.fromkeys(v for _, v in parts))
+    if len(verdicts) == 1:
+        return evidence, f"{verdicts[0]} (each of {len(parts)} training seeds)"
+    return evidence, "not resolved here (the training seeds disagree: " + " / ".join(v for _, v in parts) + ")"
+
+
 def claims(records: list[dict]) -> list[tuple[str, str, str]]:
     """The paper's claims checked against our records: (claim, our evidence, verdict). LFM-3D
     against the finetuned 2D matcher uses the paired-bootstrap differences of Table 1 and
-    Fig. 4 (same pairs); other comparisons need non-overlapping intervals."""
+    Fig. 4 (same pairs); other comparisons need non-overlapping intervals. Where the release
+    matchers have several training seeds, each seed is checked and the verdicts must agree."""
     out = []
     for lfm, ref in LFM3D_REFERENCES.items():
         split = LFM3D_SPLITS[lfm]
-        d = _find(records, "table1", lfm, split, f"acc@15 - {ref}")
-        a, b = (_find(records, "table1", n, split, "acc@15") for n in (lfm, ref))
-        ours = f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}"
+        parts = []
+        for lfm_s, ref_s in _seeds(records, lfm, ref):
+            d = _find(records, "table1", lfm_s, split, f"acc@15 - {ref_s}")
+            a, b = (_find(records, "table1", n, split, "acc@15") for n in (lfm_s, ref_s))
+            parts.append((f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}",
+                          FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"])))
         what = ("beyond the paper: LFM-3D with the rendered (exact) NOCS beats" if lfm == REFERENCE_3D
                 else f"Table 1: {lfm} beats") + f" {ref} on {split} 90–120° pairs (Acc@15)"
-        out.append((what, ours, FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"])))
+        out.append((what, *_over_seeds(parts)))
     for split, lfm, raw in (("shoe", "LFM-3D NOCS (shoe)", "SG + NOCS (shoe)"),
                             ("camera", "LFM-3D MDE (camera)", "SG + MDE (camera)"),
                             ("shoe", REFERENCE_3D, None)):
@@ -84,27 +111,35 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
             out.append(("beyond the paper: LFM-3D with the rendered NOCS raises the match recall (shoe, Fig. 4)",
                         f"max-recall gain {_cell(gain)} points", verdict(gain and gain["ci_low"], gain and gain["ci_high"])))
             continue
-        gain = _find(records, "fig4", lfm, split, "recall_gain")
-        prec = _find(records, "fig4", lfm, split, "precision_gain@baseline_max_recall")
         ref = paper.FIG4.get(split, {})
         paper_txt = (f" (paper: +{ref['recall_gain_over_finetuned']} recall, "
                      f"+{ref['precision_gain_at_finetuned_max_recall']} precision)") if ref else ""
+        recall, precision, pe = [], [], []
+        for lfm_s, raw_s in _seeds(records, lfm, raw):
+            gain = _find(records, "fig4", lfm_s, split, "recall_gain")
+            prec = _find(records, "fig4", lfm_s, split, "precision_gain@baseline_max_recall")
+            recall.append((f"max-recall gain {_cell(gain)} points",
+                           verdict(gain and gain["ci_low"], gain and gain["ci_high"])
+                           + _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
+            precision.append((f"precision gain {_cell(prec)} points",
+                              verdict(prec and prec["ci_low"], prec and prec["ci_high"])
+                              + _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
+            a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm_s, raw_s))
+            pe.append((f"max recall {_cell(a)} vs {_cell(b)}", _separated(a, b)))
         out.append((f"Fig. 4: LFM-3D raises the match recall over the finetuned 2D model ({split}){paper_txt}",
-                    f"max-recall gain {_cell(gain)} points",
-                    verdict(gain and gain["ci_low"], gain and gain["ci_high"])
-                    + _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
+                    *_over_seeds(recall)))
         out.append((f"Fig. 4: LFM-3D is more precise at the finetuned model's maximum recall ({split})",
-                    f"precision gain {_cell(prec)} points",
-                    verdict(prec and prec["ci_low"], prec and prec["ci_high"])
-                    + _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
-        a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm, raw))
+                    *_over_seeds(precision)))
         out.append((f"Fig. 4: the positional encoding helps: LFM-3D above +3D without PE ({split})",
-                    f"max recall {_cell(a)} vs {_cell(b)}", _separated(a, b)))
+                    *_over_seeds(pe)))
     for split, ft in (("shoe", "SG-Finetuned (shoe)"), ("camera", "SG-Finetuned (camera)"),
                       ("unseen", "SG-Finetuned (generic)")):
-        a, b = (_find(records, "table1", n, split, "acc@15") for n in (ft, PRETRAINED_2D))
+        parts = []
+        for ft_s, pre in _seeds(records, ft, PRETRAINED_2D):
+            a, b = (_find(records, "table1", n, split, "acc@15") for n in (ft_s, pre))
+            parts.append((f"Acc@15 {_cell(a)} vs {_cell(b)}", _separated(a, b)))
         out.append((f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
-                    f"Acc@15 {_cell(a)} vs {_cell(b)}", _separated(a, b)))
+                    *_over_seeds(parts)))
     noisy = [r for r in records if r["table"] == "signal_noise" and r["metric"] == "precision"
              and r["row"].startswith(f"{REFERENCE_3D}, fed rendered NOCS")]
     net = _find(records, "signal_noise", f"{REFERENCE_3D}, fed the NOCS network", "shoe", "precision")

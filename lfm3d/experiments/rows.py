@@ -66,6 +66,19 @@ TABLE1_LEARNED = {"shoe": ("SG-Finetuned (shoe)", "SG-Finetuned (generic)", "LFM
                   "unseen": ("SG-Finetuned (generic)", "LFM-3D MDE (generic)")}
 
 
+def seed_row(name: str, seed: int) -> str:
+    """The row of a release matcher's training seed `seed` beyond the scale's first (whose row
+    is plain `name`)."""
+    return f"{name} (training seed {seed})"
+
+
+def extra_seeds(scale, name: str) -> tuple[int, ...]:
+    """The training seeds of variant `name` beyond its first: the other release seeds when
+    the scale releases it, else none."""
+    r = get_scale(scale).matcher_release
+    return tuple(r.seeds[1:]) if name in r.variants else ()
+
+
 # LFM-3D row -> the finetuned 2D row it is compared with (paired bootstrap)
 LFM3D_REFERENCES = {"LFM-3D NOCS (shoe)": "SG-Finetuned (shoe)", REFERENCE_3D: "SG-Finetuned (shoe)",
                     "LFM-3D MDE (camera)": "SG-Finetuned (camera)", "LFM-3D MDE (generic)": "SG-Finetuned (generic)"}

@@ -23,7 +23,8 @@ from .estimators import ensure_nocs_net
 from .methods import learned_method
 from .paper import FIG4
 from .rows import (ALIKED_LIGHTGLUE, ANGLE_BAND_ROWS, ANGLE_BANDS, FIG4_SPLITS, LFM3D_REFERENCES, NOISE_SIGMAS,
-                   PRETRAINED_2D, REFERENCE_3D, TABLE1_LEARNED, TABLE1_METHODS, UNAVAILABLE_ROWS, keypoint_counts)
+                   PRETRAINED_2D, REFERENCE_3D, TABLE1_LEARNED, TABLE1_METHODS, UNAVAILABLE_ROWS, extra_seeds,
+                   keypoint_counts, seed_row)
 from .scales import get_scale
 
 
@@ -104,23 +105,45 @@ def first_results_table(scale, out_dir: str | Path, seed: int = 0, n_boot: int =
 def fig4_experiment(scale, n_boot: int = 1000, seed: int = 0, progress: bool = False) -> dict[str, dict]:
     """Fig. 4: per split ("shoe" with NOCS, "camera" with inverse depth), the pretrained 2D
     matcher, the 2D finetuned one, +3D without PE and LFM-3D on the rendered 90-120 deg test
-    pairs; `pr_summary` against the finetuned model. Returns split -> pr_summary."""
+    pairs; `pr_summary` against the finetuned model. Returns split -> pr_summary. The release
+    matchers' other training seeds (`rows.seed_row`) are compared with the finetuned model of
+    their own seed."""
     S = get_scale(scale)
     out = {}
     for split, names in FIG4_SPLITS.items():
-        methods = [learned_method(S, PRETRAINED_2D, progress=progress)] + [learned_method(S, n, progress=progress)
-                                                                            for n in names]
+        methods = ([learned_method(S, PRETRAINED_2D, progress=progress)]
+                   + [learned_method(S, n, progress=progress) for n in names] + seed_methods(S, names, progress))
         records = evaluate_split(S, split, methods, progress=progress, keep_matches=True)
         out[split] = pr_summary(records, names[0], n_boot, seed)
+        for s in extra_seeds(S, names[0]):
+            rows_s = [seed_row(n, s) for n in names if s in extra_seeds(S, n)]
+            by_seed = pr_summary([r for r in records if r["method"] in rows_s], rows_s[0], n_boot, seed)["rows"]
+            out[split]["rows"] = [r for r in out[split]["rows"] if r["method"] not in rows_s] + by_seed
     return out
 
 
-def lfm3d_differences(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[dict]:
+def seed_methods(scale, names, progress: bool = False) -> list[Method]:
+    """The release matchers among `names` at their other training seeds, rows `rows.seed_row`."""
+    return [learned_method(scale, n, label=seed_row(n, s), progress=progress, seed=s)
+            for n in names for s in extra_seeds(scale, n)]
+
+
+def seed_references(scale, references: dict[str, str]) -> dict[str, str]:
+    """`references` (row -> the row it is compared with) and the same pairs at every other
+    training seed both rows have."""
+    out = dict(references)
+    for a, b in references.items():
+        out.update({seed_row(a, s): seed_row(b, s) for s in extra_seeds(scale, a) if s in extra_seeds(scale, b)})
+    return out
+
+
+def lfm3d_differences(records: list[dict], n_boot: int = 1000, seed: int = 0,
+                      references: dict[str, str] = LFM3D_REFERENCES) -> list[dict]:
     """Paired-bootstrap differences (Acc@5/10/15, AUC@10) of each LFM-3D row minus its finetuned
-    2D reference (`LFM3D_REFERENCES`), on the same pairs."""
+    2D reference (`references`), on the same pairs."""
     names = set(r["method"] for r in records)
     out = []
-    for lfm, ref in LFM3D_REFERENCES.items():
+    for lfm, ref in references.items():
         if lfm in names and ref in names:
             sub = [r for r in records if r["method"] in (lfm, ref)]
             for col in ACC_COLUMNS + ("AUC@10",):
@@ -155,11 +178,13 @@ def learned_tables(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000
             f"matcher backbone `{S.matcher.backbone}`; 3D signals from the U-Nets of lfm3d.signalnet "
             "(NOCS U-Net per class, inverse-depth U-Net), as the paper. Not produced: "
             + "; ".join(f"{k} ({v})" for k, v in UNAVAILABLE_ROWS.items()) + ".")
-    records = {split: evaluate_split(S, split, [method(PRETRAINED_2D)] + [method(n) for n in TABLE1_LEARNED[split]],
-                                     progress=progress) for split in EVAL_SPLITS}
+    records = {split: evaluate_split(S, split, [method(PRETRAINED_2D)] + [method(n) for n in TABLE1_LEARNED[split]]
+                                     + seed_methods(S, TABLE1_LEARNED[split], progress), progress=progress)
+               for split in EVAL_SPLITS}
     out = {"table1": write_results(records, out_dir, "table1_learned", "Table 1: learned matchers on rendered "
                                    "90–120° test pairs", reference=PRETRAINED_2D, n_boot=n_boot, seed=seed, notes=note)}
-    out["differences"] = {split: lfm3d_differences(rs, n_boot, seed) for split, rs in records.items()}
+    references = seed_references(S, LFM3D_REFERENCES)
+    out["differences"] = {split: lfm3d_differences(rs, n_boot, seed, references) for split, rs in records.items()}
     atomic_write_bytes(Path(out_dir) / "table1_lfm3d_vs_2d.md",
                        ("# LFM-3D minus the finetuned 2D matcher (paired bootstrap over instances)\n\n"
                         + differences_markdown(out["differences"])).encode())
