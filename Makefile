@@ -44,11 +44,18 @@ figures: setup
 	$(PY) -m lfm3d.experiments.nbrun --scale $(SCALE)
 
 # The release models, from scratch (resumable), into models/ with their cards: the two signal
-# networks side by side, one thread each (measured: 54 min wall on 2 cores, README).
+# networks side by side, one thread each (measured: 54 min wall on 2 cores, README); then the
+# release matchers' pair set (it needs the NOCS network), then their two training seeds side
+# by side (three matchers each).
+MATCHERS = matcher-sg-finetuned-shoe matcher-lfm-3d-nocs-shoe matcher-sg-nocs-shoe
 train: setup
 	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only nocs-shoe & nocs=$$!; \
 	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only inverse-depth-seen & depth=$$!; \
 	wait $$nocs && wait $$depth
+	$(PY) -m lfm3d.experiments.release --prepare --only matcher-lfm-3d-nocs-shoe-seed0
+	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only $(MATCHERS:=-seed0) & s0=$$!; \
+	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only $(MATCHERS:=-seed1) & s1=$$!; \
+	wait $$s0 && wait $$s1
 
 # JupyterLab is not a dependency of the package: installed into the venv on first use.
 lab: setup

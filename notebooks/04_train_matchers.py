@@ -15,12 +15,15 @@
 # Stage 1 is the 2D matcher on homography and rendered pairs of every seen category (with the
 # `lightglue` backbone the pretrained ALIKED LightGlue is stage 1). Stage 2 finetunes it per
 # variant: 2D finetuned (class-specific, generic), +3D without PE and LFM-3D (NOCS for shoes,
-# inverse depth for cameras), generic LFM-3D with depth. Everything is cached under
-# `runs/<scale>/matcher/`; this notebook trains what is missing and draws the curves.
+# inverse depth for cameras), generic LFM-3D with depth. At scale `release` the shoe headline
+# variants are the committed release matchers (`make train`, two training seeds, models/):
+# their stored curves are drawn and they are retrained only with `retrain = True`. Every other
+# variant is cached under `runs/<scale>/matcher/`; this notebook trains what is missing.
 
 # %% tags=["parameters"]
 scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
+retrain = False     # retrain the release matchers here (hours on a 2-core CPU; `make train` does it)
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
@@ -30,28 +33,43 @@ assert S.name == scale
 
 # %%
 from lfm3d import io, plots
-from lfm3d.experiments import matchers
+from lfm3d.experiments import matchers, models, release
 
 stage1 = matchers.ensure_stage1(S)
 print("stage 1:", stage1 or f"pretrained {S.matcher.backbone} weights (no stage-1 training)")
-checkpoints = {v.name: matchers.ensure_variant(S, v) for v in matchers.all_variants()}
+checkpoints = {v.name: matchers.ensure_variant(S, v) for v in matchers.all_variants()
+               if not matchers.is_released(S, v.name)}
 for name, path in checkpoints.items():
     print(f"{name:28s} {path.relative_to(path.parents[2])}")
+cards = {}
+for name in S.matcher_release.variants:
+    for s in S.matcher_release.seeds:
+        model = matchers.release_name(matchers.variant_by_name(name), s)
+        cards[f"{name} (release, seed {s})"] = (release.release_matcher(S, matchers.variant_by_name(name), s)
+                                                if retrain else models.read_card(model))
+for name, card in cards.items():
+    print(f"{name:40s} {card['name']}: {card['steps']} steps, {card['train_cpu_s'] / 3600:.1f} CPU-h, "
+          f"{card['machine']}, commit {card['commit'][:7]}, sha256 {card['sha256'][:12]}")
 
 # %% [markdown]
-# ## Loss and validation curves (validation: 5% of the training pairs held out)
+# ## Loss and validation curves
+#
+# Validation: for the variants trained here, 5% of their training pairs held out; for the
+# release matchers, 90–120° pairs of held-out training-range instances (never a test pair).
 
 # %%
 histories = {name: io.load_checkpoint(path)["history"] for name, path in checkpoints.items()}
+histories.update({name: {"train": card["train_loss"], "val": card["curve"]} for name, card in cards.items()})
 if stage1 is not None:
     histories = {"stage 1": io.load_checkpoint(stage1)["history"], **histories}
-plots.save_figure(plots.training_curves_figure(histories), out / "training_curves.png")
+plots.save_figure(plots.training_curves_figure(histories, smooth=5), out / "training_curves.png")
 
 # %%
 rows = ["| model | steps | final val. loss | val. precision | val. recall |", "| --- | --- | --- | --- | --- |"]
 for name, h in histories.items():
     last = h["val"][-1] if h.get("val") else {}
-    rows.append(f"| {name} | {len(h.get('train', []))} | {last.get('loss', float('nan')):.3f} | "
+    steps = h["train"][-1]["step"] + 1 if h.get("train") else 0
+    rows.append(f"| {name} | {steps} | {last.get('loss', float('nan')):.3f} | "
                 f"{100 * last.get('precision', float('nan')):.1f} | {100 * last.get('recall', float('nan')):.1f} |")
 table = "\n".join(rows) + "\n"
 (out / "training_summary.md").write_text(table)

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from lfm3d.experiments import estimators, models, release
-from lfm3d.experiments.scales import get_scale
+from lfm3d import io
+from lfm3d.experiments import datasets, estimators, matchers, models, release
+from lfm3d.experiments.scales import MatcherReleaseScale, get_scale
 from lfm3d.io import CorruptFileError
 from lfm3d.signalnet import UNet
 from lfm3d.signals import Oracle
@@ -33,6 +34,48 @@ def test_every_committed_card_matches_its_weights_and_architecture(name):
     assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"]
     assert card["commit"] and card["machine"] and card["wall_s"] > 0
     assert models.weights_path(name).stat().st_size == card["bytes"]
+
+
+@pytest.mark.parametrize("name", sorted(release.MATCHERS))
+def test_every_committed_matcher_card_matches_its_weights_and_recipe(name):
+    variant, seed = release.MATCHERS[name]
+    assert models.released(name), f"scale release loads {name} from models/, which has no card: run make train"
+    card = models.read_card(name)
+    config = matchers.variant_config("release", variant)
+    assert card["architecture"] == json.loads(json.dumps(dataclasses.asdict(config)))
+    assert card["recipe"]["seed"] == seed and card["recipe"]["train"]["seed"] == seed
+    assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"] == \
+        get_scale("release").matcher_release.steps
+    assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
+    matchers.load_variant("release", variant.name, seed)   # sha256 and architecture checked
+
+
+def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypatch, tmp_path):
+    """The release path at smoke size: trained on its own pair set, validated on held-out
+    training-range instances, written with a card, loaded per training seed, and refused for a
+    seed it was not trained with or into another architecture."""
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
+    S = dataclasses.replace(get_scale("smoke"), matcher_release=MatcherReleaseScale(
+        variants=("LFM-3D NOCS (shoe)",), seeds=(0, 1), instances=(100, 102), pairs=4, val_instances=(900, 901),
+        val_pairs=2, image_size=128, steps=3))
+    variant = matchers.variant_by_name("LFM-3D NOCS (shoe)")
+    fit, val = (datasets.ensure_pairs(S, split, ["shoe"], progress=False) for split in ("release-train", "release-val"))
+    assert set(fit.column("instance")) <= {100, 101} and set(val.column("instance")) == {900}
+    assert all(90 <= a <= 120 for a in val.column("angle"))
+    card = release.release_matcher(S, variant, 1, progress=False)
+    assert card["steps"] == 3 and [c["step"] for c in card["curve"]] == [0, 3] and card["recipe"]["seed"] == 1
+    assert card["data"]["val_instances"] == [900, 901] and card["train_cpu_s"] > 0
+    one = matchers.load_variant(S, variant.name, 1)
+    trained = io.load_checkpoint(matchers.release_artefact(S, variant, 1).folder / "model.pt")["model"]
+    for k, v in one.state_dict().items():      # fp16 or fp32 as the card says, the trained weights
+        assert torch.allclose(v, trained[k], atol=1e-2 if card["dtype"] == "float16" else 0), k
+    with pytest.raises(FileNotFoundError, match="make train"):
+        matchers.load_variant(S, variant.name, 0)            # seed 0 was never written
+    with pytest.raises(ValueError, match="seeds"):
+        matchers.load_variant(S, variant.name, 2)
+    wider = dataclasses.replace(S, matcher=dataclasses.replace(S.matcher, signal_gate=False))
+    with pytest.raises(models.ModelMismatchError, match="signal_gate"):
+        matchers.load_variant(wider, variant.name, 1)
 
 
 def test_all_released_weights_stay_under_60_mb():

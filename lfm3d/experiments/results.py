@@ -245,6 +245,16 @@ def results_header(scale, seed: int) -> str:
     d, f, m, t = S.data, S.features, S.matcher, S.train
     released = ("; the committed release models of `models/`, loaded, not trained: each card says how it "
                 "was made") if S.signals.released else ""
+    r = S.matcher_release
+    release_matchers = (f" The release matchers ({', '.join(r.variants)}; training seeds "
+                        f"{', '.join(map(str, r.seeds))}; `models/`, trained by `make train`) are finetuned for "
+                        f"{r.steps} steps on their own {r.pairs} pairs of {r.instances[1] - r.instances[0]} shoe "
+                        f"instances ({r.image_size} px), validated on 90–120° pairs of held-out training-range "
+                        "instances; a second seed's row is marked `(training seed 1)`.") if r.variants else ""
+    train_size = d.train_image_size or d.image_size
+    reference = ("; it is not a release matcher (trained here at the smaller recipe above): its gains over "
+                 "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.variants and \
+        REFERENCE_3D not in r.variants else ""
     return f"""# Results at scale `{S.name}`, seed {seed}
 
 Written by `make figures` (`python -m lfm3d.experiments.nbrun --scale {S.name} --seed {seed}`) from
@@ -255,8 +265,8 @@ intervals are coarse); italic rows are the paper's numbers. The paper
 evaluates on Objectron and GSO renders; our numbers are on different data, so compare the
 *orderings and gaps*, not the absolute values.
 
-**Data.** Procedural textured objects rendered with pyrender (EGL, {d.image_size} px longer
-side): seen categories {", ".join(SEEN_CATEGORIES)} ({d.train_instances} training instances
+**Data.** Procedural textured objects rendered with pyrender (EGL, longer side {d.image_size} px
+for the test pairs, {train_size} px for the training pairs): seen categories {", ".join(SEEN_CATEGORIES)} ({d.train_instances} training instances
 each, {d.train_pairs} training pairs at {d.train_angle[0]:g}–{d.train_angle[1]:g}°), unseen
 categories {", ".join(UNSEEN_CATEGORIES)}; test pairs are {d.test_pairs} per category of
 {d.test_instances} held-out instances at {d.test_angle[0]:g}–{d.test_angle[1]:g}° between the
@@ -265,7 +275,7 @@ optical axes. Real photographs: the Middlebury temple ring (`data/templeSparseRi
 **Stand-ins.** SuperPoint → pretrained ALIKED-n16 ({f.max_keypoints} keypoints per view at
 test, {t.max_keypoints} in training); SG-MegaDepth → the pretrained ALIKED LightGlue
 ("2D matcher (pretrained)"); SuperGlue finetuning → its first {m.layers} layers finetuned
-for {t.stage2_steps} steps (batch {t.batch_size}); the paper's NOCS U-Net and DPT → small
+for {t.stage2_steps} steps (batch {t.batch_size}).{release_matchers} The paper's NOCS U-Net and DPT → small
 U-Nets trained on single crops rendered for them (`lfm3d.signaldata`: {S.signals.instances}
 instances of their own id range, {S.signals.train_crops} crops, {S.signals.steps} steps; no pair-set
 instance among them{released}); Objectron → held-out renders and the temple.
@@ -276,5 +286,5 @@ are absent.
 pairs): the 3D term is bounded (gate × LayerNorm, gate starting at 0:
 `signal_gate={m.signal_gate}`), gradients are clipped at {t.grad_clip:g}, stage-2 lr {t.lr:g} with
 the 3D branch at ×{t.signal_lr_factor:g}. "LFM-3D NOCS (shoe, rendered NOCS)" is beyond the paper:
-trained and tested with the exact rendered NOCS, the upper bound of what the 3D input adds.
+trained and tested with the exact rendered NOCS, the upper bound of what the 3D input adds{reference}.
 """

@@ -127,7 +127,7 @@ class MatcherReleaseScale:
     val_instances: tuple[int, int] = (900, 916)
     val_pairs: int = 64
     image_size: int = 256
-    steps: int = 900
+    steps: int = 750
 
 
 # The shoe headline rows of Fig. 4 / Table 1, released with two training seeds.
