@@ -54,8 +54,8 @@ for name, card in cards.items():
 # %% [markdown]
 # ## Loss and validation curves
 #
-# Validation: for the variants trained here, 5% of their training pairs held out; for the
-# release matchers, 90–120° pairs of held-out training-range instances (never a test pair).
+# Validation, for every stage-2 matcher: 90–120° pairs of held-out training-range instances
+# (`TrainScale.val_instances`; never a test pair, never a test instance).
 
 # %%
 histories = {name: io.load_checkpoint(path)["history"] for name, path in checkpoints.items()}

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from lfm3d import io
-from lfm3d.experiments import datasets, estimators, matchers, models, release
+from lfm3d.experiments import datasets, estimators, matchers, models, release, tables
+from lfm3d.experiments.rows import seed_row
 from lfm3d.experiments.scales import MatcherReleaseScale, get_scale
 from lfm3d.io import CorruptFileError
 from lfm3d.signalnet import UNet
@@ -56,10 +57,9 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     seed it was not trained with or into another architecture."""
     monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
     S = dataclasses.replace(get_scale("smoke"), matcher_release=MatcherReleaseScale(
-        variants=("LFM-3D NOCS (shoe)",), seeds=(0, 1), instances=(100, 102), pairs=4, val_instances=(900, 901),
-        val_pairs=2, image_size=128, steps=3))
+        variants=("LFM-3D NOCS (shoe)",), seeds=(0, 1), instances=(100, 102), pairs=4, image_size=128, steps=3))
     variant = matchers.variant_by_name("LFM-3D NOCS (shoe)")
-    fit, val = (datasets.ensure_pairs(S, split, ["shoe"], progress=False) for split in ("release-train", "release-val"))
+    fit, val = (datasets.ensure_pairs(S, split, ["shoe"], progress=False) for split in ("release-train", "val"))
     assert set(fit.column("instance")) <= {100, 101} and set(val.column("instance")) == {900}
     assert all(90 <= a <= 120 for a in val.column("angle"))
     card = release.release_matcher(S, variant, 1, progress=False)
@@ -76,6 +76,23 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     wider = dataclasses.replace(S, matcher=dataclasses.replace(S.matcher, signal_gate=False))
     with pytest.raises(models.ModelMismatchError, match="signal_gate"):
         matchers.load_variant(wider, variant.name, 1)
+
+
+def test_fig4_compares_each_training_seed_with_the_finetuned_model_of_its_own_seed(monkeypatch, tmp_path):
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
+    ft, lfm = "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)"
+    S = dataclasses.replace(get_scale("smoke"), matcher_release=MatcherReleaseScale(
+        variants=(ft, lfm), seeds=(0, 1), instances=(100, 102), pairs=4, image_size=128, steps=2))
+    for name in (ft, lfm):
+        for seed in (0, 1):
+            release.release_matcher(S, matchers.variant_by_name(name), seed, progress=False)
+    a, b = (matchers.load_variant(S, lfm, s).state_dict() for s in (0, 1))
+    assert any(not torch.equal(a[k], b[k]) for k in a)        # two seeds, two models
+    rows = {r["method"]: r for r in tables.fig4_experiment(S, n_boot=20)["shoe"]["rows"]}
+    assert {seed_row(ft, 1), seed_row(lfm, 1)} <= set(rows) and seed_row("SG + NOCS (shoe)", 1) not in rows
+    for name, ref in ((lfm, ft), (seed_row(lfm, 1), seed_row(ft, 1))):   # recall gain = own seed's difference
+        assert rows[name]["max_recall"] - rows[name]["recall_gain"] == pytest.approx(rows[ref]["max_recall"])
+    assert rows[seed_row(ft, 1)]["recall_gain"] == 0
 
 
 def test_all_released_weights_stay_under_60_mb():

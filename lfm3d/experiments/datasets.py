@@ -36,19 +36,20 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
     and `train_angle`; "test" the held-out [train_instances, train_instances + test_instances)
     and `test_angle`; "bands" the test instances in each of `rows.ANGLE_BANDS` in turn
     (`band_pairs` a category; 5% co-visible pixels suffice). Pairs per category come from
-    `train_pairs` / `test_pairs`. "release-train" / "release-val": the release matchers' pair
-    sets (`scales.MatcherReleaseScale`)."""
+    `train_pairs` / `test_pairs`. "val": every stage-2 matcher's validation pairs
+    (`TrainScale.val_instances`, 90-120 deg, the training image size); "release-train": the
+    release matchers' training pairs (`scales.MatcherReleaseScale`)."""
     S = get_scale(scale)
-    d, r = S.data, S.matcher_release
+    d, r, t = S.data, S.matcher_release, S.train
     size = d.image_size
-    if split == "train":
-        instances, angle, per_cat, seed = range(d.train_instances), d.train_angle, d.train_pairs, S.seed
+    if split in ("train", "val"):
         size = d.train_image_size or d.image_size
-    elif split in ("release-train", "release-val"):
+        instances, angle, per_cat, seed = ((range(d.train_instances), d.train_angle, d.train_pairs, S.seed)
+                                           if split == "train" else
+                                           (range(*t.val_instances), d.test_angle, t.val_pairs, S.seed + 11))
+    elif split == "release-train":
         size = r.image_size
-        instances, angle, per_cat, seed = ((range(*r.instances), d.train_angle, r.pairs, S.seed + 10)
-                                           if split == "release-train" else
-                                           (range(*r.val_instances), d.test_angle, r.val_pairs, S.seed + 11))
+        instances, angle, per_cat, seed = range(*r.instances), d.train_angle, r.pairs, S.seed + 10
     elif split == "test":
         instances = range(d.train_instances, d.train_instances + d.test_instances)
         angle, per_cat, seed = d.test_angle, d.test_pairs, S.seed + 1
@@ -56,7 +57,7 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
         instances = range(d.train_instances, d.train_instances + d.test_instances)
         angle, per_cat, seed = (ANGLE_BANDS[0][0], ANGLE_BANDS[-1][1]), d.band_pairs, S.seed + 2
     else:
-        raise ValueError(f"split must be 'train', 'test', 'bands', 'release-train' or 'release-val', got {split!r}")
+        raise ValueError(f"split must be 'train', 'val', 'test', 'bands' or 'release-train', got {split!r}")
     categories = tuple(categories)
     return PairSetConfig(categories=categories, instances=tuple(instances), n_pairs=per_cat * len(categories),
                          angle_range=tuple(angle), image_size=size, seed=seed,

@@ -119,7 +119,7 @@ def variant_config(scale: str | Scale, variant: Variant) -> MatcherConfig:
 # --------------------------------------------------------------------- training data
 def category_features(scale: str | Scale, category: str, progress: bool = True, split: str = "train") -> list[dict]:
     """Feature pairs with ground truth (no signal) of the training pairs of `category` (pair
-    split `split`: "train", or the release matchers' "release-train" / "release-val"),
+    split `split`: "train", the validation pairs "val", or the release matchers' "release-train"),
     `train.max_keypoints` per view (the test features are `datasets.eval_features`)."""
     S = get_scale(scale)
     dataset = ensure_pairs(S, split, [category], progress=progress)
@@ -239,16 +239,22 @@ def ensure_stage1(scale: str | Scale, progress: bool = True) -> Path | None:
     return _train_cached(arts[1], config, train_config_from_scale(S, "stage1"), rendered, homography, progress)
 
 
+def _variant_inputs(S: Scale, variant: Variant, split: str) -> list[Artefact]:
+    """The training features (and 3D signals) of `variant` on pair split `split`."""
+    out = []
+    for category in variant.categories:
+        out.append(features_artefact(pairs_artefact(S, split, [category]), S.features.extractor,
+                                     S.train.max_keypoints))
+        if variant.signal is not None:
+            out.append(signals_artefact(S, category, variant.source_spec, split))
+    return out
+
+
 def variant_artefact(scale: str | Scale, variant: Variant) -> Artefact:
     """The stage-2 model of `variant`: keyed by its configs, its training features (pairs,
     extractor, keypoints), its 3D signal source (e.g. the NOCS network) and its stage-1 start."""
     S = get_scale(scale)
-    inputs = []
-    for category in variant.categories:
-        inputs.append(features_artefact(pairs_artefact(S, "train", [category]), S.features.extractor,
-                                        S.train.max_keypoints))
-        if variant.signal is not None:
-            inputs.append(signals_artefact(S, category, variant.source_spec))
+    inputs = _variant_inputs(S, variant, "train") + _variant_inputs(S, variant, "val")
     stage1 = _stage1_artefacts(S)
     return _matcher_artefact(S, f"stage2-{variant.name}", variant_config(S, variant),
                              train_config_from_scale(S, "stage2"), {"variant": asdict(variant)},
@@ -257,13 +263,13 @@ def variant_artefact(scale: str | Scale, variant: Variant) -> Artefact:
 
 def ensure_variant(scale: str | Scale, variant: Variant, progress: bool = True) -> Path:
     """Stage 2: `variant` finetuned from stage 1 on its class (or every seen class), with its
-    3D branch starting at zero. Returns the checkpoint path (cached); `train.load_trained`
-    reads it."""
+    3D branch starting at zero, validated on the held-out training-range instances (pair split
+    "val"). Returns the checkpoint path (cached); `train.load_trained` reads it."""
     S = get_scale(scale)
     init = ensure_stage1(S, progress)
-    pairs = variant_pairs(S, variant, progress)
+    fit, val = (variant_pairs(S, variant, progress, split) for split in ("train", "val"))
     return _train_cached(variant_artefact(S, variant), variant_config(S, variant),
-                         train_config_from_scale(S, "stage2"), pairs, init, progress)
+                         train_config_from_scale(S, "stage2"), fit, init, progress, val)
 
 
 def stage1_or_pretrained(scale: str | Scale, progress: bool = True) -> Matcher:
@@ -279,23 +285,12 @@ def release_training_config(scale: str | Scale, seed: int) -> train.TrainConfig:
     return train_config_from_scale(S, "stage2", steps=S.matcher_release.steps, seed=seed)
 
 
-def _variant_inputs(S: Scale, variant: Variant, split: str) -> list[Artefact]:
-    """The training features (and 3D signals) of `variant` on pair split `split`."""
-    out = []
-    for category in variant.categories:
-        out.append(features_artefact(pairs_artefact(S, split, [category]), S.features.extractor,
-                                     S.train.max_keypoints))
-        if variant.signal is not None:
-            out.append(signals_artefact(S, category, variant.source_spec, split))
-    return out
-
-
 def release_artefact(scale: str | Scale, variant: Variant, seed: int) -> Artefact:
     """The release matcher `variant` of training seed `seed` (`scales.MatcherReleaseScale`):
     finetuned from the pretrained backbone like `ensure_variant`, on the release pair set,
     validated on the held-out training-range instances."""
     S = get_scale(scale)
-    inputs = _variant_inputs(S, variant, "release-train") + _variant_inputs(S, variant, "release-val")
+    inputs = _variant_inputs(S, variant, "release-train") + _variant_inputs(S, variant, "val")
     return _matcher_artefact(S, f"release-{variant.name}-seed{seed}", variant_config(S, variant),
                              release_training_config(S, seed), {"variant": asdict(variant)}, tuple(inputs))
 
@@ -305,7 +300,7 @@ def train_release_variant(scale: str | Scale, variant: Variant, seed: int, progr
     S = get_scale(scale)
     if _stage1_artefacts(S) is not None:
         raise ValueError("release matchers finetune the pretrained lightglue backbone (no stage 1)")
-    fit, val = (variant_pairs(S, variant, progress, split) for split in ("release-train", "release-val"))
+    fit, val = (variant_pairs(S, variant, progress, split) for split in ("release-train", "val"))
     return _train_cached(release_artefact(S, variant, seed), variant_config(S, variant),
                          release_training_config(S, seed), fit, None, progress, val)
 

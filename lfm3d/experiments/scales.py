@@ -70,6 +70,11 @@ class TrainScale:
     top_layers: int = 1              # layer pairs trained with "3d_top"
     val_every: int = 100
     max_keypoints: int = 256         # per image in the training feature pairs (paper: 1024)
+    # Every stage-2 matcher's validation set (pair split "val"): `val_pairs` 90-120 deg pairs per
+    # category of the held-out training-range instances [val_instances), at the training pairs'
+    # image size; no test instance, no instance of the signal networks (SignalScale.instance_start on).
+    val_instances: tuple[int, int] = (900, 916)
+    val_pairs: int = 64
 
 
 @dataclass(frozen=True)
@@ -117,15 +122,11 @@ class MatcherReleaseScale:
     """The release matchers (`make train`, committed under models/, loaded by `make figures`):
     `variants` (matchers.Variant names, each of one category) trained for every seed in `seeds`
     on their own pair set, `pairs` pairs (`DataScale.train_angle`) of the class's instances
-    [instances), validated every `TrainScale.val_every` steps on `val_pairs` 90-120 deg pairs of
-    the held-out training-range instances [val_instances): no test instance, no instance of the
-    signal networks (SignalScale.instance_start on)."""
+    [instances), validated like every stage-2 matcher (`TrainScale.val_instances`)."""
     variants: tuple[str, ...] = ()
     seeds: tuple[int, ...] = (0, 1)
     instances: tuple[int, int] = (100, 164)
     pairs: int = 2048
-    val_instances: tuple[int, int] = (900, 916)
-    val_pairs: int = 64
     image_size: int = 256
     steps: int = 750
 
@@ -156,7 +157,7 @@ SCALES: dict[str, Scale] = {
         matcher=MatcherScale(backbone="lightglue", dim=32, layers=1, heads=2, keypoint_encoder=(16, 32),
                              sinkhorn_iterations=10),
         train=TrainScale(homography_steps=3, stage1_steps=3, stage2_steps=3, batch_size=2, val_every=3,
-                         max_keypoints=128),
+                         max_keypoints=128, val_instances=(900, 901), val_pairs=2),
         signals=SignalScale(nocs_width=4, depth_width=4, instances=2, train_crops=8, val_instances=1, val_crops=4,
                             steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
     ),
