@@ -7,6 +7,7 @@ library modules never see a preset. Artefacts go under `runs/<scale>/` (lfm3d.ex
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 
@@ -160,6 +161,8 @@ SCALES: dict[str, Scale] = {
                          max_keypoints=128, val_instances=(900, 901), val_pairs=2),
         signals=SignalScale(nocs_width=4, depth_width=4, instances=2, train_crops=8, val_instances=1, val_crops=4,
                             steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
+        # the release path at smoke size (tests write these models to a temporary LFM3D_MODELS)
+        matcher_release=dataclasses.replace(RELEASE_MATCHERS, instances=(100, 102), pairs=4, image_size=128, steps=3),
     ),
     "small": Scale(name="small"),
     # The paper's regime as far as a 2-core CPU allows: the release signal networks and shoe
