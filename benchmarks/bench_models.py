@@ -10,7 +10,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 from lfm3d import featurepairs  # noqa: E402
-from lfm3d.experiments import estimators, matchers, models, release  # noqa: E402
+from lfm3d.experiments import estimators, methods, models, release  # noqa: E402
 
 
 def median_ms(load, run) -> tuple[float, float]:
@@ -34,7 +34,7 @@ def main():
     print(f"torch threads: {torch.get_num_threads()}")
     print("| model | MB | load ms (median of 5) | inference ms (median of 5) |")
     print("| --- | --- | --- | --- |")
-    pair = featurepairs.collate_pairs(featurepairs.synthetic_pairs(1, keypoints=1024, descriptor_dim=128))
+    pair = featurepairs.collate_pairs(featurepairs.synthetic_pairs(1, keypoints=1024, descriptor_dim=128, count_jitter=0))
     for name in list(release.NETWORKS) + list(release.MATCHERS):
         if not models.released(name):
             print(f"| {name} | – | not released | – |")
@@ -45,7 +45,7 @@ def main():
             ms = median_ms(load, lambda source: source({"rgb": rgb, "mask": mask}))
         else:
             variant, seed = release.MATCHERS[name]
-            load, what = (lambda: matchers.load_variant("release", variant.name, seed)), "1024 + 1024 keypoints"
+            load, what = (lambda: methods.load_variant("release", variant.name, seed)), "1024 + 1024 keypoints"
             with torch.no_grad():
                 ms = median_ms(load, lambda model: model(pair))
         mb = models.weights_path(name).stat().st_size / 1e6

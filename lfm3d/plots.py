@@ -123,8 +123,9 @@ def angle_histogram(angles: dict[str, "np.ndarray"], bands: dict[str, tuple[floa
 
 
 def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
-    """Matcher training curves (`lfm3d.train` history per model name): training loss (moving
-    average over `smooth` steps), validation loss, validation match precision and recall."""
+    """Matcher training curves (`lfm3d.train` history per model name, or a log of window means):
+    training loss (moving average over `smooth` steps), validation loss, validation match
+    precision and recall."""
     fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.2))
     for k, (name, history) in enumerate(histories.items()):
         colour = f"C{k % 10}"
@@ -132,7 +133,8 @@ def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
         if train:
             steps = np.array([r["step"] for r in train])
             loss = np.array([r["loss"] for r in train])
-            width = max(1, min(smooth, len(loss)))
+            spacing = max(1, int(np.median(np.diff(steps)))) if len(steps) > 1 else 1   # logs of window means
+            width = max(1, min(smooth // spacing, len(loss)))
             axes[0].plot(steps[width - 1:], np.convolve(loss, np.ones(width) / width, "valid"), color=colour, label=name)
         val = history.get("val", [])
         if val:

@@ -23,7 +23,7 @@
 # %% tags=["parameters"]
 scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
-retrain = False     # retrain the release matchers here (hours on a 2-core CPU; `make train` does it)
+retrain = False     # train the release matchers here and write them to models/ (`make train` does it; an hour on 2 cores)
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
@@ -33,23 +33,27 @@ assert S.name == scale
 
 # %%
 from lfm3d import io, plots
-from lfm3d.experiments import matchers, models, release
+from lfm3d.experiments import matchers, methods, models, release
 
 stage1 = matchers.ensure_stage1(S)
 print("stage 1:", stage1 or f"pretrained {S.matcher.backbone} weights (no stage-1 training)")
 checkpoints = {v.name: matchers.ensure_variant(S, v) for v in matchers.all_variants()
-               if not matchers.is_released(S, v.name)}
+               if not methods.is_released(S, v.name)}
 for name, path in checkpoints.items():
     print(f"{name:28s} {path.relative_to(path.parents[2])}")
-cards = {}
+cards = {}   # the release matchers: their cards (models/), or trained here where the scale has none
 for name in S.matcher_release.variants:
     for s in S.matcher_release.seeds:
-        model = matchers.release_name(matchers.variant_by_name(name), s)
-        cards[f"{name} (release, seed {s})"] = (release.release_matcher(S, matchers.variant_by_name(name), s)
-                                                if retrain else models.read_card(model))
+        variant, label = matchers.variant_by_name(name), f"{name} (release, seed {s})"
+        if not S.matcher_release.from_models:
+            checkpoints[label] = matchers.train_release_variant(S, variant, s)
+        elif retrain:   # the recipe's runs/ folder (reused when already trained), written to models/
+            cards[label] = release.release_matcher(S, variant, s)
+        else:
+            cards[label] = models.read_card(methods.release_name(variant, s))
 for name, card in cards.items():
     print(f"{name:40s} {card['name']}: {card['steps']} steps, {card['train_cpu_s'] / 3600:.1f} CPU-h, "
-          f"{card['machine']}, commit {card['commit'][:7]}, sha256 {card['sha256'][:12]}")
+          f"{card['machine']}, commit {str(card['commit'])[:7]}, sha256 {card['sha256'][:12]}")
 
 # %% [markdown]
 # ## Loss and validation curves
@@ -62,7 +66,7 @@ histories = {name: io.load_checkpoint(path)["history"] for name, path in checkpo
 histories.update({name: {"train": card["train_loss"], "val": card["curve"]} for name, card in cards.items()})
 if stage1 is not None:
     histories = {"stage 1": io.load_checkpoint(stage1)["history"], **histories}
-plots.save_figure(plots.training_curves_figure(histories, smooth=5), out / "training_curves.png")
+plots.save_figure(plots.training_curves_figure(histories, smooth=10), out / "training_curves.png")
 
 # %%
 rows = ["| model | steps | final val. loss | val. precision | val. recall |", "| --- | --- | --- | --- | --- |"]

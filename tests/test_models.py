@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from lfm3d import io
-from lfm3d.experiments import datasets, estimators, matchers, models, release, tables
+from lfm3d.experiments import datasets, estimators, matchers, methods, models, release, tables
 from lfm3d.experiments.rows import seed_row
 from lfm3d.experiments.scales import MatcherReleaseScale, get_scale
 from lfm3d.io import CorruptFileError
@@ -48,7 +48,7 @@ def test_every_committed_matcher_card_matches_its_weights_and_recipe(name):
     assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"] == \
         get_scale("release").matcher_release.steps
     assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
-    matchers.load_variant("release", variant.name, seed)   # sha256 and architecture checked
+    methods.load_variant("release", variant.name, seed)   # sha256 and architecture checked
 
 
 def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypatch, tmp_path):
@@ -57,42 +57,64 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     seed it was not trained with or into another architecture."""
     monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
     S = dataclasses.replace(get_scale("smoke"), matcher_release=MatcherReleaseScale(
-        variants=("LFM-3D NOCS (shoe)",), seeds=(0, 1), instances=(100, 102), pairs=4, image_size=128, steps=3))
+        variants=("LFM-3D NOCS (shoe)",), seeds=(0, 1), instances=(100, 102), pairs=4, image_size=128, steps=3,
+        from_models=True))
     variant = matchers.variant_by_name("LFM-3D NOCS (shoe)")
     fit, val = (datasets.ensure_pairs(S, split, ["shoe"], progress=False) for split in ("release-train", "val"))
     assert set(fit.column("instance")) <= {100, 101} and set(val.column("instance")) == {900}
     assert all(90 <= a <= 120 for a in val.column("angle"))
     card = release.release_matcher(S, variant, 1, progress=False)
     assert card["steps"] == 3 and [c["step"] for c in card["curve"]] == [0, 3] and card["recipe"]["seed"] == 1
-    assert card["data"]["val_instances"] == [900, 901] and card["train_cpu_s"] > 0
-    one = matchers.load_variant(S, variant.name, 1)
+    assert card["data"]["val_instance_range"] == [900, 901] and card["train_cpu_s"] > 0
+    one = methods.load_variant(S, variant.name, 1)
     trained = io.load_checkpoint(matchers.release_artefact(S, variant, 1).folder / "model.pt")["model"]
     for k, v in one.state_dict().items():      # fp16 or fp32 as the card says, the trained weights
         assert torch.allclose(v, trained[k], atol=1e-2 if card["dtype"] == "float16" else 0), k
     with pytest.raises(FileNotFoundError, match="make train"):
-        matchers.load_variant(S, variant.name, 0)            # seed 0 was never written
+        methods.load_variant(S, variant.name, 0)            # seed 0 was never written
+    # without from_models (the smoke preset) the same recipe trains on first use into runs/
+    trained_here = methods.load_variant(dataclasses.replace(S, matcher_release=dataclasses.replace(
+        S.matcher_release, from_models=False)), variant.name, 1)
+    assert all(torch.equal(v, trained[k]) for k, v in trained_here.state_dict().items())
     with pytest.raises(ValueError, match="seeds"):
-        matchers.load_variant(S, variant.name, 2)
+        methods.load_variant(S, variant.name, 2)
     wider = dataclasses.replace(S, matcher=dataclasses.replace(S.matcher, signal_gate=False))
     with pytest.raises(models.ModelMismatchError, match="signal_gate"):
-        matchers.load_variant(wider, variant.name, 1)
+        methods.load_variant(wider, variant.name, 1)
 
 
 def test_fig4_compares_each_training_seed_with_the_finetuned_model_of_its_own_seed(monkeypatch, tmp_path):
     monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
     ft, lfm = "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)"
     S = dataclasses.replace(get_scale("smoke"), matcher_release=MatcherReleaseScale(
-        variants=(ft, lfm), seeds=(0, 1), instances=(100, 102), pairs=4, image_size=128, steps=2))
+        variants=(ft, lfm), seeds=(0, 1), instances=(100, 102), pairs=4, image_size=128, steps=2, from_models=True))
     for name in (ft, lfm):
         for seed in (0, 1):
             release.release_matcher(S, matchers.variant_by_name(name), seed, progress=False)
-    a, b = (matchers.load_variant(S, lfm, s).state_dict() for s in (0, 1))
+    a, b = (methods.load_variant(S, lfm, s).state_dict() for s in (0, 1))
     assert any(not torch.equal(a[k], b[k]) for k in a)        # two seeds, two models
     rows = {r["method"]: r for r in tables.fig4_experiment(S, n_boot=20)["shoe"]["rows"]}
     assert {seed_row(ft, 1), seed_row(lfm, 1)} <= set(rows) and seed_row("SG + NOCS (shoe)", 1) not in rows
     for name, ref in ((lfm, ft), (seed_row(lfm, 1), seed_row(ft, 1))):   # recall gain = own seed's difference
         assert rows[name]["max_recall"] - rows[name]["recall_gain"] == pytest.approx(rows[ref]["max_recall"])
     assert rows[seed_row(ft, 1)]["recall_gain"] == 0
+
+
+def test_each_training_seed_is_compared_with_the_reference_of_its_own_seed():
+    """Hand-made match records of 2 pairs x 4 ground-truth matches: the seed-0 reference finds
+    1 match a pair (recall 25 %), its seed-1 twin and LFM-3D seed 1 find 3 (75 %)."""
+    def record(method, pair, found):
+        gt = np.arange(4)
+        return {"method": method, "pair": pair, "instance": f"shoe/{pair}", "gt0": gt, "scores0": np.ones(4),
+                "matches0": np.where(np.arange(4) < found, gt, -1)}
+    ft, lfm = "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)"
+    records = [record(m, p, k) for p in (0, 1) for m, k in
+               ((ft, 1), (lfm, 2), (seed_row(ft, 1), 3), (seed_row(lfm, 1), 3))]
+    rows = {r["method"]: r for r in tables.pr_summary_by_seed(records, ft, {1: [seed_row(ft, 1), seed_row(lfm, 1)]},
+                                                              n_boot=10)["rows"]}
+    assert rows[lfm]["recall_gain"] == pytest.approx(25.0)           # 50 - 25
+    assert rows[seed_row(lfm, 1)]["recall_gain"] == pytest.approx(0.0)   # 75 - 75, not 75 - 25
+    assert rows[seed_row(lfm, 1)]["max_recall"] == pytest.approx(75.0) and len(rows) == 4
 
 
 def test_all_released_weights_stay_under_60_mb():

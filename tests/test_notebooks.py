@@ -1,8 +1,7 @@
 """Every paper notebook runs at `smoke` scale with papermill, and each .py/.ipynb pair is in sync."""
 import pytest
 
-from lfm3d.experiments import matchers, nbrun, release
-from lfm3d.experiments.scales import get_scale
+from lfm3d.experiments import nbrun
 
 # Raise as notebooks land: fewer found than this means discovery broke.
 EXPECTED_AT_LEAST = 10
@@ -17,23 +16,9 @@ def test_pairs_in_sync():
     assert nbrun.unpaired() == []
 
 
-@pytest.fixture(scope="module")
-def smoke_release_models(tmp_path_factory):
-    """The smoke preset's release matchers, trained (seconds) into a temporary LFM3D_MODELS
-    that the notebooks' kernels inherit."""
-    folder = tmp_path_factory.mktemp("models")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("LFM3D_MODELS", str(folder))
-        S = get_scale("smoke")
-        for name in S.matcher_release.variants:
-            for seed in S.matcher_release.seeds:
-                release.release_matcher(S, matchers.variant_by_name(name), seed, progress=False)
-        yield folder
-
-
 @pytest.mark.notebooks
 @pytest.mark.parametrize("py", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs_at_smoke_scale(py, tmp_path, smoke_release_models):
+def test_notebook_runs_at_smoke_scale(py, tmp_path):
     executed = nbrun.execute(py, "smoke", tmp_path / "figures", executed_dir=tmp_path, timeout=600)
     import nbformat
 

@@ -88,9 +88,16 @@ def test_claims_need_every_training_seed_to_agree():
 
     evidence, verdict = claim((1.0, 9.0))          # both seeds' intervals above 0
     assert verdict == results.SIGNIFICANT + " (each of 2 training seeds)"
-    assert evidence.startswith("training seed 0: ") and "; training seed 1: " in evidence and "5.0 [1.0, 9.0]" in evidence
+    assert evidence.startswith("first training seed: ") and "; training seed 1: " in evidence and "5.0 [1.0, 9.0]" in evidence
     _, verdict = claim((-2.0, 9.0))                # seed 1 contains 0: the claim does not stand
     assert verdict.startswith("not resolved here (the training seeds disagree")
+    # both seeds hold but only one interval lies below the paper's gain: still agreeing seeds
+    fig4 = [as_json("fig4", lfm, "shoe", "recall_gain", 3.0, 1.0, 5.0),
+            as_json("fig4", lfm1, "shoe", "recall_gain", 5.0, 2.0, 9.0)]
+    fig4 += [as_json("fig4", n, "shoe", "max_recall", 9.0, 8.0, 10.0) for n in ("SG + NOCS (shoe)", seed_row("SG + NOCS (shoe)", 1))]
+    (gain,) = [(e, v) for c, e, v in results.claims(fig4) if c.startswith("Fig. 4: LFM-3D raises") and "(shoe)" in c]
+    assert gain[1] == results.SIGNIFICANT + " (each of 2 training seeds)"
+    assert "1.0, 5.0] points; smaller than the paper's" in gain[0] and "9.0] points;" not in gain[0]
 
 
 def test_results_markdown_puts_every_table_beside_the_paper(tmp_path):

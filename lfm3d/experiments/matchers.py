@@ -20,8 +20,7 @@ from lfm3d.matcher import Matcher, MatcherConfig, lightglue_config
 from lfm3d.shapes import SEEN_CATEGORIES
 from lfm3d.signals import SIGNAL_DIMS
 
-from . import models
-from .cache import Artefact, cached_file, seeded, slug
+from .cache import Artefact, cached_file, seeded
 from .datasets import (ensure_features, ensure_homography_pairs, ensure_pairs, features_artefact, homography_artefact,
                        pairs_artefact)
 from .estimators import make_source, source_artefact
@@ -251,8 +250,9 @@ def _variant_inputs(S: Scale, variant: Variant, split: str) -> list[Artefact]:
 
 
 def variant_artefact(scale: str | Scale, variant: Variant) -> Artefact:
-    """The stage-2 model of `variant`: keyed by its configs, its training features (pairs,
-    extractor, keypoints), its 3D signal source (e.g. the NOCS network) and its stage-1 start."""
+    """The stage-2 model of `variant`: keyed by its configs, its training and validation
+    features (pairs, extractor, keypoints), its 3D signal source (e.g. the NOCS network) and its
+    stage-1 start."""
     S = get_scale(scale)
     inputs = _variant_inputs(S, variant, "train") + _variant_inputs(S, variant, "val")
     stage1 = _stage1_artefacts(S)
@@ -303,33 +303,3 @@ def train_release_variant(scale: str | Scale, variant: Variant, seed: int, progr
     fit, val = (variant_pairs(S, variant, progress, split) for split in ("release-train", "val"))
     return _train_cached(release_artefact(S, variant, seed), variant_config(S, variant),
                          release_training_config(S, seed), fit, None, progress, val)
-
-
-def release_name(variant: Variant, seed: int) -> str:
-    """models/<name>.safetensors of a release matcher: 'matcher-lfm-3d-nocs-shoe-seed0'."""
-    return f"matcher-{slug(variant.name)}-seed{seed}"
-
-
-def is_released(scale: str | Scale, name: str) -> bool:
-    """Whether `name` (a variant) is one of the scale's release matchers."""
-    return name in get_scale(scale).matcher_release.variants
-
-
-def load_variant(scale: str | Scale, name: str, seed: int | None = None, progress: bool = True) -> Matcher:
-    """The trained matcher of variant `name`: the committed release model of training seed
-    `seed` (default: the first) when the scale releases it (models/, checked against its card),
-    else trained on first use (`ensure_variant`, the scale's seed only)."""
-    S = get_scale(scale)
-    variant = variant_by_name(name)
-    if is_released(S, name):
-        seed = S.matcher_release.seeds[0] if seed is None else seed
-        if seed not in S.matcher_release.seeds:
-            raise ValueError(f"{name!r} is released for seeds {S.matcher_release.seeds}, not {seed}")
-        config = variant_config(S, variant)
-        model = Matcher(config, pretrained=False)
-        models.load_model(release_name(variant, seed), model, asdict(config))
-        return model.eval()
-    if seed not in (None, S.seed):
-        raise ValueError(f"{name!r} is not a release matcher of scale {S.name!r}: only seed {S.seed} is trained")
-    return train.load_trained(ensure_variant(S, variant, progress))
-

@@ -1,18 +1,75 @@
 """The experiments' trained matchers as evaluation `Method`s (lfm3d.evaluation): a variant's
-model with the 3D signal source it was trained with (or another one), memoized per pair. Kept
-apart from `matchers` so that the matchers' cache keys do not follow this glue's code.
+model (a release matcher of models/, or trained on first use) with the 3D signal source it was
+trained with (or another one), memoized per pair. Kept apart from `matchers` so that the
+matchers' cache keys do not follow this glue's code.
 """
 from __future__ import annotations
 
+from dataclasses import asdict
 from typing import Callable
 
 from lfm3d import train
 from lfm3d.evaluation import Method, memoized_matcher
+from lfm3d.matcher import Matcher
 
+from . import models
+from .cache import slug
 from .estimators import make_source
-from .matchers import Variant, load_variant, stage1_or_pretrained, variant_by_name
+from .matchers import (Variant, ensure_variant, release_artefact, stage1_or_pretrained, train_release_variant,
+                       variant_by_name, variant_config)
 from .rows import PRETRAINED_2D
 from .scales import Scale, get_scale
+
+
+def release_name(variant: Variant, seed: int) -> str:
+    """models/<name>.safetensors of a release matcher: 'matcher-lfm-3d-nocs-shoe-seed0'."""
+    return f"matcher-{slug(variant.name)}-seed{seed}"
+
+
+def is_released(scale: str | Scale, name: str) -> bool:
+    """Whether `name` (a variant) is one of the scale's release matchers."""
+    return name in get_scale(scale).matcher_release.variants
+
+
+def release_seed(scale: str | Scale, name: str, seed: int | None) -> int:
+    """The training seed of release matcher `name` (`seed`, default the first), checked."""
+    seeds = get_scale(scale).matcher_release.seeds
+    seed = seeds[0] if seed is None else seed
+    if seed not in seeds:
+        raise ValueError(f"{name!r} is released for training seeds {seeds}, not {seed}")
+    return seed
+
+
+def load_variant(scale: str | Scale, name: str, seed: int | None = None, progress: bool = True) -> Matcher:
+    """The trained matcher of variant `name`. A release matcher of the scale (training seed
+    `seed`, default the first): the committed model of models/ (checked against its card) when
+    `matcher_release.from_models`, else trained on first use (`matchers.train_release_variant`,
+    cached in runs/). Any other variant: trained on first use (`ensure_variant`, the scale's
+    seed only)."""
+    S = get_scale(scale)
+    variant = variant_by_name(name)
+    if is_released(S, name):
+        seed = release_seed(S, name, seed)
+        if not S.matcher_release.from_models:
+            return train.load_trained(train_release_variant(S, variant, seed, progress)).eval()
+        config = variant_config(S, variant)
+        model = Matcher(config, pretrained=False)
+        models.load_model(release_name(variant, seed), model, asdict(config))
+        return model.eval()
+    if seed not in (None, S.seed):
+        raise ValueError(f"{name!r} is not a release matcher of scale {S.name!r}: only seed {S.seed} is trained")
+    return train.load_trained(ensure_variant(S, variant, progress))
+
+
+def trained_without_models(scale: str | Scale, name: str, seed: int | None = None) -> bool:
+    """Whether `load_variant` would train `name` now (no cached model, none to load)."""
+    S = get_scale(scale)
+    if is_released(S, name):
+        if S.matcher_release.from_models:
+            return False
+        return not (release_artefact(S, variant_by_name(name), release_seed(S, name, seed)).folder / "model.pt").exists()
+    from .matchers import variant_artefact
+    return not (variant_artefact(S, variant_by_name(name)).folder / "model.pt").exists()
 
 
 def variant_source(scale: str | Scale, variant: Variant, source=None):
@@ -27,7 +84,7 @@ def learned_method(scale: str | Scale, name: str, source=None, label: str | None
                    nocs_filter: float | None = None, nocs_maps: Callable | None = None,
                    progress: bool = False, seed: int | None = None) -> Method:
     """A Method of a trained matcher on the scale's features: `PRETRAINED_2D` (stage 1, or the
-    pretrained LightGlue backbone) or an `all_variants()` name (`matchers.load_variant`: the
+    pretrained LightGlue backbone) or an `all_variants()` name (`load_variant`: the
     release model of training seed `seed`, or trained on first use), with its 3D signal
     `source` (default: the one it was trained with)."""
     S = get_scale(scale)

@@ -1,6 +1,7 @@
 """The matchers `lfm3d match` and notebook `10_your_photos` offer by name, built from the
-experiments' models: the release models when present (none are committed yet), else the
-scale's own, trained on first use.
+experiments' models (`methods.load_variant`): at scale `release` the committed release models
+where the model is one (the NOCS network and the shoe LFM-3D), else the scale's own, trained on
+first use.
 """
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ import sys
 from lfm3d import baselines, train
 from lfm3d.signals import memoized_source
 
-from .matchers import is_released, load_variant, variant_artefact, variant_by_name
-from .methods import variant_source
+from .matchers import variant_by_name
+from .methods import load_variant, trained_without_models, variant_source
 from .rows import ALIKED_LIGHTGLUE
 from .scales import get_scale
 
@@ -27,7 +28,8 @@ DEFAULT_MODEL = "lfm3d-depth"
 
 def photo_matcher(name: str, scale="release", progress: bool = True):
     """(match callable for `matching.match_images`, its 3D signal source or None) of the model
-    `name` (a key of MODELS) at `scale`, trained on first use (a line on stderr says so)."""
+    `name` (a key of MODELS) at `scale`: a release model, or trained on first use (a line on
+    stderr says so)."""
     if name not in MODELS:
         raise ValueError(f"unknown model {name!r}; choose one of {', '.join(MODELS)}")
     S = get_scale(scale)
@@ -35,7 +37,7 @@ def photo_matcher(name: str, scale="release", progress: bool = True):
     if row == ALIKED_LIGHTGLUE.name:
         return pretrained_lightglue, None
     variant = variant_by_name(row)
-    if not is_released(S, row) and not (variant_artefact(S, variant).folder / "model.pt").exists():
+    if trained_without_models(S, row):
         print(f"lfm3d: training the `{S.name}` model {row!r} on first use (cached under runs/{S.name}/; "
               "minutes to an hour on a CPU)", file=sys.stderr)
     model = load_variant(S, row, progress=progress)

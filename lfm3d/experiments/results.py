@@ -63,27 +63,31 @@ def _below_paper(r: dict | None, paper_value: float | None) -> str:
     return f"; smaller than the paper's (+{paper_value:g} lies above the interval)"
 
 
-def _seeds(records: list[dict], *rows: str) -> list[tuple[str, ...]]:
-    """`rows` at the first training seed and at every other seed all of them have records of
-    (`rows.seed_row`): one tuple of row names a seed."""
+def _seeds(records: list[dict], *rows: str) -> list[tuple[str, tuple[str, ...]]]:
+    """(label, row names) of `rows` at the first training seed and at every other seed all of
+    them have records of (`rows.seed_row`; the pretrained matcher has no seed)."""
     names = {r["row"] for r in records}
-    out = [rows]
-    for s in range(1, 10):
-        if all(seed_row(row, s) in names for row in rows if row != PRETRAINED_2D):
-            out.append(tuple(row if row == PRETRAINED_2D else seed_row(row, s) for row in rows))
+    seeded = [row for row in rows if row != PRETRAINED_2D]
+    extra = sorted({int(n.rsplit("training seed ", 1)[1].rstrip(")")) for n in names
+                    if seeded and n.startswith(f"{seeded[0]} (training seed ")})
+    out = [("first training seed", rows)]
+    for s in extra:
+        if all(seed_row(row, s) in names for row in seeded):
+            out.append((f"training seed {s}", tuple(row if row == PRETRAINED_2D else seed_row(row, s) for row in rows)))
     return out
 
 
-def _over_seeds(parts: list[tuple[str, str]]) -> tuple[str, str]:
-    """(evidence, verdict) from one (evidence, verdict) a training seed: a verdict stands only
-    when every seed's instance-bootstrap verdict is the same (the seed spread counts)."""
+def _over_seeds(parts: list[tuple[str, str, str, str]]) -> tuple[str, str]:
+    """(evidence, verdict) from one (seed label, evidence, verdict, note) a training seed: a
+    verdict stands only when every seed's instance-bootstrap verdict is the same (the seed
+    spread counts); `note` (the paper's number beside ours) is added to each seed's evidence."""
     if len(parts) == 1:
-        return parts[0]
-    evidence = "; ".join(f"training seed {i}: {e}" for i, (e, _) in enumerate(parts))
-    verdicts = list(dict.fromkeys(v for _, v in parts))
+        return parts[0][1], parts[0][2] + parts[0][3]
+    evidence = "; ".join(f"{label}: {e}{note}" for label, e, _, note in parts)
+    verdicts = list(dict.fromkeys(v for _, _, v, _ in parts))
     if len(verdicts) == 1:
         return evidence, f"{verdicts[0]} (each of {len(parts)} training seeds)"
-    return evidence, "not resolved here (the training seeds disagree: " + " / ".join(v for _, v in parts) + ")"
+    return evidence, "not resolved here (the training seeds disagree: " + " / ".join(v for _, _, v, _ in parts) + ")"
 
 
 def claims(records: list[dict]) -> list[tuple[str, str, str]]:
@@ -95,11 +99,11 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
     for lfm, ref in LFM3D_REFERENCES.items():
         split = LFM3D_SPLITS[lfm]
         parts = []
-        for lfm_s, ref_s in _seeds(records, lfm, ref):
+        for label, (lfm_s, ref_s) in _seeds(records, lfm, ref):
             d = _find(records, "table1", lfm_s, split, f"acc@15 - {ref_s}")
             a, b = (_find(records, "table1", n, split, "acc@15") for n in (lfm_s, ref_s))
-            parts.append((f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}",
-                          FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"])))
+            parts.append((label, f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}",
+                          FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"]), ""))
         what = ("beyond the paper: LFM-3D with the rendered (exact) NOCS beats" if lfm == REFERENCE_3D
                 else f"Table 1: {lfm} beats") + f" {ref} on {split} 90–120° pairs (Acc@15)"
         out.append((what, *_over_seeds(parts)))
@@ -115,17 +119,17 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
         paper_txt = (f" (paper: +{ref['recall_gain_over_finetuned']} recall, "
                      f"+{ref['precision_gain_at_finetuned_max_recall']} precision)") if ref else ""
         recall, precision, pe = [], [], []
-        for lfm_s, raw_s in _seeds(records, lfm, raw):
+        for label, (lfm_s, raw_s) in _seeds(records, lfm, raw):
             gain = _find(records, "fig4", lfm_s, split, "recall_gain")
             prec = _find(records, "fig4", lfm_s, split, "precision_gain@baseline_max_recall")
-            recall.append((f"max-recall gain {_cell(gain)} points",
-                           verdict(gain and gain["ci_low"], gain and gain["ci_high"])
-                           + _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
-            precision.append((f"precision gain {_cell(prec)} points",
-                              verdict(prec and prec["ci_low"], prec and prec["ci_high"])
-                              + _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
+            recall.append((label, f"max-recall gain {_cell(gain)} points",
+                           verdict(gain and gain["ci_low"], gain and gain["ci_high"]),
+                           _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
+            precision.append((label, f"precision gain {_cell(prec)} points",
+                              verdict(prec and prec["ci_low"], prec and prec["ci_high"]),
+                              _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
             a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm_s, raw_s))
-            pe.append((f"max recall {_cell(a)} vs {_cell(b)}", _separated(a, b)))
+            pe.append((label, f"max recall {_cell(a)} vs {_cell(b)}", _separated(a, b), ""))
         out.append((f"Fig. 4: LFM-3D raises the match recall over the finetuned 2D model ({split}){paper_txt}",
                     *_over_seeds(recall)))
         out.append((f"Fig. 4: LFM-3D is more precise at the finetuned model's maximum recall ({split})",
@@ -135,9 +139,9 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
     for split, ft in (("shoe", "SG-Finetuned (shoe)"), ("camera", "SG-Finetuned (camera)"),
                       ("unseen", "SG-Finetuned (generic)")):
         parts = []
-        for ft_s, pre in _seeds(records, ft, PRETRAINED_2D):
+        for label, (ft_s, pre) in _seeds(records, ft, PRETRAINED_2D):
             a, b = (_find(records, "table1", n, split, "acc@15") for n in (ft_s, pre))
-            parts.append((f"Acc@15 {_cell(a)} vs {_cell(b)}", _separated(a, b)))
+            parts.append((label, f"Acc@15 {_cell(a)} vs {_cell(b)}", _separated(a, b), ""))
         out.append((f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
                     *_over_seeds(parts)))
     noisy = [r for r in records if r["table"] == "signal_noise" and r["metric"] == "precision"

@@ -130,10 +130,14 @@ class MatcherReleaseScale:
     pairs: int = 2048
     image_size: int = 256
     steps: int = 750
+    # Load them from models/ (checked against their cards); False: train them on first use
+    # into runs/ like every other variant (the smoke preset's tiny stand-ins).
+    from_models: bool = False
 
 
 # The shoe headline rows of Fig. 4 / Table 1, released with two training seeds.
-RELEASE_MATCHERS = MatcherReleaseScale(variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"))
+RELEASE_MATCHERS = MatcherReleaseScale(variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
+                                       from_models=True)
 
 
 @dataclass(frozen=True)
@@ -161,8 +165,9 @@ SCALES: dict[str, Scale] = {
                          max_keypoints=128, val_instances=(900, 901), val_pairs=2),
         signals=SignalScale(nocs_width=4, depth_width=4, instances=2, train_crops=8, val_instances=1, val_crops=4,
                             steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
-        # the release path at smoke size (tests write these models to a temporary LFM3D_MODELS)
-        matcher_release=dataclasses.replace(RELEASE_MATCHERS, instances=(100, 102), pairs=4, image_size=128, steps=3),
+        # the release recipe at smoke size, trained on first use (tests load it from a temporary LFM3D_MODELS)
+        matcher_release=dataclasses.replace(RELEASE_MATCHERS, instances=(100, 102), pairs=4, image_size=128, steps=3,
+                                            from_models=False),
     ),
     "small": Scale(name="small"),
     # The paper's regime as far as a 2-core CPU allows: the release signal networks and shoe

@@ -114,11 +114,22 @@ def fig4_experiment(scale, n_boot: int = 1000, seed: int = 0, progress: bool = F
         methods = ([learned_method(S, PRETRAINED_2D, progress=progress)]
                    + [learned_method(S, n, progress=progress) for n in names] + seed_methods(S, names, progress))
         records = evaluate_split(S, split, methods, progress=progress, keep_matches=True)
-        out[split] = pr_summary(records, names[0], n_boot, seed)
-        for s in extra_seeds(S, names[0]):
-            rows_s = [seed_row(n, s) for n in names if s in extra_seeds(S, n)]
-            by_seed = pr_summary([r for r in records if r["method"] in rows_s], rows_s[0], n_boot, seed)["rows"]
-            out[split]["rows"] = [r for r in out[split]["rows"] if r["method"] not in rows_s] + by_seed
+        seeds = {s: [seed_row(n, s) for n in names if s in extra_seeds(S, n)] for s in extra_seeds(S, names[0])}
+        out[split] = pr_summary_by_seed(records, names[0], seeds, n_boot, seed)
+    return out
+
+
+def pr_summary_by_seed(records: list[dict], reference: str, seed_rows: dict[int, list[str]], n_boot: int = 1000,
+                       seed: int = 0) -> dict:
+    """`pr_summary` of the first training seed's methods against `reference`, and of each other
+    seed's methods (`seed_rows[s]`, that seed's reference first) against that seed's reference:
+    one {"curves", "rows"} with every method."""
+    others = {n for names in seed_rows.values() for n in names}
+    out = pr_summary([r for r in records if r["method"] not in others], reference, n_boot, seed)
+    for names in seed_rows.values():
+        part = pr_summary([r for r in records if r["method"] in names], names[0], n_boot, seed)
+        out["curves"].update(part["curves"])
+        out["rows"] += part["rows"]
     return out
 
 
@@ -330,7 +341,8 @@ def angle_band_markdown(rows: list[dict], scale, seed: int = 0) -> str:
 
 def pr_markdown(rows_by_split: dict[str, list[dict]], reference: str) -> str:
     """Markdown of the Fig. 4 statistics per split, the paper's (lfm3d.experiments.paper.FIG4) beside."""
-    lines = [f"Reference: {reference}. Percent; 95% bootstrap intervals over instances.\n",
+    lines = [f"Reference: {reference} (a row `(training seed k)`: the reference of training seed k). Percent; "
+             "95% bootstrap intervals over instances.\n",
              "| split | method | pairs | max recall | recall gain | precision @ ref. max recall | precision gain |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for split, rows in rows_by_split.items():
