@@ -261,8 +261,11 @@ def test_ensure_pairs_uses_scale_splits_and_caches(tmp_path, monkeypatch, boxes)
     assert again.root == test.root and {p: p.stat().st_mtime_ns for p in again.root.iterdir()} == mtimes
     train_cfg = datasets.pair_config("smoke", "train", ("box",))
     assert train_cfg.instances == tuple(range(d.train_instances)) and train_cfg.angle_range == d.train_angle
+    val_cfg = datasets.pair_config("smoke", "val", ("box",))   # held-out training-range instances, test band
+    assert val_cfg.instances == tuple(range(*get_scale("smoke").train.val_instances))
+    assert val_cfg.angle_range == d.test_angle and not set(val_cfg.instances) & set(train_cfg.instances)
     with pytest.raises(ValueError, match="split"):
-        datasets.pair_config("smoke", "val", ("box",))
+        datasets.pair_config("smoke", "validation", ("box",))
 
 
 def test_homography_dataset_roundtrip(tmp_path):
