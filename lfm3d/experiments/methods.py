@@ -16,7 +16,7 @@ from . import models
 from .cache import slug
 from .estimators import make_source
 from .matchers import (Variant, ensure_variant, release_artefact, stage1_or_pretrained, train_release_variant,
-                       variant_by_name, variant_config)
+                       variant_artefact, variant_by_name, variant_config)
 from .rows import PRETRAINED_2D
 from .scales import Scale, get_scale
 
@@ -68,7 +68,6 @@ def trained_without_models(scale: str | Scale, name: str, seed: int | None = Non
         if S.matcher_release.from_models:
             return False
         return not (release_artefact(S, variant_by_name(name), release_seed(S, name, seed)).folder / "model.pt").exists()
-    from .matchers import variant_artefact
     return not (variant_artefact(S, variant_by_name(name)).folder / "model.pt").exists()
 
 
