@@ -3,6 +3,11 @@
 #   jupytext:
 #     cell_metadata_filter: tags,-all
 #     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -15,15 +20,16 @@
 # Stage 1 is the 2D matcher on homography and rendered pairs of every seen category (with the
 # `lightglue` backbone the pretrained ALIKED LightGlue is stage 1). Stage 2 finetunes it per
 # variant: 2D finetuned (class-specific, generic), +3D without PE and LFM-3D (NOCS for shoes,
-# inverse depth for cameras), generic LFM-3D with depth. At scale `release` the shoe headline
-# variants are the committed release matchers (`make train`, two training seeds, models/):
-# their stored curves are drawn and they are retrained only with `retrain = True`. Every other
-# variant is cached under `runs/<scale>/matcher/`; this notebook trains what is missing.
+# inverse depth for cameras), generic LFM-3D with depth. At scale `release` the class-specific
+# variants are the committed release matchers (`make train`, models/; the shoe headline rows at
+# two training seeds): their stored curves are drawn and they are retrained only with
+# `retrain = True`. Every other variant is cached under `runs/<scale>/matcher/`; this notebook
+# trains what is missing.
 
 # %% tags=["parameters"]
 scale = "release"   # "small": every model trained from scratch; "smoke": seconds
 seed = 0
-retrain = False     # train the release matchers here and write them to models/ (`make train` does it; an hour on 2 cores)
+retrain = False     # train the release matchers here and write them to models/ (`make train` does it; hours on 2 cores)
 output_dir = "figures"   # relative paths are taken from the repository root
 
 # %%
@@ -42,8 +48,8 @@ checkpoints = {v.name: matchers.ensure_variant(S, v) for v in matchers.all_varia
 for name, path in checkpoints.items():
     print(f"{name:28s} {path.relative_to(path.parents[2])}")
 cards = {}   # the release matchers: their cards (models/), or trained here where the scale has none
-for name in S.matcher_release.variants:
-    for s in S.matcher_release.seeds:
+for name in S.matcher_release.names:
+    for s in S.matcher_release.seeds_of(name):
         variant, label = matchers.variant_by_name(name), f"{name} (release, seed {s})"
         if not S.matcher_release.from_models:
             checkpoints[label] = matchers.train_release_variant(S, variant, s)

@@ -28,12 +28,12 @@ def release_name(variant: Variant, seed: int) -> str:
 
 def is_released(scale: str | Scale, name: str) -> bool:
     """Whether `name` (a variant) is one of the scale's release matchers."""
-    return name in get_scale(scale).matcher_release.variants
+    return name in get_scale(scale).matcher_release.names
 
 
 def release_seed(scale: str | Scale, name: str, seed: int | None) -> int:
     """The training seed of release matcher `name` (`seed`, default the first), checked."""
-    seeds = get_scale(scale).matcher_release.seeds
+    seeds = get_scale(scale).matcher_release.seeds_of(name)
     seed = seeds[0] if seed is None else seed
     if seed not in seeds:
         raise ValueError(f"{name!r} is released for training seeds {seeds}, not {seed}")

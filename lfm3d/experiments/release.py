@@ -33,9 +33,9 @@ from .scales import Scale, get_scale
 NETWORKS = {estimators.network_name(signal, cats): (signal, cats)
             for signal, cats in (("nocs", ["shoe"]), ("inverse_depth", list(SEEN_CATEGORIES)))}
 # name -> (variant, training seed) of the released matchers (they need the NOCS network first)
-MATCHERS = {release_name(v, seed): (v, seed)
-            for v in map(matchers.variant_by_name, get_scale("release").matcher_release.variants)
-            for seed in get_scale("release").matcher_release.seeds}
+_RELEASE = get_scale("release").matcher_release
+MATCHERS = {release_name(matchers.variant_by_name(name), seed): (matchers.variant_by_name(name), seed)
+            for name in _RELEASE.names for seed in _RELEASE.seeds_of(name)}
 
 
 def release_network(scale: str | Scale, signal: str, categories: list[str], folder: Path | None = None,

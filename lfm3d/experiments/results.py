@@ -250,15 +250,17 @@ def results_header(scale, seed: int) -> str:
     released = ("; the committed release models of `models/`, loaded, not trained: each card says how it "
                 "was made") if S.signals.released else ""
     r = S.matcher_release
-    release_matchers = (f" The release matchers ({', '.join(r.variants)}; training seeds "
-                        f"{', '.join(map(str, r.seeds))}; `models/`, trained by `make train`) are finetuned for "
-                        f"{r.steps} steps on their own {r.pairs} pairs of {r.instances[1] - r.instances[0]} shoe "
-                        f"instances ({r.image_size} px), validated on 90–120° pairs of held-out training-range "
-                        "instances; a second seed's row is marked `(training seed 1)`.") if r.variants else ""
+    seeds = ", ".join(map(str, r.seeds))
+    release_matchers = (f" The release matchers ({', '.join(r.variants)} at training seeds {seeds}; "
+                        f"{', '.join(r.one_seed_variants) or 'none'} at seed {r.seeds[0]}; `models/`, trained by "
+                        f"`make train`) are finetuned for {r.steps} steps on their own {r.pairs} pairs of "
+                        f"{r.instances[1] - r.instances[0]} instances of their class ({r.image_size} px), validated "
+                        "on 90–120° pairs of held-out training-range instances; a second seed's row is marked "
+                        "`(training seed 1)`; the other variants train at the smaller recipe above.") if r.names else ""
     train_size = d.train_image_size or d.image_size
     reference = ("; it is not a release matcher (trained here at the smaller recipe above): its gains over "
-                 "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.variants and \
-        REFERENCE_3D not in r.variants else ""
+                 "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.names and \
+        REFERENCE_3D not in r.names else ""
     return f"""# Results at scale `{S.name}`, seed {seed}
 
 Written by `make figures` (`python -m lfm3d.experiments.nbrun --scale {S.name} --seed {seed}`) from

@@ -75,8 +75,7 @@ def seed_row(name: str, seed: int) -> str:
 def extra_seeds(scale, name: str) -> tuple[int, ...]:
     """The training seeds of variant `name` beyond its first: the other release seeds when
     the scale releases it, else none."""
-    r = get_scale(scale).matcher_release
-    return tuple(r.seeds[1:]) if name in r.variants else ()
+    return get_scale(scale).matcher_release.seeds_of(name)[1:]
 
 
 # LFM-3D row -> the finetuned 2D row it is compared with (paired bootstrap)

@@ -121,11 +121,13 @@ RELEASE_SIGNALS = SignalScale(instances=2048, train_crops=32768, steps=30_000, e
 @dataclass(frozen=True)
 class MatcherReleaseScale:
     """The release matchers (`make train`, committed under models/, loaded by `make figures`):
-    `variants` (matchers.Variant names, each of one category) trained for every seed in `seeds`
-    on their own pair set, `pairs` pairs (`DataScale.train_angle`) of the class's instances
-    [instances), validated like every stage-2 matcher (`TrainScale.val_instances`)."""
+    `variants` (matchers.Variant names, each of one category) trained for every seed in `seeds`,
+    `one_seed_variants` for the first seed only, each on its own class's pair set, `pairs`
+    pairs (`DataScale.train_angle`) of the class's instances [instances), validated like every
+    stage-2 matcher (`TrainScale.val_instances`)."""
     variants: tuple[str, ...] = ()
     seeds: tuple[int, ...] = (0, 1)
+    one_seed_variants: tuple[str, ...] = ()
     instances: tuple[int, int] = (100, 164)
     pairs: int = 2048
     image_size: int = 256
@@ -134,10 +136,24 @@ class MatcherReleaseScale:
     # into runs/ like every other variant (the smoke preset's tiny stand-ins).
     from_models: bool = False
 
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Every released variant."""
+        return self.variants + self.one_seed_variants
 
-# The shoe headline rows of Fig. 4 / Table 1, released with two training seeds.
-RELEASE_MATCHERS = MatcherReleaseScale(variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
-                                       from_models=True)
+    def seeds_of(self, name: str) -> tuple[int, ...]:
+        """The training seeds variant `name` is released for (none: not a release matcher)."""
+        return self.seeds if name in self.variants else self.seeds[:1] if name in self.one_seed_variants else ()
+
+
+# The shoe headline rows of Fig. 4 / Table 1, released with two training seeds; the camera
+# (inverse depth) rows and the rendered-NOCS reference with one. The generic variants (every
+# seen class: two more pair sets to render) still train at the `small` recipe.
+RELEASE_MATCHERS = MatcherReleaseScale(
+    variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
+    one_seed_variants=("SG-Finetuned (camera)", "SG + MDE (camera)", "LFM-3D MDE (camera)",
+                       "LFM-3D NOCS (shoe, rendered NOCS)"),
+    from_models=True)
 
 
 @dataclass(frozen=True)
@@ -170,8 +186,8 @@ SCALES: dict[str, Scale] = {
                                             from_models=False),
     ),
     "small": Scale(name="small"),
-    # The paper's regime as far as a 2-core CPU allows: the release signal networks and shoe
-    # matchers (loaded from models/, `make train` trains them; the other variants train as at
+    # The paper's regime as far as a 2-core CPU allows: the release signal networks and
+    # matchers (loaded from models/, `make train` trains them; the generic variants train as at
     # `small`, on 256 px pairs), test renders at 512 px with 1024 keypoints per view, 16 test
     # instances per category (the same number of test pairs) for the bootstrap over instances.
     "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16),
