@@ -45,23 +45,21 @@ figures: setup
 
 # The release models, from scratch (resumable), into models/ with their cards: the two signal
 # networks side by side, one thread each (measured: 54 min wall on 2 cores, README); then the
-# release matchers' pair sets (shoe: it needs the NOCS network; camera) side by side, then the
-# matchers in two queues of five, one thread each (~20 min a matcher).
+# release matchers' pair sets (shoe: it needs the NOCS network; camera; then mug and bottle for
+# the generic matchers), then the matchers in two queues of six, one thread each (~20 min each).
 SHOE = matcher-sg-finetuned-shoe matcher-lfm-3d-nocs-shoe matcher-sg-nocs-shoe
-QUEUE0 = $(SHOE:=-seed0) matcher-lfm-3d-nocs-shoe-rendered-nocs-seed0 matcher-sg-finetuned-camera-seed0
-QUEUE1 = $(SHOE:=-seed1) matcher-sg-mde-camera-seed0 matcher-lfm-3d-mde-camera-seed0
+QUEUE0 = $(SHOE:=-seed0) matcher-lfm-3d-nocs-shoe-rendered-nocs-seed0 matcher-sg-finetuned-camera-seed0 \
+  matcher-sg-finetuned-generic-seed0
+QUEUE1 = $(SHOE:=-seed1) matcher-sg-mde-camera-seed0 matcher-lfm-3d-mde-camera-seed0 matcher-lfm-3d-mde-generic-seed0
+RELEASE = OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release
 train: setup
-	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only nocs-shoe & nocs=$$!; \
-	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only inverse-depth-seen & depth=$$!; \
+	$(RELEASE) --only nocs-shoe & nocs=$$!; $(RELEASE) --only inverse-depth-seen & depth=$$!; \
 	wait $$nocs && wait $$depth
-	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --prepare --only $(SHOE:=-seed0) \
-	  matcher-lfm-3d-nocs-shoe-rendered-nocs-seed0 & shoe=$$!; \
-	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --prepare --only matcher-sg-mde-camera-seed0 \
-	  matcher-lfm-3d-mde-camera-seed0 & camera=$$!; \
+	$(RELEASE) --prepare --only $(SHOE:=-seed0) matcher-lfm-3d-nocs-shoe-rendered-nocs-seed0 & shoe=$$!; \
+	$(RELEASE) --prepare --only matcher-sg-mde-camera-seed0 matcher-lfm-3d-mde-camera-seed0 & camera=$$!; \
 	wait $$shoe && wait $$camera
-	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only $(QUEUE0) & q0=$$!; \
-	OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --only $(QUEUE1) & q1=$$!; \
-	wait $$q0 && wait $$q1
+	$(RELEASE) --prepare --only matcher-lfm-3d-mde-generic-seed0
+	$(RELEASE) --only $(QUEUE0) & q0=$$!; $(RELEASE) --only $(QUEUE1) & q1=$$!; wait $$q0 && wait $$q1
 
 # JupyterLab is not a dependency of the package: installed into the venv on first use.
 lab: setup

@@ -147,12 +147,12 @@ class MatcherReleaseScale:
 
 
 # The shoe headline rows of Fig. 4 / Table 1, released with two training seeds; the camera
-# (inverse depth) rows and the rendered-NOCS reference with one. The generic variants (every
-# seen class: two more pair sets to render) still train at the `small` recipe.
+# (inverse depth) rows, the generic ones (every seen class's pair set) and the rendered-NOCS
+# reference with one: every variant of Tables 1-4 and Fig. 4.
 RELEASE_MATCHERS = MatcherReleaseScale(
     variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
     one_seed_variants=("SG-Finetuned (camera)", "SG + MDE (camera)", "LFM-3D MDE (camera)",
-                       "LFM-3D NOCS (shoe, rendered NOCS)"),
+                       "SG-Finetuned (generic)", "LFM-3D MDE (generic)", "LFM-3D NOCS (shoe, rendered NOCS)"),
     from_models=True)
 
 
@@ -187,8 +187,7 @@ SCALES: dict[str, Scale] = {
     ),
     "small": Scale(name="small"),
     # The paper's regime as far as a 2-core CPU allows: the release signal networks and
-    # matchers (loaded from models/, `make train` trains them; the generic variants train as at
-    # `small`, on 256 px pairs), test renders at 512 px with 1024 keypoints per view, 16 test
+    # matchers (loaded from models/, `make train` trains them), test renders at 512 px with 1024 keypoints per view, 16 test
     # instances per category (the same number of test pairs) for the bootstrap over instances.
     "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16),
                      features=FeatureScale(max_keypoints=1024), signals=RELEASE_SIGNALS,
