@@ -68,8 +68,9 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     assert card["data"]["val_instance_range"] == [900, 901] and card["train_cpu_s"] > 0
     one = methods.load_variant(S, variant.name, 1)
     trained = io.load_checkpoint(matchers.release_artefact(S, variant, 1).folder / "model.pt")["model"]
-    for k, v in one.state_dict().items():      # fp16 or fp32 as the card says, the trained weights
-        assert torch.allclose(v, trained[k], atol=1e-2 if card["dtype"] == "float16" else 0), k
+    for k, v in one.state_dict().items():      # as encoded (card["dtype"]), the trained weights
+        assert torch.allclose(v, trained[k], atol=0 if card["dtype"] == "float32" else 1e-2), k
+    assert set(card["precision"]) == set(models.ENCODINGS)
     with pytest.raises(FileNotFoundError, match="make train"):
         methods.load_variant(S, variant.name, 0)            # seed 0 was never written
     # without from_models (the smoke preset) the same recipe trains on first use into runs/
@@ -115,6 +116,49 @@ def test_each_training_seed_is_compared_with_the_reference_of_its_own_seed():
     assert rows[lfm]["recall_gain"] == pytest.approx(25.0)           # 50 - 25
     assert rows[seed_row(lfm, 1)]["recall_gain"] == pytest.approx(0.0)   # 75 - 75, not 75 - 25
     assert rows[seed_row(lfm, 1)]["max_recall"] == pytest.approx(75.0) and len(rows) == 4
+
+
+class TwoLayers(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.pretrained, self.new = torch.nn.Linear(3, 2), torch.nn.Linear(3, 1)
+
+
+def test_int8_delta_stores_the_difference_from_the_base_within_half_a_step_per_row(monkeypatch, tmp_path):
+    """A planted finetuning: row 0 of the weight moved by (0.127, -0.0635, 0), row 1 by
+    (0, 0, -0.0254): scales 0.001 and 0.0002 a step, so the second entry of row 0 (-63.5 steps)
+    is rounded to -64 steps (error 0.0005 = half a step) and the rest is exact."""
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path))
+    torch.manual_seed(0)
+    module = TwoLayers()
+    base = models.Base({k: v.clone() for k, v in module.state_dict().items() if k.startswith("pretrained.")},
+                       "a planted base", "ab" * 32)
+    delta = torch.tensor([[0.127, -0.0635, 0.0], [0.0, 0.0, -0.0254]])
+    with torch.no_grad():
+        module.pretrained.weight += delta
+    tensors = models.encode_state(module, "int8-delta", base)
+    assert tensors["pretrained.weight@delta_int8"].dtype == torch.int8
+    assert tensors["pretrained.weight@delta_int8"].tolist() == [[127, -64, 0], [0, 0, -127]]
+    assert torch.allclose(tensors["pretrained.weight@delta_scale"], torch.tensor([0.001, 0.0002]))
+    assert tensors["pretrained.bias"].dtype == tensors["new.weight"].dtype == torch.float16   # not matrices of the base
+    back = models.round_trip(module, "int8-delta", base)
+    error = (back["pretrained.weight"] - module.pretrained.weight.detach()).abs()
+    assert error[0, 1] == pytest.approx(0.0005, abs=1e-6) and error.flatten()[[0, 2, 3, 4, 5]].max() < 1e-6
+    assert torch.equal(back["new.weight"], module.new.weight.detach().half().float())
+    with pytest.raises(ValueError, match="base"):
+        models.encode_state(module, "int8-delta")
+
+    card = {k: None for k in models.CARD_KEYS} | {"architecture": {"width": 3}}
+    written = models.save_model("planted", module, card, "int8-delta", base)
+    assert written["dtype"] == "int8-delta" and written["base"] == {"source": "a planted base", "sha256": "ab" * 32}
+    loaded = TwoLayers()
+    models.load_model("planted", loaded, {"width": 3}, base)
+    assert torch.equal(loaded.state_dict()["pretrained.weight"], back["pretrained.weight"])
+    with pytest.raises(models.ModelMismatchError, match="difference from a planted base.*none was given"):
+        models.load_model("planted", TwoLayers(), {"width": 3})
+    other = models.Base(base.state, "another wheel", "cd" * 32)
+    with pytest.raises(models.ModelMismatchError, match="another wheel has sha256 cdcd"):
+        models.load_model("planted", TwoLayers(), {"width": 3}, other)
 
 
 def test_all_released_weights_stay_under_60_mb():

@@ -6,11 +6,13 @@ matchers' cache keys do not follow this glue's code.
 from __future__ import annotations
 
 from dataclasses import asdict
+from importlib import metadata
 from typing import Callable
 
 from lfm3d import train
 from lfm3d.evaluation import Method, memoized_matcher
-from lfm3d.matcher import Matcher
+from lfm3d.io import wheel_file
+from lfm3d.matcher import LIGHTGLUE_WEIGHTS, Matcher, MatcherConfig, pretrained_lightglue_base
 
 from . import models
 from .cache import slug
@@ -24,6 +26,15 @@ from .scales import Scale, get_scale
 def release_name(variant: Variant, seed: int) -> str:
     """models/<name>.safetensors of a release matcher: 'matcher-lfm-3d-nocs-shoe-seed0'."""
     return f"matcher-{slug(variant.name)}-seed{seed}"
+
+
+def lightglue_base(config: MatcherConfig) -> models.Base:
+    """The pretrained ALIKED LightGlue weights a release matcher of `config` was finetuned
+    from (what its int8-delta file stores the difference from)."""
+    distribution, relative = LIGHTGLUE_WEIGHTS
+    return models.Base(pretrained_lightglue_base(config.layers),
+                       f"{distribution}=={metadata.version(distribution)} {relative}",
+                       models.sha256_file(wheel_file(distribution, relative)))
 
 
 def is_released(scale: str | Scale, name: str) -> bool:
@@ -54,7 +65,7 @@ def load_variant(scale: str | Scale, name: str, seed: int | None = None, progres
             return train.load_trained(train_release_variant(S, variant, seed, progress)).eval()
         config = variant_config(S, variant)
         model = Matcher(config, pretrained=False)
-        models.load_model(release_name(variant, seed), model, asdict(config))
+        models.load_model(release_name(variant, seed), model, asdict(config), lightglue_base(config))
         return model.eval()
     if seed not in (None, S.seed):
         raise ValueError(f"{name!r} is not a release matcher of scale {S.name!r}: only seed {S.seed} is trained")
