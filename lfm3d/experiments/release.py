@@ -164,9 +164,11 @@ def _encoding_scores(model: Matcher, config, val: list[dict], base: models.Base,
 
 def _smallest_encoding(scores: dict[str, dict]) -> str:
     """The most compact of `models.ENCODINGS` among `scores` whose validation precision and
-    recall are within 0.5 points of float32's."""
-    return next(e for e in reversed(models.ENCODINGS) if e in scores and all(
-        abs(scores[e][k] - scores["float32"][k]) < 0.005 for k in ("precision", "recall")))
+    recall are within 0.5 points of float32's (NaN, nothing predicted, only matches NaN)."""
+    def close(a: float, b: float) -> bool:
+        return bool(np.isnan(a) and np.isnan(b)) or abs(a - b) < 0.005
+    return next((e for e in reversed(models.ENCODINGS) if e in scores and all(
+        close(scores[e][k], scores["float32"][k]) for k in ("precision", "recall"))), "float32")
 
 
 def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
