@@ -1,5 +1,5 @@
 """Load time of each committed release model (models/: card read, sha256 checked, architecture
-checked, fp16 weights cast into the network) and one inference, CPU: a signal network on a
+checked, fp16 / int8-delta weights decoded into the network) and one inference, CPU: a signal network on a
 256x256 view, a matcher on a pair of 1024 synthetic keypoints each (the test regime's cap)."""
 import sys
 import time

@@ -6,6 +6,7 @@ matchers' cache keys do not follow this glue's code.
 from __future__ import annotations
 
 from dataclasses import asdict
+from functools import lru_cache
 from importlib import metadata
 from typing import Callable
 
@@ -30,9 +31,14 @@ def release_name(variant: Variant, seed: int) -> str:
 
 def lightglue_base(config: MatcherConfig) -> models.Base:
     """The pretrained ALIKED LightGlue weights a release matcher of `config` was finetuned
-    from (what its int8-delta file stores the difference from)."""
+    from (what its int8-delta file stores the difference from); read once per layer count."""
+    return _lightglue_base(config.layers)
+
+
+@lru_cache(maxsize=4)
+def _lightglue_base(layers: int) -> models.Base:
     distribution, relative = LIGHTGLUE_WEIGHTS
-    return models.Base(pretrained_lightglue_base(config.layers),
+    return models.Base(pretrained_lightglue_base(layers),
                        f"{distribution}=={metadata.version(distribution)} {relative}",
                        models.sha256_file(wheel_file(distribution, relative)))
 

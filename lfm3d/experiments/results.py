@@ -11,8 +11,8 @@ from lfm3d.report import Record, format_value, load_results, metric_order, recor
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 
 from . import paper
-from .rows import (LEARNED_PAPER_ROWS, LFM3D_REFERENCES, LFM3D_SPLITS, PAPER_ROWS, PRETRAINED_2D, REFERENCE_3D,
-                   TABLE2_PAPER_ROWS, seed_row)
+from .rows import (FIG4_SPLITS, LEARNED_PAPER_ROWS, LFM3D_REFERENCES, LFM3D_SPLITS, PAPER_ROWS, PRETRAINED_2D,
+                   REFERENCE_3D, TABLE1_LEARNED, TABLE2_PAPER_ROWS, seed_row)
 from .scales import get_scale
 
 SPLIT_ORDER = ("shoe", "camera", "unseen")
@@ -253,10 +253,14 @@ def results_header(scale, seed: int) -> str:
     seeds = ", ".join(map(str, r.seeds))
     release_matchers = (f" The release matchers ({', '.join(r.variants)} at training seeds {seeds}; "
                         f"{', '.join(r.one_seed_variants) or 'none'} at seed {r.seeds[0]}; `models/`, trained by "
-                        f"`make train`) are finetuned for {r.steps} steps on their own {r.pairs} pairs of "
-                        f"{r.instances[1] - r.instances[0]} instances of their class ({r.image_size} px), validated "
+                        f"`make train`) are finetuned for {r.steps} steps on their own pair set, {r.pairs} pairs a "
+                        f"class of {r.instances[1] - r.instances[0]} instances ({r.image_size} px; the generic ones: "
+                        "every seen class's), validated "
                         "on 90–120° pairs of held-out training-range instances; a second seed's row is marked "
-                        "`(training seed 1)`; the other variants train at the smaller recipe above.") if r.names else ""
+                        "`(training seed 1)`.") if r.names else ""
+    unreleased = sorted({n for rows in (*FIG4_SPLITS.values(), *TABLE1_LEARNED.values()) for n in rows} - set(r.names))
+    if r.names and unreleased:
+        release_matchers += f" The other variants ({', '.join(unreleased)}) train at the smaller recipe above."
     train_size = d.train_image_size or d.image_size
     reference = ("; it is not a release matcher (trained here at the smaller recipe above): its gains over "
                  "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.names and \
