@@ -147,6 +147,8 @@ def test_int8_delta_stores_the_difference_from_the_base_within_half_a_step_per_r
     assert torch.equal(back["new.weight"], module.new.weight.detach().half().float())
     with pytest.raises(ValueError, match="base"):
         models.encode_state(module, "int8-delta")
+    with pytest.raises(CorruptFileError, match="row scales"):
+        models.decode_state({k: v for k, v in tensors.items() if not k.endswith("@delta_scale")}, base)
 
     card = {k: None for k in models.CARD_KEYS} | {"architecture": {"width": 3}}
     written = models.save_model("planted", module, card, "int8-delta", base)

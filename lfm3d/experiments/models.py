@@ -140,7 +140,8 @@ def encode_state(module: torch.nn.Module, encoding: str, base: Base | None = Non
 
 def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> dict[str, torch.Tensor]:
     """The state dict of `encode_state`'s tensors (fp16 entries stay fp16; int8-delta entries
-    become base + q * scale in fp32); int8-delta entries without `base` are a ValueError."""
+    become base + q * scale in fp32); int8-delta entries without `base` are a ValueError, without
+    their row scales a CorruptFileError."""
     out = {}
     for k, v in tensors.items():
         if k.endswith(SCALE):
@@ -151,7 +152,10 @@ def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> 
         key = k[:-len(DELTA)]
         if base is None or key not in base.state:
             raise ValueError(f"{key} is stored as a difference from pretrained weights that were not given")
-        scale = tensors[key + SCALE].float()
+        scale = tensors.get(key + SCALE)
+        if scale is None or scale.shape != (v.shape[0],):
+            raise CorruptFileError(f"{key}: its int8 difference has no row scales of shape ({v.shape[0]},)")
+        scale = scale.float()
         out[key] = base.state[key].float() + v.float() * scale.reshape((-1,) + (1,) * (v.ndim - 1))
     return out
 
