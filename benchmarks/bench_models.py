@@ -1,6 +1,8 @@
 """Load time of each committed release model (models/: card read, sha256 checked, architecture
-checked, fp16 / int8-delta weights decoded into the network) and one inference, CPU: a signal network on a
-256x256 view, a matcher on a pair of 1024 synthetic keypoints each (the test regime's cap)."""
+checked, fp16 / int8-delta weights decoded into the network; the wheel's pretrained LightGlue, the
+int8 differences' base, is read and hashed once per process, before the timed loads) and one
+inference, CPU: a signal network on a 256x256 view, a matcher on a pair of 1024 synthetic
+keypoints each (the test regime's cap)."""
 import sys
 import time
 from pathlib import Path
@@ -10,7 +12,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 from lfm3d import featurepairs  # noqa: E402
-from lfm3d.experiments import estimators, methods, models, release  # noqa: E402
+from lfm3d.experiments import estimators, matchers, methods, models, release  # noqa: E402
 
 
 def median_ms(load, run) -> tuple[float, float]:
@@ -34,6 +36,9 @@ def main():
     print(f"torch threads: {torch.get_num_threads()}")
     print("| model | MB | load ms (median of 5) | inference ms (median of 5) |")
     print("| --- | --- | --- | --- |")
+    t = time.perf_counter()
+    methods.lightglue_base(matchers.matcher_config_from_scale("release"))
+    print(f"| the matchers' base (pretrained LightGlue, read and hashed once) | – | {1000 * (time.perf_counter() - t):.0f} | – |")
     pair = featurepairs.collate_pairs(featurepairs.synthetic_pairs(1, keypoints=1024, descriptor_dim=128, count_jitter=0))
     for name in list(release.NETWORKS) + list(release.MATCHERS):
         if not models.released(name):

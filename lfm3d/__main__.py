@@ -137,7 +137,7 @@ def _match_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=photos.DEFAULT_MODEL, choices=tuple(photos.MODELS),
                    help=f"default {photos.DEFAULT_MODEL!r}: " + "; ".join(f"{k}: {v[1]}" for k, v in photos.MODELS.items()))
     p.add_argument("--scale", default="release", help="whose models: release (the committed signal networks and "
-                   "shoe matchers; the other matchers trained on first use), small, smoke (tests)")
+                   "matchers, models/), small (trained on first use), smoke (tests)")
     for i in "01":
         p.add_argument(f"--mask{i}", default=None, help=f"PNG, non-zero = object, the size of image{i}")
         p.add_argument(f"--box{i}", type=float, nargs=4, default=None, metavar=("X0", "Y0", "X1", "Y1"),

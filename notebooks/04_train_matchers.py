@@ -3,11 +3,6 @@
 #   jupytext:
 #     cell_metadata_filter: tags,-all
 #     formats: ipynb,py:percent
-#     text_representation:
-#       extension: .py
-#       format_name: percent
-#       format_version: '1.3'
-#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3
 #     language: python
@@ -20,11 +15,10 @@
 # Stage 1 is the 2D matcher on homography and rendered pairs of every seen category (with the
 # `lightglue` backbone the pretrained ALIKED LightGlue is stage 1). Stage 2 finetunes it per
 # variant: 2D finetuned (class-specific, generic), +3D without PE and LFM-3D (NOCS for shoes,
-# inverse depth for cameras), generic LFM-3D with depth. At scale `release` the class-specific
-# variants are the committed release matchers (`make train`, models/; the shoe headline rows at
-# two training seeds): their stored curves are drawn and they are retrained only with
-# `retrain = True`. Every other variant is cached under `runs/<scale>/matcher/`; this notebook
-# trains what is missing.
+# inverse depth for cameras), generic LFM-3D with depth. At scale `release` every variant is a
+# committed release matcher (`make train`, models/; the shoe headline rows at two training
+# seeds): their stored curves are drawn and they are retrained only with `retrain = True`. At
+# `small` the variants are trained here on first use and cached under `runs/<scale>/matcher/`.
 
 # %% tags=["parameters"]
 scale = "release"   # "small": every model trained from scratch; "smoke": seconds
@@ -48,15 +42,14 @@ checkpoints = {v.name: matchers.ensure_variant(S, v) for v in matchers.all_varia
 for name, path in checkpoints.items():
     print(f"{name:28s} {path.relative_to(path.parents[2])}")
 cards = {}   # the release matchers: their cards (models/), or trained here where the scale has none
-for name in S.matcher_release.names:
-    for s in S.matcher_release.seeds_of(name):
-        variant, label = matchers.variant_by_name(name), f"{name} (release, seed {s})"
-        if not S.matcher_release.from_models:
-            checkpoints[label] = matchers.train_release_variant(S, variant, s)
-        elif retrain:   # the recipe's runs/ folder (reused when already trained), written to models/
-            cards[label] = release.release_matcher(S, variant, s)
-        else:
-            cards[label] = models.read_card(methods.release_name(variant, s))
+for name, s in S.matcher_release.releases():
+    variant, label = matchers.variant_by_name(name), f"{name} (release, seed {s})"
+    if not S.matcher_release.from_models:
+        checkpoints[label] = matchers.train_release_variant(S, variant, s)
+    elif retrain:   # the recipe's runs/ folder (reused when already trained), written to models/
+        cards[label] = release.release_matcher(S, variant, s)
+    else:
+        cards[label] = models.read_card(methods.release_name(variant, s))
 for name, card in cards.items():
     print(f"{name:40s} {card['name']}: {card['steps']} steps, {card['train_cpu_s'] / 3600:.1f} CPU-h, "
           f"{card['machine']}, commit {str(card['commit'])[:7]}, sha256 {card['sha256'][:12]}")

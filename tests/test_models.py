@@ -71,6 +71,18 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     for k, v in one.state_dict().items():      # as encoded (card["dtype"]), the trained weights
         assert torch.allclose(v, trained[k], atol=0 if card["dtype"] == "float32" else 1e-2), k
     assert set(card["precision"]) == set(models.ENCODINGS)
+    if card["dtype"] == "int8-delta":
+        assert card["base"]["sha256"] == methods.lightglue_base(matchers.variant_config(S, variant)).sha256
+    # a committed fp16 file re-encoded (release --repack): scores re-measured, the weights kept
+    name = methods.release_name(variant, 1)
+    models.save_model(name, one, {k: v for k, v in card.items() if k != "precision"} |
+                      {"precision": {e: card["precision"][e] for e in ("float32", "float16")}}, "float16")
+    repacked = release.repack_matcher(S, variant, 1, progress=False)
+    assert repacked["dtype"] in ("float16", "int8-delta")        # never back to the larger fp32
+    if repacked["dtype"] == "int8-delta":
+        assert repacked["repacked"]["from"] == "float16" and set(repacked["precision"]) == set(models.ENCODINGS)
+    for k, v in methods.load_variant(S, variant.name, 1).state_dict().items():
+        assert torch.allclose(v, trained[k], atol=1e-2), k
     with pytest.raises(FileNotFoundError, match="make train"):
         methods.load_variant(S, variant.name, 0)            # seed 0 was never written
     # without from_models (the smoke preset) the same recipe trains on first use into runs/
@@ -147,6 +159,11 @@ def test_int8_delta_stores_the_difference_from_the_base_within_half_a_step_per_r
     assert torch.equal(back["new.weight"], module.new.weight.detach().half().float())
     with pytest.raises(ValueError, match="base"):
         models.encode_state(module, "int8-delta")
+    with pytest.raises(ValueError, match="not given"):
+        models.decode_state(tensors)
+    nothing = models.Base({}, "an empty base", "ef" * 32)
+    with pytest.raises(ValueError, match="nothing to store as a difference"):
+        models.encode_state(module, "int8-delta", nothing)
     with pytest.raises(CorruptFileError, match="row scales"):
         models.decode_state({k: v for k, v in tensors.items() if not k.endswith("@delta_scale")}, base)
 
@@ -161,6 +178,33 @@ def test_int8_delta_stores_the_difference_from_the_base_within_half_a_step_per_r
     other = models.Base(base.state, "another wheel", "cd" * 32)
     with pytest.raises(models.ModelMismatchError, match="another wheel has sha256 cdcd"):
         models.load_model("planted", TwoLayers(), {"width": 3}, other)
+
+
+def test_the_most_compact_encoding_within_half_a_point_of_fp32_is_chosen():
+    def s(p, r):
+        return {"precision": p, "recall": r}
+    fp32 = s(0.40, 0.10)
+    assert release._smallest_encoding({"float32": fp32, "float16": s(0.401, 0.10), "int8-delta": s(0.404, 0.099)}) \
+        == "int8-delta"
+    assert release._smallest_encoding({"float32": fp32, "float16": s(0.401, 0.10), "int8-delta": s(0.406, 0.10)}) \
+        == "float16"                                  # 0.6 points of precision off
+    assert release._smallest_encoding({"float32": fp32, "float16": s(0.40, 0.11)}) == "float32"
+    nan = s(float("nan"), 0.0)                         # nothing predicted: NaN precision matches only NaN
+    assert release._smallest_encoding({"float32": nan, "float16": nan, "int8-delta": s(0.5, 0.0)}) == "float16"
+
+
+def test_one_seed_variants_are_released_for_the_first_seed_only():
+    r = MatcherReleaseScale(variants=("SG-Finetuned (shoe)",), seeds=(0, 1), one_seed_variants=("SG-Finetuned (camera)",))
+    assert r.releases() == (("SG-Finetuned (shoe)", 0), ("SG-Finetuned (shoe)", 1), ("SG-Finetuned (camera)", 0))
+    assert r.seeds_of("SG-Finetuned (generic)") == ()
+    S = dataclasses.replace(get_scale("smoke"), matcher_release=r)
+    assert methods.release_seed(S, "SG-Finetuned (camera)", None) == 0
+    with pytest.raises(ValueError, match=r"training seeds \(0,\), not 1"):
+        methods.release_seed(S, "SG-Finetuned (camera)", 1)
+    with pytest.raises(ValueError, match="both"):
+        MatcherReleaseScale(variants=("SG-Finetuned (shoe)",), one_seed_variants=("SG-Finetuned (shoe)",))
+    every = {n for n, _ in get_scale("release").matcher_release.releases()}
+    assert every == {v.name for v in matchers.all_variants()}      # release trains every variant of the tables
 
 
 def test_all_released_weights_stay_under_60_mb():

@@ -29,10 +29,11 @@ def release_name(variant: Variant, seed: int) -> str:
     return f"matcher-{slug(variant.name)}-seed{seed}"
 
 
-def lightglue_base(config: MatcherConfig) -> models.Base:
+def lightglue_base(config: MatcherConfig) -> models.Base | None:
     """The pretrained ALIKED LightGlue weights a release matcher of `config` was finetuned
-    from (what its int8-delta file stores the difference from); read once per layer count."""
-    return _lightglue_base(config.layers)
+    from (what its int8-delta file stores the difference from; read once per layer count);
+    None for another backbone."""
+    return _lightglue_base(config.layers) if config.backbone == "lightglue" else None
 
 
 @lru_cache(maxsize=4)

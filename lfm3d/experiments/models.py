@@ -108,9 +108,9 @@ def state_tensors(module: torch.nn.Module, half: bool) -> dict[str, torch.Tensor
     return out
 
 
-def _delta_keys(state: dict, base: Base | None) -> list[str]:
+def _delta_keys(state: dict, base: Base) -> list[str]:
     """The entries int8-delta stores as a difference: floating matrices (ndim >= 2) of `base`."""
-    return [k for k, v in state.items() if base is not None and k in base.state and v.is_floating_point()
+    return [k for k, v in state.items() if k in base.state and v.is_floating_point()
             and v.ndim >= 2 and tuple(base.state[k].shape) == tuple(v.shape)]
 
 
@@ -125,9 +125,12 @@ def encode_state(module: torch.nn.Module, encoding: str, base: Base | None = Non
     if base is None:
         raise ValueError("int8-delta stores the difference from a base: pass the pretrained weights (models.Base)")
     full = state_tensors(module, half=False)
+    deltas = set(_delta_keys(full, base))
+    if not deltas:
+        raise ValueError(f"{base.source} holds none of the module's weight matrices: nothing to store as a difference")
     out = {}
     for k, v in full.items():
-        if k not in _delta_keys(full, base):
+        if k not in deltas:
             out[k] = v.half() if v.is_floating_point() else v
             continue
         delta = (v - base.state[k].float()).reshape(v.shape[0], -1)
@@ -152,6 +155,9 @@ def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> 
         key = k[:-len(DELTA)]
         if base is None or key not in base.state:
             raise ValueError(f"{key} is stored as a difference from pretrained weights that were not given")
+        if tuple(base.state[key].shape) != tuple(v.shape):
+            raise ModelMismatchError(f"{key}: its difference has shape {tuple(v.shape)}, the base "
+                                     f"{base.source} {tuple(base.state[key].shape)}")
         scale = tensors.get(key + SCALE)
         if scale is None or scale.shape != (v.shape[0],):
             raise CorruptFileError(f"{key}: its int8 difference has no row scales of shape ({v.shape[0]},)")
@@ -161,9 +167,11 @@ def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> 
 
 
 def round_trip(module: torch.nn.Module, encoding: str, base: Base | None = None) -> dict[str, torch.Tensor]:
-    """The module's state as `load_model` gives it back from `encoding` (in the module's dtypes)."""
+    """The module's state as `load_model` gives it back from `encoding` (in the module's dtypes;
+    copies, never the module's own tensors)."""
     like = module.state_dict()
-    return {k: v.to(like[k].dtype) for k, v in decode_state(encode_state(module, encoding, base), base).items()}
+    state = decode_state(encode_state(module, encoding, base), base)
+    return {k: v.to(like[k].dtype, copy=True) for k, v in state.items()}
 
 
 def save_model(name: str, module: torch.nn.Module, card: dict, encoding: str = "float32",
@@ -199,6 +207,9 @@ def read_card(name: str, required: tuple[str, ...] = ()) -> dict:
     if not path.exists():
         raise FileNotFoundError(f"no released model {name!r}: {path} is missing (`make train` trains it)")
     card = read_json(path, required=CARD_KEYS + tuple(required))
+    if card["dtype"] not in ENCODINGS or (card["dtype"] == "int8-delta" and not card.get("base")):
+        raise CorruptFileError(f"{path}: dtype {card['dtype']!r} is not one of {ENCODINGS}"
+                               if card["dtype"] not in ENCODINGS else f"{path}: an int8-delta card without its base")
     weights = weights_path(name)
     if not weights.exists():
         raise CorruptFileError(f"{path} describes {weights}, which is missing")

@@ -1,7 +1,6 @@
 """The matchers `lfm3d match` and notebook `10_your_photos` offer by name, built from the
 experiments' models (`methods.load_variant`): at scale `release` the committed release models
-where the model is one (the NOCS network and the shoe LFM-3D), else the scale's own, trained on
-first use.
+(the signal networks and every matcher), at another scale the scale's own, trained on first use.
 """
 from __future__ import annotations
 

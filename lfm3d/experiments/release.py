@@ -32,10 +32,9 @@ from .scales import Scale, get_scale
 # name -> (signal, categories) of the released signal networks
 NETWORKS = {estimators.network_name(signal, cats): (signal, cats)
             for signal, cats in (("nocs", ["shoe"]), ("inverse_depth", list(SEEN_CATEGORIES)))}
-# name -> (variant, training seed) of the released matchers (they need the NOCS network first)
-_RELEASE = get_scale("release").matcher_release
-MATCHERS = {release_name(matchers.variant_by_name(name), seed): (matchers.variant_by_name(name), seed)
-            for name in _RELEASE.names for seed in _RELEASE.seeds_of(name)}
+# name -> (variant, training seed) of the released matchers (after the signal networks they use)
+MATCHERS = {release_name(v, seed): (v, seed) for v, seed in
+            ((matchers.variant_by_name(name), seed) for name, seed in get_scale("release").matcher_release.releases())}
 
 
 def release_network(scale: str | Scale, signal: str, categories: list[str], folder: Path | None = None,
@@ -104,9 +103,9 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     """Train (resumable) the release matcher `variant` of training seed `seed` and write it to
     models/ with its card. CPU and wall seconds are summed over resumed sessions (cost.json in
     its runs/ folder, written when a session ends, interrupted or not; a killed process's session
-    is lost), each session with the commit and machine it started on. fp16 when that moves the
-    validation precision and recall by < 0.5 points; int8-delta (the difference from the
-    pretrained LightGlue) under the same condition."""
+    is lost), each session with the commit and machine it started on. Written in the most
+    compact encoding (`_smallest_encoding`: int8-delta, the difference from the pretrained
+    LightGlue, else fp16, else fp32) within 0.5 points of fp32's validation precision and recall."""
     S = get_scale(scale)
     artefact = matchers.release_artefact(S, variant, seed)
     cost_path = artefact.folder / "cost.json"
@@ -127,7 +126,7 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     model.load_state_dict(state["model"])
     val = matchers.variant_pairs(S, variant, progress, "val")
     base = lightglue_base(config)
-    scores = _encoding_scores(model, config, val, base, models.ENCODINGS)
+    scores = _encoding_scores(model, config, val, base, models.ENCODINGS if base else models.ENCODINGS[:2])
     history = state["history"]
     name = release_name(variant, seed)
     made = read_json(artefact.folder / "artefact.json", required=("params", "from", "code"))
@@ -180,7 +179,7 @@ def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pro
     name, config = release_name(variant, seed), matchers.variant_config(S, variant)
     model, base = Matcher(config, pretrained=False), lightglue_base(config)
     card = models.load_model(name, model, asdict(config), base)
-    smaller = models.ENCODINGS[models.ENCODINGS.index(card["dtype"]) + 1:]
+    smaller = [e for e in models.ENCODINGS[models.ENCODINGS.index(card["dtype"]) + 1:] if base or e != "int8-delta"]
     val = matchers.variant_pairs(S, variant, progress, "val")
     scores = {**card["precision"], **_encoding_scores(model.eval(), config, val, base, smaller)}
     encoding = _smallest_encoding(scores)
@@ -209,6 +208,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: {state}")
         return 0
     names = args.only or sorted(NETWORKS) + sorted(MATCHERS)
+    if args.repack:
+        names = args.only or [n for n in sorted(MATCHERS) if models.released(n)]
     if args.prepare:
         for name in names:
             if name in MATCHERS:

@@ -251,18 +251,21 @@ def results_header(scale, seed: int) -> str:
                 "was made") if S.signals.released else ""
     r = S.matcher_release
     seeds = ", ".join(map(str, r.seeds))
-    release_matchers = (f" The release matchers ({', '.join(r.variants)} at training seeds {seeds}; "
-                        f"{', '.join(r.one_seed_variants) or 'none'} at seed {r.seeds[0]}; `models/`, trained by "
+    one_seed = f"; {', '.join(r.one_seed_variants)} at seed {r.seeds[0]}" if r.one_seed_variants else ""
+    release_matchers = (f" The release matchers ({', '.join(r.variants)} at training seeds {seeds}{one_seed}; "
+                        f"`models/`, trained by "
                         f"`make train`) are finetuned for {r.steps} steps on their own pair set, {r.pairs} pairs a "
                         f"class of {r.instances[1] - r.instances[0]} instances ({r.image_size} px; the generic ones: "
                         "every seen class's), validated "
                         "on 90–120° pairs of held-out training-range instances; a second seed's row is marked "
                         "`(training seed 1)`.") if r.names else ""
     unreleased = sorted({n for rows in (*FIG4_SPLITS.values(), *TABLE1_LEARNED.values()) for n in rows} - set(r.names))
+    small_recipe = f" for {t.stage2_steps} steps at batch {t.batch_size}"
     if r.names and unreleased:
-        release_matchers += f" The other variants ({', '.join(unreleased)}) train at the smaller recipe above."
+        release_matchers += f" The other variants ({', '.join(unreleased)}) train{small_recipe}."
+    small_recipe = small_recipe if unreleased else ""
     train_size = d.train_image_size or d.image_size
-    reference = ("; it is not a release matcher (trained here at the smaller recipe above): its gains over "
+    reference = (f"; it is not a release matcher (trained here{small_recipe}): its gains over "
                  "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.names and \
         REFERENCE_3D not in r.names else ""
     return f"""# Results at scale `{S.name}`, seed {seed}
@@ -284,8 +287,8 @@ optical axes. Real photographs: the Middlebury temple ring (`data/templeSparseRi
 
 **Stand-ins.** SuperPoint → pretrained ALIKED-n16 ({f.max_keypoints} keypoints per view at
 test, {t.max_keypoints} in training); SG-MegaDepth → the pretrained ALIKED LightGlue
-("2D matcher (pretrained)"); SuperGlue finetuning → its first {m.layers} layers finetuned
-for {t.stage2_steps} steps (batch {t.batch_size}).{release_matchers} The paper's NOCS U-Net and DPT → small
+("2D matcher (pretrained)"); SuperGlue finetuning → its first {m.layers} layers
+finetuned{small_recipe}.{release_matchers} The paper's NOCS U-Net and DPT → small
 U-Nets trained on single crops rendered for them (`lfm3d.signaldata`: {S.signals.instances}
 instances of their own id range, {S.signals.train_crops} crops, {S.signals.steps} steps; no pair-set
 instance among them{released}); Objectron → held-out renders and the temple.

@@ -121,10 +121,10 @@ RELEASE_SIGNALS = SignalScale(instances=2048, train_crops=32768, steps=30_000, e
 @dataclass(frozen=True)
 class MatcherReleaseScale:
     """The release matchers (`make train`, committed under models/, loaded by `make figures`):
-    `variants` (matchers.Variant names, each of one category) trained for every seed in `seeds`,
-    `one_seed_variants` for the first seed only, each on its own class's pair set, `pairs`
-    pairs (`DataScale.train_angle`) of the class's instances [instances), validated like every
-    stage-2 matcher (`TrainScale.val_instances`)."""
+    `variants` (matchers.Variant names) trained for every seed in `seeds`, `one_seed_variants`
+    for the first seed only, each on the pair sets of its classes (a generic variant: every
+    seen class), `pairs` pairs a class (`DataScale.train_angle`) of its instances [instances),
+    validated like every stage-2 matcher (`TrainScale.val_instances`)."""
     variants: tuple[str, ...] = ()
     seeds: tuple[int, ...] = (0, 1)
     one_seed_variants: tuple[str, ...] = ()
@@ -136,6 +136,11 @@ class MatcherReleaseScale:
     # into runs/ like every other variant (the smoke preset's tiny stand-ins).
     from_models: bool = False
 
+    def __post_init__(self):
+        both = set(self.variants) & set(self.one_seed_variants)
+        if both:
+            raise ValueError(f"{sorted(both)} are both in variants and one_seed_variants")
+
     @property
     def names(self) -> tuple[str, ...]:
         """Every released variant."""
@@ -145,14 +150,18 @@ class MatcherReleaseScale:
         """The training seeds variant `name` is released for (none: not a release matcher)."""
         return self.seeds if name in self.variants else self.seeds[:1] if name in self.one_seed_variants else ()
 
+    def releases(self) -> tuple[tuple[str, int], ...]:
+        """(variant name, training seed) of every release matcher."""
+        return tuple((name, seed) for name in self.names for seed in self.seeds_of(name))
+
 
 # The shoe headline rows of Fig. 4 / Table 1, released with two training seeds; the camera
 # (inverse depth) rows, the generic ones (every seen class's pair set) and the rendered-NOCS
 # reference with one: every variant of Tables 1-4 and Fig. 4.
 RELEASE_MATCHERS = MatcherReleaseScale(
     variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
-    one_seed_variants=("SG-Finetuned (camera)", "SG + MDE (camera)", "LFM-3D MDE (camera)",
-                       "SG-Finetuned (generic)", "LFM-3D MDE (generic)", "LFM-3D NOCS (shoe, rendered NOCS)"),
+    one_seed_variants=("SG-Finetuned (camera)", "SG + MDE (camera)", "LFM-3D MDE (camera)", "SG-Finetuned (generic)",
+                       "LFM-3D MDE (generic)", "LFM-3D NOCS (shoe, rendered NOCS)"),
     from_models=True)
 
 
