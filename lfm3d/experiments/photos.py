@@ -20,8 +20,8 @@ MODELS = {"pretrained": (ALIKED_LIGHTGLUE.name, "ALIKED + the pretrained LightGl
           "lfm3d-depth": ("LFM-3D MDE (generic)", "LFM-3D with the inverse-depth network (every seen category)"),
           "lfm3d-nocs": ("LFM-3D NOCS (shoe)", "LFM-3D with the shoe NOCS network (shoes only)")}
 # the default: the best measured on the real temple pairs at 60-120 deg (43 pairs, figures/
-# table1_temple*.md of the small run of commit 7367e21): Acc@15 9.3 % (4 pairs) against 7.0 % for
-# the finetuned 2D matcher and 4.7 % for the pretrained LightGlue; not resolved (README)
+# table1_temple_learned.md, release run of b0402d9): Acc@15 11.6 % (5 pairs) against 4.7 % for
+# the finetuned 2D matcher and the pretrained LightGlue; not resolved (README)
 DEFAULT_MODEL = "lfm3d-depth"
 
 
