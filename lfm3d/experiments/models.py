@@ -207,9 +207,10 @@ def read_card(name: str, required: tuple[str, ...] = ()) -> dict:
     if not path.exists():
         raise FileNotFoundError(f"no released model {name!r}: {path} is missing (`make train` trains it)")
     card = read_json(path, required=CARD_KEYS + tuple(required))
-    if card["dtype"] not in ENCODINGS or (card["dtype"] == "int8-delta" and not card.get("base")):
-        raise CorruptFileError(f"{path}: dtype {card['dtype']!r} is not one of {ENCODINGS}"
-                               if card["dtype"] not in ENCODINGS else f"{path}: an int8-delta card without its base")
+    if card["dtype"] not in ENCODINGS:
+        raise CorruptFileError(f"{path}: dtype {card['dtype']!r} is not one of {ENCODINGS}")
+    if card["dtype"] == "int8-delta" and not card.get("base"):
+        raise CorruptFileError(f"{path}: an int8-delta card without its base")
     weights = weights_path(name)
     if not weights.exists():
         raise CorruptFileError(f"{path} describes {weights}, which is missing")

@@ -126,7 +126,7 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     model.load_state_dict(state["model"])
     val = matchers.variant_pairs(S, variant, progress, "val")
     base = lightglue_base(config)
-    scores = _encoding_scores(model, config, val, base, models.ENCODINGS if base else models.ENCODINGS[:2])
+    scores = _encoding_scores(model, config, val, base, models.ENCODINGS)
     history = state["history"]
     name = release_name(variant, seed)
     made = read_json(artefact.folder / "artefact.json", required=("params", "from", "code"))
@@ -150,10 +150,11 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     return models.save_model(name, model, card, _smallest_encoding(scores), base)
 
 
-def _encoding_scores(model: Matcher, config, val: list[dict], base: models.Base, encodings) -> dict[str, dict]:
-    """{encoding: validation precision and recall of `model` as loaded back from it}."""
+def _encoding_scores(model: Matcher, config, val: list[dict], base: models.Base | None, encodings) -> dict[str, dict]:
+    """{encoding: validation precision and recall of `model` as loaded back from it} for each
+    of `encodings` it can be written in (int8-delta only with a `base`)."""
     scores = {}
-    for encoding in encodings:
+    for encoding in (e for e in encodings if base is not None or e != "int8-delta"):
         copy = Matcher(config, pretrained=False)
         copy.load_state_dict(models.round_trip(model, encoding, base))
         r = train.validate(copy.eval(), val)
@@ -179,7 +180,7 @@ def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pro
     name, config = release_name(variant, seed), matchers.variant_config(S, variant)
     model, base = Matcher(config, pretrained=False), lightglue_base(config)
     card = models.load_model(name, model, asdict(config), base)
-    smaller = [e for e in models.ENCODINGS[models.ENCODINGS.index(card["dtype"]) + 1:] if base or e != "int8-delta"]
+    smaller = models.ENCODINGS[models.ENCODINGS.index(card["dtype"]) + 1:]
     val = matchers.variant_pairs(S, variant, progress, "val")
     scores = {**card["precision"], **_encoding_scores(model.eval(), config, val, base, smaller)}
     encoding = _smallest_encoding(scores)
