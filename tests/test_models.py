@@ -71,15 +71,15 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     for k, v in one.state_dict().items():      # as encoded (card["dtype"]), the trained weights
         assert torch.allclose(v, trained[k], atol=0 if card["dtype"] == "float32" else 1e-2), k
     assert set(card["precision"]) == set(models.ENCODINGS)
-    if card["dtype"] == "int8-delta":
+    if models.is_delta(card["dtype"]):
         assert card["base"]["sha256"] == methods.lightglue_base(matchers.variant_config(S, variant)).sha256
     # a committed fp16 file re-encoded (release --repack): scores re-measured, the weights kept
     name = methods.release_name(variant, 1)
     models.save_model(name, one, {k: v for k, v in card.items() if k != "precision"} |
                       {"precision": {e: card["precision"][e] for e in ("float32", "float16")}}, "float16")
     repacked = release.repack_matcher(S, variant, 1, progress=False)
-    assert repacked["dtype"] in ("float16", "int8-delta")        # never back to the larger fp32
-    if repacked["dtype"] == "int8-delta":
+    assert repacked["dtype"] != "float32"                         # never back to the larger fp32
+    if models.is_delta(repacked["dtype"]):
         assert repacked["repacked"]["from"] == "float16" and set(repacked["precision"]) == set(models.ENCODINGS)
     for k, v in methods.load_variant(S, variant.name, 1).state_dict().items():
         assert torch.allclose(v, trained[k], atol=1e-2), k
@@ -178,6 +178,68 @@ def test_int8_delta_stores_the_difference_from_the_base_within_half_a_step_per_r
     other = models.Base(base.state, "another wheel", "cd" * 32)
     with pytest.raises(models.ModelMismatchError, match="another wheel has sha256 cdcd"):
         models.load_model("planted", TwoLayers(), {"width": 3}, other)
+
+
+class Wide(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.pretrained, self.small = torch.nn.Linear(80, 96), torch.nn.Linear(4, 3)
+
+
+def test_a_low_rank_delta_keeps_the_leading_singular_directions_of_the_difference(monkeypatch, tmp_path):
+    """A planted difference D = sum_i s_i u_i v_i^T with orthonormal u, v and s = (8, 4, 2, 1,
+    0.5, ...): rank 16 (of 96 x 80) keeps s_1..s_16 and leaves the tail, so the error is
+    sqrt(sum_{i>16} s_i^2) (Eckart-Young) up to the int8 rounding of the factors, rank 32 the
+    tail beyond 32; where the factors would not be smaller (rank 64: 64 (96 + 80) > 96 80, and
+    the 4 x 3 matrix at any rank) the full int8 difference is kept; the file is smaller than
+    the full difference's."""
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path))
+    torch.manual_seed(0)
+    module = Wide()
+    base = models.Base({k: v.clone() for k, v in module.state_dict().items()}, "a planted base", "ab" * 32)
+    u, _ = torch.linalg.qr(torch.randn(96, 80, dtype=torch.float64))
+    v, _ = torch.linalg.qr(torch.randn(80, 80, dtype=torch.float64))
+    s = 8.0 * 0.5 ** torch.arange(80, dtype=torch.float64) ** 0.5
+    delta = (u * s) @ v.T
+    with torch.no_grad():
+        module.pretrained.weight += delta.float()
+        module.small.weight += 0.01
+    moved = module.pretrained.weight.detach().double()
+    for encoding, rank in (("int8-delta-rank16", 16), ("int8-delta-rank32", 32)):
+        tensors = models.encode_state(module, encoding, base)
+        assert tensors["pretrained.weight@lowrank_a"].shape == (96, rank)
+        assert tensors["pretrained.weight@lowrank_b"].shape == (80, rank)
+        assert tensors["pretrained.weight@lowrank_a"].dtype == torch.int8
+        assert "small.weight@delta_int8" in tensors and "small.weight@lowrank_a" not in tensors
+        back = models.round_trip(module, encoding, base)
+        error = float(torch.linalg.norm(back["pretrained.weight"].double() - moved))
+        tail = float(torch.sqrt((s[rank:] ** 2).sum()))
+        assert error == pytest.approx(tail, rel=0.05, abs=0.02 * float(s[0])), encoding
+    assert float(torch.sqrt((s[16:] ** 2).sum())) > 0.5          # the truncation is what is measured
+    full = models.round_trip(module, "int8-delta", base)
+    assert float(torch.linalg.norm(full["pretrained.weight"].double() - moved)) < 0.02 * float(s[0])
+    wide = models.encode_state(module, "int8-delta-rank64", base)
+    assert "pretrained.weight@delta_int8" in wide and "pretrained.weight@lowrank_a" not in wide
+
+    card = {k: None for k in models.CARD_KEYS} | {"architecture": {"width": 80}}
+    sizes = {e: models.save_model(e, module, card, e, base)["bytes"] for e in ("int8-delta", "int8-delta-rank16")}
+    assert sizes["int8-delta-rank16"] < 0.6 * sizes["int8-delta"]     # 16 (96 + 80) bytes of factors vs 96 80
+    written = models.read_card("int8-delta-rank16")
+    assert written["dtype"] == "int8-delta-rank16" and written["base"]["sha256"] == "ab" * 32
+    loaded = Wide()
+    models.load_model("int8-delta-rank16", loaded, {"width": 80}, base)
+    assert torch.equal(loaded.state_dict()["pretrained.weight"],
+                       models.round_trip(module, "int8-delta-rank16", base)["pretrained.weight"])
+    with pytest.raises(models.ModelMismatchError, match="none was given"):
+        models.load_model("int8-delta-rank16", Wide(), {"width": 80})
+    tensors = models.encode_state(module, "int8-delta-rank16", base)
+    with pytest.raises(CorruptFileError, match="second factor"):
+        models.decode_state({k: t for k, t in tensors.items() if "@lowrank_b" not in k}, base)
+    with pytest.raises(CorruptFileError, match="row scales"):
+        models.decode_state({k: t for k, t in tensors.items() if k != "pretrained.weight@lowrank_a_scale"}, base)
+    other = models.Base({**base.state, "pretrained.weight": torch.zeros(96, 40)}, "a narrower base", "ab" * 32)
+    with pytest.raises(models.ModelMismatchError, match="low-rank difference"):
+        models.decode_state(tensors, other)
 
 
 def test_the_most_compact_encoding_within_half_a_point_of_fp32_is_chosen():

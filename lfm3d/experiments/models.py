@@ -6,9 +6,11 @@ with a card (`models/<name>.json`) that says what it is and how it was made:
     dtype, sha256 and bytes of the weights file, curve (validation: step -> error), metric,
     reproduce (the command that retrains it), plus what the model needs beside its weights.
 
-dtype (`ENCODINGS`): "float32", "float16", or "int8-delta": each weight matrix stored as its
-difference from the pretrained weights it was finetuned from (a `Base`: the card's "base"
-names their file and sha256), quantized to int8 with one scale a row; every other tensor
+dtype (`ENCODINGS`, larger to smaller): "float32", "float16", "int8-delta": each weight matrix
+stored as its difference from the pretrained weights it was finetuned from (a `Base`: the
+card's "base" names their file and sha256), quantized to int8 with one scale a row; or
+"int8-delta-rankR": that difference truncated to its R leading singular directions, stored as
+two int8 factors (only where they are smaller than the full difference); every other tensor
 (biases, norms, a 3D branch the base lacks) in fp16.
 
 `load_model` checks the file against the card's sha256, the card's architecture against the
@@ -21,6 +23,7 @@ the cache key of the code that trains it.
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import platform
 import subprocess
@@ -38,8 +41,9 @@ CARD_KEYS = ("name", "kind", "architecture", "recipe", "data", "steps", "train_c
              "commit", "dtype", "sha256", "bytes", "curve", "metric", "reproduce")
 
 
-ENCODINGS = ("float32", "float16", "int8-delta")
+ENCODINGS = ("float32", "float16", "int8-delta", "int8-delta-rank64", "int8-delta-rank32", "int8-delta-rank16")
 DELTA, SCALE = "@delta_int8", "@delta_scale"     # key suffixes of an int8-delta entry
+FACTORS = ("@lowrank_a", "@lowrank_b")          # of a low-rank one: difference = a @ b.T
 
 
 class ModelMismatchError(ValueError):
@@ -108,6 +112,31 @@ def state_tensors(module: torch.nn.Module, half: bool) -> dict[str, torch.Tensor
     return out
 
 
+def is_delta(encoding: str) -> bool:
+    """Whether `encoding` stores differences from a base (int8-delta and its low-rank forms)."""
+    return encoding.startswith("int8-delta")
+
+
+def delta_rank(encoding: str) -> int | None:
+    """The rank an int8-delta encoding truncates the differences to (None: full)."""
+    return int(encoding.rsplit("rank", 1)[1]) if "-rank" in encoding else None
+
+
+def _quantize_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(int8 q, fp32 scale (rows,)) with x ~ q * scale[:, None]: scale = max |row| / 127."""
+    scale = x.abs().amax(dim=1) / 127
+    q = torch.round(x / torch.where(scale > 0, scale, 1)[:, None]).clamp(-127, 127)
+    return q.to(torch.int8).contiguous(), scale.contiguous()
+
+
+def _dequantize_rows(q: torch.Tensor | None, scale: torch.Tensor | None, name: str) -> torch.Tensor:
+    """q * scale[:, None] as (rows, rest) fp32; CorruptFileError when the row scales are missing."""
+    if q is None or scale is None or scale.shape != (q.shape[0],):
+        rows = "?" if q is None else q.shape[0]
+        raise CorruptFileError(f"{name}: its int8 difference has no row scales of shape ({rows},)")
+    return q.float().reshape(q.shape[0], -1) * scale.float()[:, None]
+
+
 def _delta_keys(state: dict, base: Base) -> list[str]:
     """The entries int8-delta stores as a difference: floating matrices (ndim >= 2) of `base`."""
     return [k for k, v in state.items() if k in base.state and v.is_floating_point()
@@ -117,52 +146,67 @@ def _delta_keys(state: dict, base: Base) -> list[str]:
 def encode_state(module: torch.nn.Module, encoding: str, base: Base | None = None) -> dict[str, torch.Tensor]:
     """The module's state in `encoding` (ENCODINGS): what save_model writes. int8-delta (needs
     `base`): entry k of `_delta_keys` as k@delta_int8 (int8, shape of k) and k@delta_scale
-    (fp32, one per row: max |difference| of the row / 127); the rest fp16."""
+    (fp32, one per row: max |difference| of the row / 127); int8-delta-rankR: the difference D
+    (rows, cols) as its best rank-R approximation U S V^T (Eckart-Young), stored as
+    a = U sqrt(S) (rows, R) and b = V sqrt(S) (cols, R), each int8 with row scales
+    (k@lowrank_a, k@lowrank_a_scale, k@lowrank_b, k@lowrank_b_scale), where R (rows + cols) <
+    rows cols, else as int8-delta; the rest fp16."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
-    if encoding != "int8-delta":
+    if not is_delta(encoding):
         return state_tensors(module, half=encoding == "float16")
     if base is None:
-        raise ValueError("int8-delta stores the difference from a base: pass the pretrained weights (models.Base)")
+        raise ValueError(f"{encoding} stores the difference from a base: pass the pretrained weights (models.Base)")
     full = state_tensors(module, half=False)
     deltas = set(_delta_keys(full, base))
     if not deltas:
         raise ValueError(f"{base.source} holds none of the module's weight matrices: nothing to store as a difference")
-    out = {}
+    rank, out = delta_rank(encoding), {}
     for k, v in full.items():
         if k not in deltas:
             out[k] = v.half() if v.is_floating_point() else v
             continue
         delta = (v - base.state[k].float()).reshape(v.shape[0], -1)
-        scale = delta.abs().amax(dim=1) / 127
-        q = torch.round(delta / torch.where(scale > 0, scale, 1)[:, None]).clamp(-127, 127)
-        out[k + DELTA] = q.to(torch.int8).reshape(v.shape).contiguous()
-        out[k + SCALE] = scale.contiguous()
+        if rank is not None and rank * sum(delta.shape) < delta.numel():
+            u, s, vh = torch.linalg.svd(delta.double(), full_matrices=False)
+            root = s[:rank].sqrt()
+            for suffix, factor in zip(FACTORS, (u[:, :rank] * root, vh[:rank].T * root)):
+                out[k + suffix], out[k + suffix + "_scale"] = _quantize_rows(factor.float())
+        else:
+            q, out[k + SCALE] = _quantize_rows(delta)
+            out[k + DELTA] = q.reshape(v.shape)
     return out
 
 
 def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> dict[str, torch.Tensor]:
-    """The state dict of `encode_state`'s tensors (fp16 entries stay fp16; int8-delta entries
-    become base + q * scale in fp32); int8-delta entries without `base` are a ValueError, without
-    their row scales a CorruptFileError."""
+    """The state dict of `encode_state`'s tensors (fp16 entries stay fp16; difference entries
+    become base + q * scale, or base + a @ b.T, in fp32); difference entries without `base` are
+    a ValueError, without their row scales or second factor a CorruptFileError."""
     out = {}
     for k, v in tensors.items():
-        if k.endswith(SCALE):
+        suffix = next((x for x in (DELTA, FACTORS[0]) if k.endswith(x)), None)
+        if suffix is None:
+            if not k.endswith((SCALE, FACTORS[1]) + tuple(f + "_scale" for f in FACTORS)):
+                out[k] = v
             continue
-        if not k.endswith(DELTA):
-            out[k] = v
-            continue
-        key = k[:-len(DELTA)]
+        key = k[:-len(suffix)]
         if base is None or key not in base.state:
             raise ValueError(f"{key} is stored as a difference from pretrained weights that were not given")
-        if tuple(base.state[key].shape) != tuple(v.shape):
-            raise ModelMismatchError(f"{key}: its difference has shape {tuple(v.shape)}, the base "
-                                     f"{base.source} {tuple(base.state[key].shape)}")
-        scale = tensors.get(key + SCALE)
-        if scale is None or scale.shape != (v.shape[0],):
-            raise CorruptFileError(f"{key}: its int8 difference has no row scales of shape ({v.shape[0]},)")
-        scale = scale.float()
-        out[key] = base.state[key].float() + v.float() * scale.reshape((-1,) + (1,) * (v.ndim - 1))
+        shape = tuple(base.state[key].shape)
+        if suffix == DELTA:
+            if shape != tuple(v.shape):
+                raise ModelMismatchError(f"{key}: its difference has shape {tuple(v.shape)}, the base "
+                                         f"{base.source} {shape}")
+            delta = _dequantize_rows(v, tensors.get(key + SCALE), key)
+        else:
+            if key + FACTORS[1] not in tensors:
+                raise CorruptFileError(f"{key}: its low-rank difference lacks its second factor")
+            a, b = (_dequantize_rows(tensors[key + f], tensors.get(key + f + "_scale"), key) for f in FACTORS)
+            if (a.shape[0], b.shape[0]) != (shape[0], math.prod(shape[1:])) or a.shape[1] != b.shape[1]:
+                raise ModelMismatchError(f"{key}: its low-rank difference is {tuple(a.shape)} x {tuple(b.shape)}, "
+                                         f"the base {base.source} {shape}")
+            delta = a @ b.T
+        out[key] = base.state[key].float() + delta.reshape(shape)
     return out
 
 
@@ -193,7 +237,7 @@ def save_model(name: str, module: torch.nn.Module, card: dict, encoding: str = "
     finally:
         tmp.unlink(missing_ok=True)
     card = {k: v for k, v in card.items() if k != "base"}
-    if encoding == "int8-delta":
+    if is_delta(encoding):
         card["base"] = {"source": base.source, "sha256": base.sha256}
     card = {**card, "name": name, "dtype": encoding, "sha256": sha256_file(path), "bytes": path.stat().st_size}
     write_json(card_path(name), card)
@@ -209,8 +253,8 @@ def read_card(name: str, required: tuple[str, ...] = ()) -> dict:
     card = read_json(path, required=CARD_KEYS + tuple(required))
     if card["dtype"] not in ENCODINGS:
         raise CorruptFileError(f"{path}: dtype {card['dtype']!r} is not one of {ENCODINGS}")
-    if card["dtype"] == "int8-delta" and not card.get("base"):
-        raise CorruptFileError(f"{path}: an int8-delta card without its base")
+    if is_delta(card["dtype"]) and not card.get("base"):
+        raise CorruptFileError(f"{path}: an {card['dtype']} card without its base")
     weights = weights_path(name)
     if not weights.exists():
         raise CorruptFileError(f"{path} describes {weights}, which is missing")
@@ -233,7 +277,7 @@ def load_model(name: str, module: torch.nn.Module, architecture: dict, base: Bas
         raise ModelMismatchError(f"released model {name!r} ({card_path(name)}) was trained as another architecture: "
                                  f"{'; '.join(diffs)}; retrain it (`make train`) or check out "
                                  f"its commit {card['commit']}")
-    if card["dtype"] == "int8-delta":
+    if is_delta(card["dtype"]):
         want = card.get("base") or {}
         if base is None or base.sha256 != want.get("sha256"):
             given = "none was given" if base is None else f"{base.source} has sha256 {base.sha256[:12]}..."

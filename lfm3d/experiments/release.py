@@ -104,8 +104,9 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     models/ with its card. CPU and wall seconds are summed over resumed sessions (cost.json in
     its runs/ folder, written when a session ends, interrupted or not; a killed process's session
     is lost), each session with the commit and machine it started on. Written in the most
-    compact encoding (`_smallest_encoding`: int8-delta, the difference from the pretrained
-    LightGlue, else fp16, else fp32) within 0.5 points of fp32's validation precision and recall."""
+    compact encoding (`_smallest_encoding`: the difference from the pretrained LightGlue at the
+    lowest rank, else in full, else fp16, else fp32) within 0.5 points of fp32's validation
+    precision and recall."""
     S = get_scale(scale)
     artefact = matchers.release_artefact(S, variant, seed)
     cost_path = artefact.folder / "cost.json"
@@ -152,9 +153,9 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
 
 def _encoding_scores(model: Matcher, config, val: list[dict], base: models.Base | None, encodings) -> dict[str, dict]:
     """{encoding: validation precision and recall of `model` as loaded back from it} for each
-    of `encodings` it can be written in (int8-delta only with a `base`)."""
+    of `encodings` it can be written in (the int8-delta ones only with a `base`)."""
     scores = {}
-    for encoding in (e for e in encodings if base is not None or e != "int8-delta"):
+    for encoding in (e for e in encodings if base is not None or not models.is_delta(e)):
         copy = Matcher(config, pretrained=False)
         copy.load_state_dict(models.round_trip(model, encoding, base))
         r = train.validate(copy.eval(), val)
