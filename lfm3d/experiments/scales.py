@@ -198,8 +198,11 @@ SCALES: dict[str, Scale] = {
     # The paper's regime as far as a 2-core CPU allows: the release signal networks and
     # matchers (loaded from models/, `make train` trains them), test renders at 512 px with 1024 keypoints per view, 16 test
     # instances per category (the same number of test pairs) for the bootstrap over instances.
+    # The matchers keep all 9 of the pretrained LightGlue's layers: on the held-out training-range
+    # pairs (benchmarks/sweep_matcher_layers.py, same recipe) 9 layers reached by step 300 the
+    # recall 3 layers end with at step 750, at higher precision.
     "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16),
-                     features=FeatureScale(max_keypoints=1024), signals=RELEASE_SIGNALS,
+                     features=FeatureScale(max_keypoints=1024), matcher=MatcherScale(layers=9), signals=RELEASE_SIGNALS,
                      matcher_release=RELEASE_MATCHERS),
     "paper": Scale(
         name="paper",
