@@ -1,0 +1,43 @@
+"""How the release matchers carry from their training regime to the test regime (paper-regime
+issue): validation recall and precision of the committed release matchers on the same held-out
+training-range instances (900-915, 90-120 deg pairs) rendered at the training regime (256 px,
+256 keypoints: the cards' curves) and at the test regime (512 px, 1024 keypoints per view, as
+`make figures` evaluates). No test pair is used. One JSON line per model on stdout.
+
+    OMP_NUM_THREADS=2 python benchmarks/matcher_regime_shift.py
+"""
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+from lfm3d import train  # noqa: E402
+from lfm3d.experiments import matchers, methods  # noqa: E402
+from lfm3d.experiments.release import MATCHERS  # noqa: E402
+from lfm3d.experiments.scales import get_scale  # noqa: E402
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--only", nargs="+", choices=sorted(MATCHERS),
+                   default=[n for n, (v, _) in MATCHERS.items() if "(shoe" in v.name])
+    args = p.parse_args()
+    S = get_scale("release")
+    test_regime = dataclasses.replace(S, data=dataclasses.replace(S.data, train_image_size=S.data.image_size),
+                                      train=dataclasses.replace(S.train, max_keypoints=S.features.max_keypoints))
+    for name in args.only:
+        variant, seed = MATCHERS[name]
+        model = methods.load_variant(S, variant.name, seed)
+        row = {"model": name}
+        for scale in (S, test_regime):
+            r = train.validate(model.eval(), matchers.variant_pairs(scale, variant, False, "val"))
+            row[f"{scale.data.train_image_size}px/{scale.train.max_keypoints}kp"] = {
+                "recall": round(100 * r["recall"], 1), "precision": round(100 * r["precision"], 1),
+                "gt_per_pair": round(r["gt"] / len(matchers.variant_pairs(scale, variant, False, "val")), 1)}
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
