@@ -16,6 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 from lfm3d import train  # noqa: E402
 from lfm3d.experiments import matchers  # noqa: E402
+from lfm3d.experiments.cache import seeded  # noqa: E402
 from lfm3d.experiments.scales import get_scale  # noqa: E402
 from lfm3d.matcher import Matcher  # noqa: E402
 
@@ -38,12 +39,14 @@ def main():
         cfg = dataclasses.replace(cfg, steps=args.steps)
     val = matchers.variant_pairs(S, variant, False, "val")
     t0 = time.process_time()
+    with seeded(cfg.seed):                   # as the release path builds it (the 3D branch's init)
+        model = Matcher(config)
     if args.pretrained_only:
-        history = {"val": [{"step": 0, **train.validate(Matcher(config), val)}]}
+        history = {"val": [{"step": 0, **train.validate(model, val)}]}
     else:
         fit = matchers.variant_pairs(S, variant, False, "release-train")
         out_dir = Path(args.cache) / f"{variant.name}-L{args.layers}-s{cfg.steps}-seed{args.seed}"
-        history = train.train_matcher(Matcher(config), fit, out_dir, cfg, val, progress=True)
+        history = train.train_matcher(model, fit, out_dir, cfg, val, progress=True)
     row = {"args": vars(args), "train_config": dataclasses.asdict(cfg), "cpu_s": time.process_time() - t0,
            "validation": history.get("val")}
     with open(args.out, "a") as f:

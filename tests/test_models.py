@@ -187,9 +187,9 @@ class Wide(torch.nn.Module):
 
 
 def test_a_low_rank_delta_keeps_the_leading_singular_directions_of_the_difference(monkeypatch, tmp_path):
-    """A planted difference D = sum_i s_i u_i v_i^T with orthonormal u, v and s = (8, 4, 2, 1,
-    0.5, ...): rank 16 (of 96 x 80) keeps s_1..s_16 and leaves the tail, so the error is
-    sqrt(sum_{i>16} s_i^2) (Eckart-Young) up to the int8 rounding of the factors, rank 32 the
+    """A planted difference D = sum_i s_i u_i v_i^T with orthonormal u, v and s_i = 8 2^(-sqrt i)
+    (i = 0, 1, ...): rank 16 (of 96 x 80) keeps s_0..s_15 and leaves the tail, so the error is
+    sqrt(sum_{i>=16} s_i^2) (Eckart-Young) up to the int8 rounding of the factors, rank 32 the
     tail beyond 32; where the factors would not be smaller (rank 64: 64 (96 + 80) > 96 80, and
     the 4 x 3 matrix at any rank) the full int8 difference is kept; the file is smaller than
     the full difference's."""
@@ -211,13 +211,21 @@ def test_a_low_rank_delta_keeps_the_leading_singular_directions_of_the_differenc
         assert tensors["pretrained.weight@lowrank_b"].shape == (80, rank)
         assert tensors["pretrained.weight@lowrank_a"].dtype == torch.int8
         assert "small.weight@delta_int8" in tensors and "small.weight@lowrank_a" not in tensors
-        back = models.round_trip(module, encoding, base)
-        error = float(torch.linalg.norm(back["pretrained.weight"].double() - moved))
+        back = models.round_trip(module, encoding, base)["pretrained.weight"].double()
+        error = float(torch.linalg.norm(back - moved))
         tail = float(torch.sqrt((s[rank:] ** 2).sum()))
-        assert error == pytest.approx(tail, rel=0.05, abs=0.02 * float(s[0])), encoding
-    assert float(torch.sqrt((s[16:] ** 2).sum())) > 0.5          # the truncation is what is measured
+        assert error == pytest.approx(tail, rel=0.05), encoding
+        truncated = base.state["pretrained.weight"].double() + (u[:, :rank] * s[:rank]) @ v[:, :rank].T
+        # only the int8 rounding of a = U sqrt(S), b = V sqrt(S) (spectral norms sqrt(s_0)): at most
+        # half a step an entry, so |da|_F <= sqrt(rank sum(scale_a^2)) / 2, and |a b^T - a' b'^T|_F <=
+        # (|da|_F + |db|_F) sqrt(s_0) + |da|_F |db|_F
+        scales = [tensors[f"pretrained.weight@lowrank_{f}_scale"].double() for f in "ab"]
+        da, db = (0.5 * float(torch.sqrt(rank * (x ** 2).sum())) for x in scales)
+        bound = (da + db) * float(s[0].sqrt()) + da * db
+        assert float(torch.linalg.norm(back - truncated)) <= bound, encoding
     full = models.round_trip(module, "int8-delta", base)
-    assert float(torch.linalg.norm(full["pretrained.weight"].double() - moved)) < 0.02 * float(s[0])
+    full_error = float(torch.linalg.norm(full["pretrained.weight"].double() - moved))
+    assert full_error < 0.06 and float(torch.sqrt((s[16:] ** 2).sum())) > 10 * full_error
     wide = models.encode_state(module, "int8-delta-rank64", base)
     assert "pretrained.weight@delta_int8" in wide and "pretrained.weight@lowrank_a" not in wide
 
@@ -235,8 +243,13 @@ def test_a_low_rank_delta_keeps_the_leading_singular_directions_of_the_differenc
     tensors = models.encode_state(module, "int8-delta-rank16", base)
     with pytest.raises(CorruptFileError, match="second factor"):
         models.decode_state({k: t for k, t in tensors.items() if "@lowrank_b" not in k}, base)
-    with pytest.raises(CorruptFileError, match="row scales"):
+    with pytest.raises(CorruptFileError, match="@lowrank_a: its int8 difference has no row scales"):
         models.decode_state({k: t for k, t in tensors.items() if k != "pretrained.weight@lowrank_a_scale"}, base)
+    with pytest.raises(CorruptFileError, match="which the file lacks"):
+        models.decode_state({k: t for k, t in tensors.items() if k != "pretrained.weight@lowrank_a"}, base)
+    with pytest.raises(CorruptFileError, match="must be int8"):
+        models.decode_state({**tensors, "pretrained.weight@lowrank_a": tensors["pretrained.weight@lowrank_a"].float()},
+                            base)
     other = models.Base({**base.state, "pretrained.weight": torch.zeros(96, 40)}, "a narrower base", "ab" * 32)
     with pytest.raises(models.ModelMismatchError, match="low-rank difference"):
         models.decode_state(tensors, other)

@@ -44,6 +44,9 @@ CARD_KEYS = ("name", "kind", "architecture", "recipe", "data", "steps", "train_c
 ENCODINGS = ("float32", "float16", "int8-delta", "int8-delta-rank64", "int8-delta-rank32", "int8-delta-rank16")
 DELTA, SCALE = "@delta_int8", "@delta_scale"     # key suffixes of an int8-delta entry
 FACTORS = ("@lowrank_a", "@lowrank_b")          # of a low-rank one: difference = a @ b.T
+# auxiliary entry suffix -> the suffix of the entry it belongs to
+_AUXILIARIES = {SCALE: DELTA, FACTORS[0] + "_scale": FACTORS[0], FACTORS[1]: FACTORS[0],
+                FACTORS[1] + "_scale": FACTORS[1]}
 
 
 class ModelMismatchError(ValueError):
@@ -149,8 +152,8 @@ def encode_state(module: torch.nn.Module, encoding: str, base: Base | None = Non
     (fp32, one per row: max |difference| of the row / 127); int8-delta-rankR: the difference D
     (rows, cols) as its best rank-R approximation U S V^T (Eckart-Young), stored as
     a = U sqrt(S) (rows, R) and b = V sqrt(S) (cols, R), each int8 with row scales
-    (k@lowrank_a, k@lowrank_a_scale, k@lowrank_b, k@lowrank_b_scale), where R (rows + cols) <
-    rows cols, else as int8-delta; the rest fp16."""
+    (k@lowrank_a, k@lowrank_a_scale, k@lowrank_b, k@lowrank_b_scale) where these take fewer bytes
+    than the full difference with its scales, else as int8-delta; the rest fp16."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
     if not is_delta(encoding):
@@ -167,7 +170,8 @@ def encode_state(module: torch.nn.Module, encoding: str, base: Base | None = Non
             out[k] = v.half() if v.is_floating_point() else v
             continue
         delta = (v - base.state[k].float()).reshape(v.shape[0], -1)
-        if rank is not None and rank * sum(delta.shape) < delta.numel():
+        rows, cols = delta.shape                 # bytes: int8 entries + fp32 row scales
+        if rank is not None and (rank + 4) * (rows + cols) < rows * cols + 4 * rows:
             u, s, vh = torch.linalg.svd(delta.double(), full_matrices=False)
             root = s[:rank].sqrt()
             for suffix, factor in zip(FACTORS, (u[:, :rank] * root, vh[:rank].T * root)):
@@ -186,9 +190,14 @@ def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> 
     for k, v in tensors.items():
         suffix = next((x for x in (DELTA, FACTORS[0]) if k.endswith(x)), None)
         if suffix is None:
-            if not k.endswith((SCALE, FACTORS[1]) + tuple(f + "_scale" for f in FACTORS)):
+            owner = next((k[:-len(x)] + m for x, m in _AUXILIARIES.items() if k.endswith(x)), None)
+            if owner is None:
                 out[k] = v
+            elif owner not in tensors:
+                raise CorruptFileError(f"{k} belongs to {owner}, which the file lacks")
             continue
+        if v.dtype != torch.int8:
+            raise CorruptFileError(f"{k} must be int8, the file holds {v.dtype}")
         key = k[:-len(suffix)]
         if base is None or key not in base.state:
             raise ValueError(f"{key} is stored as a difference from pretrained weights that were not given")
@@ -201,7 +210,7 @@ def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> 
         else:
             if key + FACTORS[1] not in tensors:
                 raise CorruptFileError(f"{key}: its low-rank difference lacks its second factor")
-            a, b = (_dequantize_rows(tensors[key + f], tensors.get(key + f + "_scale"), key) for f in FACTORS)
+            a, b = (_dequantize_rows(tensors[key + f], tensors.get(key + f + "_scale"), key + f) for f in FACTORS)
             if (a.shape[0], b.shape[0]) != (shape[0], math.prod(shape[1:])) or a.shape[1] != b.shape[1]:
                 raise ModelMismatchError(f"{key}: its low-rank difference is {tuple(a.shape)} x {tuple(b.shape)}, "
                                          f"the base {base.source} {shape}")
