@@ -32,10 +32,11 @@ def main():
         model = methods.load_variant(S, variant.name, seed)
         row = {"model": name}
         for scale in (S, test_regime):
-            r = train.validate(model.eval(), matchers.variant_pairs(scale, variant, False, "val"))
+            val = matchers.variant_pairs(scale, variant, False, "val")
+            r = train.validate(model.eval(), val)
             row[f"{scale.data.train_image_size}px/{scale.train.max_keypoints}kp"] = {
                 "recall": round(100 * r["recall"], 1), "precision": round(100 * r["precision"], 1),
-                "gt_per_pair": round(r["gt"] / len(matchers.variant_pairs(scale, variant, False, "val")), 1)}
+                "gt_per_pair": round(r["gt"] / len(val), 1)}
         print(json.dumps(row), flush=True)
 
 

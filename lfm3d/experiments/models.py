@@ -132,11 +132,10 @@ def _quantize_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return q.to(torch.int8).contiguous(), scale.contiguous()
 
 
-def _dequantize_rows(q: torch.Tensor | None, scale: torch.Tensor | None, name: str) -> torch.Tensor:
+def _dequantize_rows(q: torch.Tensor, scale: torch.Tensor | None, name: str) -> torch.Tensor:
     """q * scale[:, None] as (rows, rest) fp32; CorruptFileError when the row scales are missing."""
-    if q is None or scale is None or scale.shape != (q.shape[0],):
-        rows = "?" if q is None else q.shape[0]
-        raise CorruptFileError(f"{name}: its int8 difference has no row scales of shape ({rows},)")
+    if scale is None or scale.shape != (q.shape[0],):
+        raise CorruptFileError(f"{name}: its int8 difference has no row scales of shape ({q.shape[0]},)")
     return q.float().reshape(q.shape[0], -1) * scale.float()[:, None]
 
 
