@@ -186,68 +186,99 @@ class Wide(torch.nn.Module):
         self.pretrained, self.small = torch.nn.Linear(80, 96), torch.nn.Linear(4, 3)
 
 
-def test_a_low_rank_delta_keeps_the_leading_singular_directions_of_the_difference(monkeypatch, tmp_path):
-    """A planted difference D = sum_i s_i u_i v_i^T with orthonormal u, v and s_i = 8 2^(-sqrt i)
-    (i = 0, 1, ...): rank 16 (of 96 x 80) keeps s_0..s_15 and leaves the tail, so the error is
-    sqrt(sum_{i>=16} s_i^2) (Eckart-Young) up to the int8 rounding of the factors, rank 32 the
-    tail beyond 32; where the factors would not be smaller (rank 64: 64 (96 + 80) > 96 80, and
-    the 4 x 3 matrix at any rank) the full int8 difference is kept; the file is smaller than
-    the full difference's."""
+def test_int4_packs_two_values_a_byte_within_half_a_step_per_row(monkeypatch, tmp_path):
+    """A planted difference of a 2 x 3 matrix (odd columns: one pad value a row): row 0 moved by
+    (0.7, -0.3, 0) (scale 0.1: steps 7, -3, 0), row 1 by (0, 0, -0.07) (scale 0.01: 0, 0, -7),
+    plus 0.004 everywhere (rounded off, at most half a step): bytes low nibble + 16 high, each
+    value + 8, the pad 0 -> 8."""
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path))
+    torch.manual_seed(0)
+    module = TwoLayers()
+    base = models.Base({k: v.clone() for k, v in module.state_dict().items() if k.startswith("pretrained.")},
+                       "a planted base", "ab" * 32)
+    with torch.no_grad():
+        module.pretrained.weight += torch.tensor([[0.7, -0.3, 0.0], [0.0, 0.0, -0.07]])
+    tensors = models.encode_state(module, "int4-delta", base)
+    q = tensors["pretrained.weight@delta_int4"]
+    assert q.dtype == torch.uint8 and q.tolist() == [[15 + 16 * 5, 8 + 16 * 8], [8 + 16 * 8, 1 + 16 * 8]]
+    assert torch.allclose(tensors["pretrained.weight@delta_scale"], torch.tensor([0.1, 0.01]))
+    with torch.no_grad():
+        module.pretrained.weight += 0.004
+    tensors = models.encode_state(module, "int4-delta", base)
+    step = tensors["pretrained.weight@delta_scale"][:, None]
+    back = models.round_trip(module, "int4-delta", base)
+    error = (back["pretrained.weight"] - module.pretrained.weight.detach()).abs()
+    assert (error <= step / 2 + 1e-6).all() and error.max() > 1e-3      # rounded, within half a step
+    assert torch.equal(back["new.weight"], module.new.weight.detach().half().float())
+    with pytest.raises(CorruptFileError, match="must be torch.uint8"):
+        models.decode_state({**tensors, "pretrained.weight@delta_int4": q.to(torch.int8)}, base)
+    with pytest.raises(CorruptFileError, match="belongs to pretrained.weight@delta_int8 or pretrained.weight@delta_int4"):
+        models.decode_state({k: v for k, v in tensors.items() if k != "pretrained.weight@delta_int4"}, base)
+    wider = models.Base({**base.state, "pretrained.weight": torch.zeros(2, 5)}, "a wider base", "ab" * 32)
+    with pytest.raises(models.ModelMismatchError, match="pretrained.weight: its difference has shape"):
+        models.decode_state(tensors, wider)
+
+
+def test_a_low_rank_delta_keeps_the_singular_directions_that_hold_the_energy(monkeypatch, tmp_path):
+    """A planted difference D = sum_i s_i u_i v_i^T (orthonormal u, v; 96 x 80) with s_i = 4 for
+    i < 8 and 1 for 8 <= i < 40 (energy 8 16 + 32 = 160): 90 % (144) needs all eight 4s and
+    sixteen 1s (rank 24, tail sqrt(16)), 95 % (152) rank 32 (tail sqrt(8)), 99 % (158.4) rank 39,
+    even 40, whose int4 factors, (40 / 2 + 4) (96 + 80) bytes, would not be smaller than the full
+    int4 difference (96 40 + 4 96): kept in full. Any rank-r matrix is at least the tail away
+    (Eckart-Young), and the factors' int4 rounding at most a derived bound from the truncation."""
     monkeypatch.setenv("LFM3D_MODELS", str(tmp_path))
     torch.manual_seed(0)
     module = Wide()
     base = models.Base({k: v.clone() for k, v in module.state_dict().items()}, "a planted base", "ab" * 32)
     u, _ = torch.linalg.qr(torch.randn(96, 80, dtype=torch.float64))
     v, _ = torch.linalg.qr(torch.randn(80, 80, dtype=torch.float64))
-    s = 8.0 * 0.5 ** torch.arange(80, dtype=torch.float64) ** 0.5
-    delta = (u * s) @ v.T
+    s = torch.cat([torch.full((8,), 4.0), torch.ones(32), torch.zeros(40)]).double()
     with torch.no_grad():
-        module.pretrained.weight += delta.float()
+        module.pretrained.weight += ((u * s) @ v.T).float()
         module.small.weight += 0.01
+    assert [models.kept_rank(s, e) for e in (0.9, 0.95, 0.99, 1.0)] == [24, 32, 39, 40]
+    assert models.kept_rank(torch.zeros(5), 0.9) == 1
     moved = module.pretrained.weight.detach().double()
-    for encoding, rank in (("int8-delta-rank16", 16), ("int8-delta-rank32", 32)):
+    for encoding, rank in (("int4-delta-energy90", 24), ("int4-delta-energy95", 32)):
         tensors = models.encode_state(module, encoding, base)
-        assert tensors["pretrained.weight@lowrank_a"].shape == (96, rank)
-        assert tensors["pretrained.weight@lowrank_b"].shape == (80, rank)
-        assert tensors["pretrained.weight@lowrank_a"].dtype == torch.int8
-        assert "small.weight@delta_int8" in tensors and "small.weight@lowrank_a" not in tensors
+        assert tensors["pretrained.weight@lowrank_a"].shape == (96, rank // 2)
+        assert tensors["pretrained.weight@lowrank_b"].shape == (80, rank // 2)
+        assert tensors["pretrained.weight@lowrank_a"].dtype == torch.uint8
+        assert "small.weight@delta_int4" in tensors and "small.weight@lowrank_a" not in tensors
         back = models.round_trip(module, encoding, base)["pretrained.weight"].double()
-        error = float(torch.linalg.norm(back - moved))
         tail = float(torch.sqrt((s[rank:] ** 2).sum()))
-        assert error == pytest.approx(tail, rel=0.05), encoding
         truncated = base.state["pretrained.weight"].double() + (u[:, :rank] * s[:rank]) @ v[:, :rank].T
-        # only the int8 rounding of a = U sqrt(S), b = V sqrt(S) (spectral norms sqrt(s_0)): at most
+        # the int4 rounding of a = U sqrt(S), b = V sqrt(S) (spectral norms sqrt(s_0)): at most
         # half a step an entry, so |da|_F <= sqrt(rank sum(scale_a^2)) / 2, and |a b^T - a' b'^T|_F <=
         # (|da|_F + |db|_F) sqrt(s_0) + |da|_F |db|_F
         scales = [tensors[f"pretrained.weight@lowrank_{f}_scale"].double() for f in "ab"]
         da, db = (0.5 * float(torch.sqrt(rank * (x ** 2).sum())) for x in scales)
         bound = (da + db) * float(s[0].sqrt()) + da * db
-        assert float(torch.linalg.norm(back - truncated)) <= bound, encoding
-    full = models.round_trip(module, "int8-delta", base)
-    full_error = float(torch.linalg.norm(full["pretrained.weight"].double() - moved))
-    assert full_error < 0.06 and float(torch.sqrt((s[16:] ** 2).sum())) > 10 * full_error
-    wide = models.encode_state(module, "int8-delta-rank64", base)
-    assert "pretrained.weight@delta_int8" in wide and "pretrained.weight@lowrank_a" not in wide
+        rounding = float(torch.linalg.norm(back - truncated))
+        assert rounding <= bound, encoding
+        assert tail - 1e-4 <= float(torch.linalg.norm(back - moved)) <= tail + rounding + 1e-4, encoding
+    wide = models.encode_state(module, "int4-delta-energy99", base)
+    assert "pretrained.weight@delta_int4" in wide and "pretrained.weight@lowrank_a" not in wide
 
     card = {k: None for k in models.CARD_KEYS} | {"architecture": {"width": 80}}
-    sizes = {e: models.save_model(e, module, card, e, base)["bytes"] for e in ("int8-delta", "int8-delta-rank16")}
-    assert sizes["int8-delta-rank16"] < 0.6 * sizes["int8-delta"]     # 16 (96 + 80) bytes of factors vs 96 80
-    written = models.read_card("int8-delta-rank16")
-    assert written["dtype"] == "int8-delta-rank16" and written["base"]["sha256"] == "ab" * 32
+    sizes = {e: models.save_model(e, module, card, e, base)["bytes"] for e in ("int8-delta", "int4-delta-energy90")}
+    assert sizes["int4-delta-energy90"] < 0.45 * sizes["int8-delta"]   # (12 + 4) (96 + 80) bytes of factors vs 96 80
+    written = models.read_card("int4-delta-energy90")
+    assert written["dtype"] == "int4-delta-energy90" and written["base"]["sha256"] == "ab" * 32
     loaded = Wide()
-    models.load_model("int8-delta-rank16", loaded, {"width": 80}, base)
+    models.load_model("int4-delta-energy90", loaded, {"width": 80}, base)
     assert torch.equal(loaded.state_dict()["pretrained.weight"],
-                       models.round_trip(module, "int8-delta-rank16", base)["pretrained.weight"])
+                       models.round_trip(module, "int4-delta-energy90", base)["pretrained.weight"])
     with pytest.raises(models.ModelMismatchError, match="none was given"):
-        models.load_model("int8-delta-rank16", Wide(), {"width": 80})
-    tensors = models.encode_state(module, "int8-delta-rank16", base)
+        models.load_model("int4-delta-energy90", Wide(), {"width": 80})
+    tensors = models.encode_state(module, "int4-delta-energy90", base)
     with pytest.raises(CorruptFileError, match="second factor"):
         models.decode_state({k: t for k, t in tensors.items() if "@lowrank_b" not in k}, base)
-    with pytest.raises(CorruptFileError, match="@lowrank_a: its int8 difference has no row scales"):
+    with pytest.raises(CorruptFileError, match="@lowrank_a: its quantized difference has no row scales"):
         models.decode_state({k: t for k, t in tensors.items() if k != "pretrained.weight@lowrank_a_scale"}, base)
     with pytest.raises(CorruptFileError, match="which the file lacks"):
         models.decode_state({k: t for k, t in tensors.items() if k != "pretrained.weight@lowrank_a"}, base)
-    with pytest.raises(CorruptFileError, match="must be int8"):
+    with pytest.raises(CorruptFileError, match="must be torch.int8 or torch.uint8"):
         models.decode_state({**tensors, "pretrained.weight@lowrank_a": tensors["pretrained.weight@lowrank_a"].float()},
                             base)
     other = models.Base({**base.state, "pretrained.weight": torch.zeros(96, 40)}, "a narrower base", "ab" * 32)
@@ -255,17 +286,28 @@ def test_a_low_rank_delta_keeps_the_leading_singular_directions_of_the_differenc
         models.decode_state(tensors, other)
 
 
-def test_the_most_compact_encoding_within_half_a_point_of_fp32_is_chosen():
-    def s(p, r):
-        return {"precision": p, "recall": r}
-    fp32 = s(0.40, 0.10)
-    assert release._smallest_encoding({"float32": fp32, "float16": s(0.401, 0.10), "int8-delta": s(0.404, 0.099)}) \
-        == "int8-delta"
-    assert release._smallest_encoding({"float32": fp32, "float16": s(0.401, 0.10), "int8-delta": s(0.406, 0.10)}) \
-        == "float16"                                  # 0.6 points of precision off
-    assert release._smallest_encoding({"float32": fp32, "float16": s(0.40, 0.11)}) == "float32"
-    nan = s(float("nan"), 0.0)                         # nothing predicted: NaN precision matches only NaN
-    assert release._smallest_encoding({"float32": nan, "float16": nan, "int8-delta": s(0.5, 0.0)}) == "float16"
+def test_the_smallest_encoding_at_most_half_a_point_below_fp32_is_chosen():
+    def s(p, r, nbytes):
+        return {"precision": p, "recall": r, "bytes": nbytes}
+    fp32 = s(0.40, 0.10, 400)
+    assert release._smallest_encoding({"float32": fp32, "float16": s(0.401, 0.10, 200),
+                                       "int8-delta": s(0.396, 0.099, 100)}) == "int8-delta"
+    assert release._smallest_encoding({"float32": fp32, "float16": s(0.401, 0.10, 200),
+                                       "int8-delta": s(0.394, 0.10, 100)}) == "float16"   # 0.6 points below
+    assert release._smallest_encoding({"float32": fp32, "int8-delta": s(0.43, 0.12, 100),
+                                       "int4-delta": s(0.40, 0.10, 60)}) == "int4-delta"  # higher scores pass
+    assert release._smallest_encoding({"float32": fp32, "float16": s(0.40, 0.09, 200)}) == "float32"
+    # fewest bytes wins, whatever the order of ENCODINGS; an entry without bytes is no candidate
+    assert release._smallest_encoding({"float32": fp32, "int4-delta-energy90": s(0.40, 0.10, 90),
+                                       "int4-delta-energy99": s(0.40, 0.10, 50), "int4-delta": {
+                                           "precision": 0.4, "recall": 0.1}}) == "int4-delta-energy99"
+    # a repack scores against its card's fp32 (the file holds another encoding)
+    assert release._smallest_encoding({"int8-delta": s(0.40, 0.10, 100), "int4-delta": s(0.39, 0.10, 60)},
+                                      fp32) == "int8-delta"
+    nan = s(float("nan"), 0.0, 400)                    # nothing predicted: NaN precision passes only against NaN
+    assert release._smallest_encoding({"float32": nan, "float16": {**nan, "bytes": 200},
+                                       "int8-delta": s(0.5, 0.0, 100)}) == "float16"
+    assert release._smallest_encoding({"float32": fp32, "float16": {**nan, "bytes": 200}}) == "float32"
 
 
 def test_one_seed_variants_are_released_for_the_first_seed_only():

@@ -6,15 +6,16 @@ with a card (`models/<name>.json`) that says what it is and how it was made:
     dtype, sha256 and bytes of the weights file, curve (validation: step -> error), metric,
     reproduce (the command that retrains it), plus what the model needs beside its weights.
 
-dtype (`ENCODINGS`, larger to smaller): "float32", "float16", "int8-delta": each weight matrix
-stored as its difference from the pretrained weights it was finetuned from (a `Base`: the
-card's "base" names their file and sha256), quantized to int8 with one scale a row; or
-"int8-delta-rankR": that difference truncated to its R leading singular directions, stored as
-two int8 factors (only where they are smaller than the full difference); every other tensor
-(biases, norms, a 3D branch the base lacks) in fp16.
+dtype (`ENCODINGS`): "float32", "float16", or the difference of each weight matrix from the
+pretrained weights it was finetuned from (a `Base`: the card's "base" names their file and
+sha256), quantized with one scale a row: "int8-delta", "int4-delta" (two 4-bit values a byte),
+or "int4-delta-energyE": each difference truncated to its leading singular directions that keep
+E % of its squared Frobenius norm (its "energy"), stored as two int4 factors (only where they
+are smaller than the full int4 difference); every other tensor (biases, norms, a 3D branch the
+base lacks) in fp16.
 
 `load_model` checks the file against the card's sha256, the card's architecture against the
-module it is loaded into, and an int8-delta model's base against the card, and fails with a
+module it is loaded into, and a delta-encoded model's base against the card, and fails with a
 clear error on any mismatch. A released model is identified by its card (its sha256), not by
 the cache key of the code that trains it.
 
@@ -41,12 +42,13 @@ CARD_KEYS = ("name", "kind", "architecture", "recipe", "data", "steps", "train_c
              "commit", "dtype", "sha256", "bytes", "curve", "metric", "reproduce")
 
 
-ENCODINGS = ("float32", "float16", "int8-delta", "int8-delta-rank64", "int8-delta-rank32", "int8-delta-rank16")
-DELTA, SCALE = "@delta_int8", "@delta_scale"     # key suffixes of an int8-delta entry
+ENCODINGS = ("float32", "float16", "int8-delta", "int4-delta", "int4-delta-energy99", "int4-delta-energy95",
+             "int4-delta-energy90")
+DELTA, DELTA4, SCALE = "@delta_int8", "@delta_int4", "@delta_scale"   # key suffixes of a full difference
 FACTORS = ("@lowrank_a", "@lowrank_b")          # of a low-rank one: difference = a @ b.T
-# auxiliary entry suffix -> the suffix of the entry it belongs to
-_AUXILIARIES = {SCALE: DELTA, FACTORS[0] + "_scale": FACTORS[0], FACTORS[1]: FACTORS[0],
-                FACTORS[1] + "_scale": FACTORS[1]}
+# auxiliary entry suffix -> the suffixes of the entries it may belong to
+_AUXILIARIES = {SCALE: (DELTA, DELTA4), FACTORS[0] + "_scale": (FACTORS[0],), FACTORS[1]: (FACTORS[0],),
+                FACTORS[1] + "_scale": (FACTORS[1],)}
 
 
 class ModelMismatchError(ValueError):
@@ -116,43 +118,71 @@ def state_tensors(module: torch.nn.Module, half: bool) -> dict[str, torch.Tensor
 
 
 def is_delta(encoding: str) -> bool:
-    """Whether `encoding` stores differences from a base (int8-delta and its low-rank forms)."""
-    return encoding.startswith("int8-delta")
+    """Whether `encoding` stores differences from a base (int8-delta, int4-delta and its low-rank forms)."""
+    return "-delta" in encoding
 
 
-def delta_rank(encoding: str) -> int | None:
-    """The rank an int8-delta encoding truncates the differences to (None: full)."""
-    return int(encoding.rsplit("rank", 1)[1]) if "-rank" in encoding else None
+def delta_format(encoding: str) -> tuple[int, float | None]:
+    """(bits of the stored differences, the energy fraction their low-rank form keeps, None: full)
+    of a delta encoding: "int4-delta-energy95" -> (4, 0.95)."""
+    bits = int(encoding.split("-")[0][3:])
+    return bits, (int(encoding.rsplit("energy", 1)[1]) / 100 if "-energy" in encoding else None)
 
 
-def _quantize_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(int8 q, fp32 scale (rows,)) with x ~ q * scale[:, None]: scale = max |row| / 127."""
-    scale = x.abs().amax(dim=1) / 127
-    q = torch.round(x / torch.where(scale > 0, scale, 1)[:, None]).clamp(-127, 127)
-    return q.to(torch.int8).contiguous(), scale.contiguous()
+def kept_rank(s: torch.Tensor, energy: float) -> int:
+    """The fewest leading singular values s (descending) whose squares sum to at least `energy`
+    of all their squares (1 for a zero matrix)."""
+    total = float((s.double() ** 2).sum())
+    if total == 0:
+        return 1
+    return min(int((torch.cumsum(s.double() ** 2, 0) < energy * total).sum()) + 1, len(s))
 
 
-def _dequantize_rows(q: torch.Tensor, scale: torch.Tensor | None, name: str) -> torch.Tensor:
-    """q * scale[:, None] as (rows, rest) fp32; CorruptFileError when the row scales are missing."""
+def _quantize_rows(x: torch.Tensor, bits: int = 8) -> tuple[torch.Tensor, torch.Tensor]:
+    """(q, fp32 scale (rows,)) with x ~ q * scale[:, None], scale = max |row| / (2^(bits-1) - 1):
+    bits 8: q int8 (rows, cols); bits 4: q uint8 (rows, ceil(cols / 2)), two values a byte
+    (value + 8 in the low nibble for even columns, the high one for odd; an odd last column
+    padded with 0)."""
+    top = 2 ** (bits - 1) - 1
+    scale = x.abs().amax(dim=1) / top
+    q = torch.round(x / torch.where(scale > 0, scale, 1)[:, None]).clamp(-top, top)
+    if bits == 8:
+        return q.to(torch.int8).contiguous(), scale.contiguous()
+    q = torch.nn.functional.pad(q, (0, q.shape[1] % 2)).to(torch.uint8) + 8
+    return (q[:, 0::2] | (q[:, 1::2] << 4)).contiguous(), scale.contiguous()
+
+
+def _dequantize_rows(q: torch.Tensor, scale: torch.Tensor | None, name: str, cols: int | None = None) -> torch.Tensor:
+    """q * scale[:, None] as (rows, rest) fp32 from int8 q, or from uint8 q holding two int4
+    values a byte (`_quantize_rows`; `cols`: how many of the unpacked columns are real, default
+    all); CorruptFileError when q is neither or the row scales are missing."""
+    if q.dtype not in (torch.int8, torch.uint8):
+        raise CorruptFileError(f"{name} must be int8 or packed int4 (uint8), the file holds {q.dtype}")
     if scale is None or scale.shape != (q.shape[0],):
-        raise CorruptFileError(f"{name}: its int8 difference has no row scales of shape ({q.shape[0]},)")
-    return q.float().reshape(q.shape[0], -1) * scale.float()[:, None]
+        raise CorruptFileError(f"{name}: its quantized difference has no row scales of shape ({q.shape[0]},)")
+    values = q.float().reshape(q.shape[0], -1)
+    if q.dtype == torch.uint8:
+        pairs = torch.stack(((q & 15).float() - 8, (q >> 4).float() - 8), dim=-1)
+        values = pairs.reshape(q.shape[0], -1)[:, :cols]
+    return values * scale.float()[:, None]
 
 
 def _delta_keys(state: dict, base: Base) -> list[str]:
-    """The entries int8-delta stores as a difference: floating matrices (ndim >= 2) of `base`."""
+    """The entries the delta encodings store as a difference: floating matrices (ndim >= 2) of `base`."""
     return [k for k, v in state.items() if k in base.state and v.is_floating_point()
             and v.ndim >= 2 and tuple(base.state[k].shape) == tuple(v.shape)]
 
 
 def encode_state(module: torch.nn.Module, encoding: str, base: Base | None = None) -> dict[str, torch.Tensor]:
-    """The module's state in `encoding` (ENCODINGS): what save_model writes. int8-delta (needs
-    `base`): entry k of `_delta_keys` as k@delta_int8 (int8, shape of k) and k@delta_scale
-    (fp32, one per row: max |difference| of the row / 127); int8-delta-rankR: the difference D
-    (rows, cols) as its best rank-R approximation U S V^T (Eckart-Young), stored as
-    a = U sqrt(S) (rows, R) and b = V sqrt(S) (cols, R), each int8 with row scales
-    (k@lowrank_a, k@lowrank_a_scale, k@lowrank_b, k@lowrank_b_scale) where these take fewer bytes
-    than the full difference with its scales, else as int8-delta; the rest fp16."""
+    """The module's state in `encoding` (ENCODINGS): what save_model writes. The delta ones
+    (need `base`) store entry k of `_delta_keys` as its difference D (rows, cols) from the base,
+    quantized with one fp32 scale a row (`_quantize_rows`): int8-delta as k@delta_int8 (int8, shape
+    of k) + k@delta_scale; int4-delta as k@delta_int4 (uint8, (rows, ceil(cols / 2))) +
+    k@delta_scale; int4-delta-energyE as D's best rank-r approximation U S V^T (Eckart-Young, r =
+    `kept_rank` of its singular values, rounded up to even), a = U sqrt(S) (rows, r) and
+    b = V sqrt(S) (cols, r) in int4 with row scales (k@lowrank_a, k@lowrank_a_scale, k@lowrank_b,
+    k@lowrank_b_scale) where these take fewer bytes than the full int4 difference, else as
+    int4-delta; the rest fp16."""
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
     if not is_delta(encoding):
@@ -163,21 +193,26 @@ def encode_state(module: torch.nn.Module, encoding: str, base: Base | None = Non
     deltas = set(_delta_keys(full, base))
     if not deltas:
         raise ValueError(f"{base.source} holds none of the module's weight matrices: nothing to store as a difference")
-    rank, out = delta_rank(encoding), {}
+    (bits, energy), out = delta_format(encoding), {}
     for k, v in full.items():
         if k not in deltas:
             out[k] = v.half() if v.is_floating_point() else v
             continue
         delta = (v - base.state[k].float()).reshape(v.shape[0], -1)
-        rows, cols = delta.shape                 # bytes: int8 entries + fp32 row scales
-        if rank is not None and (rank + 4) * (rows + cols) < rows * cols + 4 * rows:
+        rows, cols = delta.shape
+        u = s = vh = rank = None
+        if energy is not None:
             u, s, vh = torch.linalg.svd(delta.double(), full_matrices=False)
+            rank = kept_rank(s, energy)
+            rank += rank % 2                      # int4 factors: two values a byte
+        # bytes: bits / 8 an entry + fp32 row scales
+        if rank is not None and (rank * bits / 8 + 4) * (rows + cols) < rows * math.ceil(cols * bits / 8) + 4 * rows:
             root = s[:rank].sqrt()
             for suffix, factor in zip(FACTORS, (u[:, :rank] * root, vh[:rank].T * root)):
-                out[k + suffix], out[k + suffix + "_scale"] = _quantize_rows(factor.float())
+                out[k + suffix], out[k + suffix + "_scale"] = _quantize_rows(factor.float(), bits)
         else:
-            q, out[k + SCALE] = _quantize_rows(delta)
-            out[k + DELTA] = q.reshape(v.shape)
+            q, out[k + SCALE] = _quantize_rows(delta, bits)
+            out[k + (DELTA if bits == 8 else DELTA4)] = q.reshape(v.shape) if bits == 8 else q
     return out
 
 
@@ -187,30 +222,34 @@ def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> 
     a ValueError, without their row scales or second factor a CorruptFileError."""
     out = {}
     for k, v in tensors.items():
-        suffix = next((x for x in (DELTA, FACTORS[0]) if k.endswith(x)), None)
+        suffix = next((x for x in (DELTA, DELTA4, FACTORS[0]) if k.endswith(x)), None)
         if suffix is None:
-            owner = next((k[:-len(x)] + m for x, m in _AUXILIARIES.items() if k.endswith(x)), None)
-            if owner is None:
+            owners = next(([k[:-len(x)] + m for m in ms] for x, ms in _AUXILIARIES.items() if k.endswith(x)), None)
+            if owners is None:
                 out[k] = v
-            elif owner not in tensors:
-                raise CorruptFileError(f"{k} belongs to {owner}, which the file lacks")
+            elif not any(o in tensors for o in owners):
+                raise CorruptFileError(f"{k} belongs to {' or '.join(owners)}, which the file lacks")
             continue
-        if v.dtype != torch.int8:
-            raise CorruptFileError(f"{k} must be int8, the file holds {v.dtype}")
+        allowed = {DELTA: (torch.int8,), DELTA4: (torch.uint8,), FACTORS[0]: (torch.int8, torch.uint8)}[suffix]
+        if v.dtype not in allowed:
+            raise CorruptFileError(f"{k} must be {' or '.join(map(str, allowed))} (uint8: packed int4), "
+                                   f"the file holds {v.dtype}")
         key = k[:-len(suffix)]
         if base is None or key not in base.state:
             raise ValueError(f"{key} is stored as a difference from pretrained weights that were not given")
         shape = tuple(base.state[key].shape)
-        if suffix == DELTA:
-            if shape != tuple(v.shape):
+        rows, cols = shape[0], math.prod(shape[1:])
+        if suffix in (DELTA, DELTA4):
+            stored = (rows, math.ceil(cols / 2)) if suffix == DELTA4 else shape
+            if stored != tuple(v.shape):
                 raise ModelMismatchError(f"{key}: its difference has shape {tuple(v.shape)}, the base "
                                          f"{base.source} {shape}")
-            delta = _dequantize_rows(v, tensors.get(key + SCALE), key)
+            delta = _dequantize_rows(v, tensors.get(key + SCALE), key, cols)
         else:
             if key + FACTORS[1] not in tensors:
                 raise CorruptFileError(f"{key}: its low-rank difference lacks its second factor")
             a, b = (_dequantize_rows(tensors[key + f], tensors.get(key + f + "_scale"), key + f) for f in FACTORS)
-            if (a.shape[0], b.shape[0]) != (shape[0], math.prod(shape[1:])) or a.shape[1] != b.shape[1]:
+            if (a.shape[0], b.shape[0]) != (rows, cols) or a.shape[1] != b.shape[1]:
                 raise ModelMismatchError(f"{key}: its low-rank difference is {tuple(a.shape)} x {tuple(b.shape)}, "
                                          f"the base {base.source} {shape}")
             delta = a @ b.T
@@ -226,10 +265,15 @@ def round_trip(module: torch.nn.Module, encoding: str, base: Base | None = None)
     return {k: v.to(like[k].dtype, copy=True) for k, v in state.items()}
 
 
+def encoded_bytes(module: torch.nn.Module, encoding: str, base: Base | None = None) -> int:
+    """The bytes of the module's tensors in `encoding` (the weights file less its header)."""
+    return sum(t.numel() * t.element_size() for t in encode_state(module, encoding, base).values())
+
+
 def save_model(name: str, module: torch.nn.Module, card: dict, encoding: str = "float32",
                base: Base | None = None) -> dict:
-    """Write models/<name>.safetensors in `encoding` (`encode_state`; int8-delta from `base`)
-    and its card (`card` + name, dtype, sha256, bytes, and base for int8-delta), both
+    """Write models/<name>.safetensors in `encoding` (`encode_state`; a delta one from `base`)
+    and its card (`card` + name, dtype, sha256, bytes, and base for a delta one), both
     atomically; returns the card. The card must hold every CARD_KEYS field but those this
     function fills."""
     missing = [k for k in CARD_KEYS if k not in card and k not in ("name", "dtype", "sha256", "bytes")]
@@ -277,7 +321,7 @@ def read_card(name: str, required: tuple[str, ...] = ()) -> dict:
 def load_model(name: str, module: torch.nn.Module, architecture: dict, base: Base | None = None) -> dict:
     """Load the released weights of `name` into `module` (built from `architecture`, a dict of
     its config) after `read_card`'s checks; the card's architecture must equal `architecture`
-    (else ModelMismatchError naming every field that differs), and an int8-delta model needs
+    (else ModelMismatchError naming every field that differs), and a delta-encoded model needs
     the `base` its card names (same sha256, else ModelMismatchError). Returns the card."""
     card = read_card(name)
     diffs = config_differences(card["architecture"], architecture, ("card", "code"))

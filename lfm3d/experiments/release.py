@@ -104,9 +104,9 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     models/ with its card. CPU and wall seconds are summed over resumed sessions (cost.json in
     its runs/ folder, written when a session ends, interrupted or not; a killed process's session
     is lost), each session with the commit and machine it started on. Written in the most
-    compact encoding (`_smallest_encoding`: the difference from the pretrained LightGlue at the
-    lowest rank, else in full, else fp16, else fp32) within 0.5 points of fp32's validation
-    precision and recall."""
+    compact encoding (`_smallest_encoding`: fewest bytes among those whose validation precision
+    and recall are at most 0.5 points below fp32's; the int4 / int8 differences from the
+    pretrained LightGlue, else fp16, else fp32)."""
     S = get_scale(scale)
     artefact = matchers.release_artefact(S, variant, seed)
     cost_path = artefact.folder / "cost.json"
@@ -152,24 +152,30 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
 
 
 def _encoding_scores(model: Matcher, config, val: list[dict], base: models.Base | None, encodings) -> dict[str, dict]:
-    """{encoding: validation precision and recall of `model` as loaded back from it} for each
-    of `encodings` it can be written in (the int8-delta ones only with a `base`)."""
+    """{encoding: validation precision and recall of `model` as loaded back from it, and the
+    bytes of its tensors} for each of `encodings` it can be written in (the delta ones only
+    with a `base`)."""
     scores = {}
     for encoding in (e for e in encodings if base is not None or not models.is_delta(e)):
         copy = Matcher(config, pretrained=False)
         copy.load_state_dict(models.round_trip(model, encoding, base))
         r = train.validate(copy.eval(), val)
-        scores[encoding] = {"precision": r["precision"], "recall": r["recall"]}
+        scores[encoding] = {"precision": r["precision"], "recall": r["recall"],
+                            "bytes": models.encoded_bytes(model, encoding, base)}
     return scores
 
 
-def _smallest_encoding(scores: dict[str, dict]) -> str:
-    """The most compact of `models.ENCODINGS` among `scores` whose validation precision and
-    recall are within 0.5 points of float32's (NaN, nothing predicted, only matches NaN)."""
-    def close(a: float, b: float) -> bool:
-        return bool(np.isnan(a) and np.isnan(b)) or abs(a - b) < 0.005
-    return next((e for e in reversed(models.ENCODINGS) if e in scores and all(
-        close(scores[e][k], scores["float32"][k]) for k in ("precision", "recall"))), "float32")
+def _smallest_encoding(scores: dict[str, dict], reference: dict | None = None) -> str:
+    """The encoding of fewest bytes among `scores` (those with "bytes") whose validation precision
+    and recall are at most 0.5 points below `reference`'s (default: float32's; NaN precision,
+    nothing predicted, passes only against NaN); float32 when none is."""
+    reference = reference or scores["float32"]
+
+    def kept(a: float, b: float) -> bool:
+        return bool(np.isnan(a) and np.isnan(b)) or (not np.isnan(a) and a > b - 0.005)
+    fine = [e for e in models.ENCODINGS if e in scores and "bytes" in scores[e] and all(
+        kept(scores[e][k], reference[k]) for k in ("precision", "recall"))]
+    return min(fine, key=lambda e: scores[e]["bytes"], default="float32")
 
 
 def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
@@ -181,13 +187,15 @@ def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pro
     name, config = release_name(variant, seed), matchers.variant_config(S, variant)
     model, base = Matcher(config, pretrained=False), lightglue_base(config)
     card = models.load_model(name, model, asdict(config), base)
-    smaller = models.ENCODINGS[models.ENCODINGS.index(card["dtype"]) + 1:]
+    others = [e for e in models.ENCODINGS if e not in ("float32", card["dtype"])]
     val = matchers.variant_pairs(S, variant, progress, "val")
-    scores = {**card["precision"], **_encoding_scores(model.eval(), config, val, base, smaller)}
-    encoding = _smallest_encoding(scores)
+    fresh = _encoding_scores(model.eval(), config, val, base, others)
+    kept = {**card["precision"][card["dtype"]], "bytes": models.encoded_bytes(model, card["dtype"], base)}
+    encoding = _smallest_encoding({**fresh, card["dtype"]: kept}, card["precision"]["float32"])
     if encoding == card["dtype"]:
         return card
-    card = {**card, "precision": scores, "repacked": {"from": card["dtype"], "commit": models.repo_commit()}}
+    card = {**card, "precision": {**card["precision"], **fresh},
+            "repacked": {"from": card["dtype"], "commit": models.repo_commit()}}
     return models.save_model(name, model, card, encoding, base)
 
 
