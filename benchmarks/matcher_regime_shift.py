@@ -2,9 +2,11 @@
 issue): validation recall and precision of the committed release matchers on the same held-out
 training-range instances (900-915, 90-120 deg pairs) rendered at the training regime (256 px,
 256 keypoints: the cards' curves) and at the test regime (512 px, 1024 keypoints per view, as
-`make figures` evaluates). No test pair is used. One JSON line per model on stdout.
+`make figures` evaluates); `--regimes` adds the mixed ones (e.g. 512px/256kp: the test
+resolution at the training keypoint count) to tell resolution from keypoint count apart. No
+test pair is used. One JSON line per model on stdout.
 
-    OMP_NUM_THREADS=2 python benchmarks/matcher_regime_shift.py
+    OMP_NUM_THREADS=2 python benchmarks/matcher_regime_shift.py [--regimes 256/256 512/1024 512/256 256/1024]
 """
 import argparse
 import dataclasses
@@ -23,15 +25,23 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--only", nargs="+", choices=sorted(MATCHERS),
                    default=[n for n, (v, _) in MATCHERS.items() if "(shoe" in v.name])
+    p.add_argument("--regimes", nargs="+", default=None, metavar="PX/KP",
+                   help="image size / keypoints per view of the validation renders (default: the training "
+                        "regime and the test regime)")
     args = p.parse_args()
     S = get_scale("release")
-    test_regime = dataclasses.replace(S, data=dataclasses.replace(S.data, train_image_size=S.data.image_size),
-                                      train=dataclasses.replace(S.train, max_keypoints=S.features.max_keypoints))
+    regimes = args.regimes or [f"{S.data.train_image_size}/{S.train.max_keypoints}",
+                               f"{S.data.image_size}/{S.features.max_keypoints}"]
+    scales = []
+    for regime in regimes:
+        size, keypoints = (int(x) for x in regime.split("/"))
+        scales.append(dataclasses.replace(S, data=dataclasses.replace(S.data, train_image_size=size),
+                                          train=dataclasses.replace(S.train, max_keypoints=keypoints)))
     for name in args.only:
         variant, seed = MATCHERS[name]
         model = methods.load_variant(S, variant.name, seed)
         row = {"model": name}
-        for scale in (S, test_regime):
+        for scale in scales:
             val = matchers.variant_pairs(scale, variant, False, "val")
             r = train.validate(model.eval(), val)
             row[f"{scale.data.train_image_size}px/{scale.train.max_keypoints}kp"] = {
