@@ -81,6 +81,7 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     assert repacked["dtype"] != "float32"                         # never back to the larger fp32
     if models.is_delta(repacked["dtype"]):
         assert repacked["repacked"]["from"] == "float16" and set(repacked["precision"]) == set(models.ENCODINGS)
+        assert all(repacked["precision"][e] == card["precision"][e] for e in ("float32", "float16"))  # kept
     for k, v in methods.load_variant(S, variant.name, 1).state_dict().items():
         assert torch.allclose(v, trained[k], atol=1e-2), k
     with pytest.raises(FileNotFoundError, match="make train"):
@@ -215,8 +216,21 @@ def test_int4_packs_two_values_a_byte_within_half_a_step_per_row(monkeypatch, tm
     with pytest.raises(CorruptFileError, match="belongs to pretrained.weight@delta_int8 or pretrained.weight@delta_int4"):
         models.decode_state({k: v for k, v in tensors.items() if k != "pretrained.weight@delta_int4"}, base)
     wider = models.Base({**base.state, "pretrained.weight": torch.zeros(2, 5)}, "a wider base", "ab" * 32)
-    with pytest.raises(models.ModelMismatchError, match="pretrained.weight: its difference has shape"):
+    with pytest.raises(models.ModelMismatchError, match=r"pretrained.weight: its difference has shape \(2, 2\) "
+                                                        r"\(packed two a byte\).*\(stored as \(2, 3\)\)"):
         models.decode_state(tensors, wider)
+    # bytes the encoder never writes: a nibble 0 (-8), the odd column's pad other than 8
+    for byte in (0x50, 0x18):
+        damaged = q.clone()
+        damaged[0, 0 if byte == 0x50 else 1] = byte
+        with pytest.raises(CorruptFileError, match="never written with"):
+            models.decode_state({**tensors, "pretrained.weight@delta_int4": damaged}, base)
+    # one key in two forms: an int8 and an int4 difference, or the plain weight beside its difference
+    int8 = models.encode_state(module, "int8-delta", base)
+    for extra in ({"pretrained.weight@delta_int8": int8["pretrained.weight@delta_int8"]},
+                  {"pretrained.weight": module.pretrained.weight.detach().half()}):
+        with pytest.raises(CorruptFileError, match="pretrained.weight: stored in more than one form"):
+            models.decode_state({**tensors, **extra}, base)
 
 
 def test_a_low_rank_delta_keeps_the_singular_directions_that_hold_the_energy(monkeypatch, tmp_path):
@@ -259,6 +273,11 @@ def test_a_low_rank_delta_keeps_the_singular_directions_that_hold_the_energy(mon
         assert tail - 1e-4 <= float(torch.linalg.norm(back - moved)) <= tail + rounding + 1e-4, encoding
     wide = models.encode_state(module, "int4-delta-energy99", base)
     assert "pretrained.weight@delta_int4" in wide and "pretrained.weight@lowrank_a" not in wide
+    frozen = Wide()                                     # no difference at all: zero factors, the base back
+    frozen.load_state_dict(base.state)
+    back = models.round_trip(frozen, "int4-delta-energy90", base)
+    assert models.encode_state(frozen, "int4-delta-energy90", base)["pretrained.weight@lowrank_a"].shape == (96, 1)
+    assert torch.equal(back["pretrained.weight"], base.state["pretrained.weight"])
 
     card = {k: None for k in models.CARD_KEYS} | {"architecture": {"width": 80}}
     sizes = {e: models.save_model(e, module, card, e, base)["bytes"] for e in ("int8-delta", "int4-delta-energy90")}
@@ -278,6 +297,9 @@ def test_a_low_rank_delta_keeps_the_singular_directions_that_hold_the_energy(mon
         models.decode_state({k: t for k, t in tensors.items() if k != "pretrained.weight@lowrank_a_scale"}, base)
     with pytest.raises(CorruptFileError, match="which the file lacks"):
         models.decode_state({k: t for k, t in tensors.items() if k != "pretrained.weight@lowrank_a"}, base)
+    with pytest.raises(CorruptFileError, match="factors are torch.uint8 and torch.int8, written as one"):
+        b = tensors["pretrained.weight@lowrank_b"]
+        models.decode_state({**tensors, "pretrained.weight@lowrank_b": torch.cat([b, b], 1).view(torch.int8)}, base)
     with pytest.raises(CorruptFileError, match="must be torch.int8 or torch.uint8"):
         models.decode_state({**tensors, "pretrained.weight@lowrank_a": tensors["pretrained.weight@lowrank_a"].float()},
                             base)

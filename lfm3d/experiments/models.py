@@ -148,22 +148,27 @@ def _quantize_rows(x: torch.Tensor, bits: int = 8) -> tuple[torch.Tensor, torch.
     q = torch.round(x / torch.where(scale > 0, scale, 1)[:, None]).clamp(-top, top)
     if bits == 8:
         return q.to(torch.int8).contiguous(), scale.contiguous()
-    q = torch.nn.functional.pad(q, (0, q.shape[1] % 2)).to(torch.uint8) + 8
+    q = (torch.nn.functional.pad(q, (0, q.shape[1] % 2)) + 8).to(torch.uint8)     # 1..15, the pad 8
     return (q[:, 0::2] | (q[:, 1::2] << 4)).contiguous(), scale.contiguous()
 
 
 def _dequantize_rows(q: torch.Tensor, scale: torch.Tensor | None, name: str, cols: int | None = None) -> torch.Tensor:
     """q * scale[:, None] as (rows, rest) fp32 from int8 q, or from uint8 q holding two int4
     values a byte (`_quantize_rows`; `cols`: how many of the unpacked columns are real, default
-    all); CorruptFileError when q is neither or the row scales are missing."""
+    all); CorruptFileError when q is neither, the row scales are missing, or a packed byte holds
+    what `_quantize_rows` never writes (a nibble 0, a pad other than 8)."""
     if q.dtype not in (torch.int8, torch.uint8):
         raise CorruptFileError(f"{name} must be int8 or packed int4 (uint8), the file holds {q.dtype}")
     if scale is None or scale.shape != (q.shape[0],):
         raise CorruptFileError(f"{name}: its quantized difference has no row scales of shape ({q.shape[0]},)")
     values = q.float().reshape(q.shape[0], -1)
     if q.dtype == torch.uint8:
-        pairs = torch.stack(((q & 15).float() - 8, (q >> 4).float() - 8), dim=-1)
-        values = pairs.reshape(q.shape[0], -1)[:, :cols]
+        pairs = torch.stack(((q & 15).float() - 8, (q >> 4).float() - 8), dim=-1).reshape(q.shape[0], -1)
+        padded = cols is not None and cols < pairs.shape[1]
+        if (pairs == -8).any() or (padded and (pairs[:, cols:] != 0).any()):
+            raise CorruptFileError(f"{name}: its packed int4 difference holds values it is never written with "
+                                   "(a nibble 0 or a pad other than 8): damaged")
+        values = pairs[:, :cols]
     return values * scale.float()[:, None]
 
 
@@ -221,6 +226,11 @@ def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> 
     become base + q * scale, or base + a @ b.T, in fp32); difference entries without `base` are
     a ValueError, without their row scales or second factor a CorruptFileError."""
     out = {}
+    forms = [k[:-len(x)] for k in tensors for x in (DELTA, DELTA4, FACTORS[0]) if k.endswith(x)]
+    twice = sorted({k for k in forms if forms.count(k) > 1 or k in tensors})
+    if twice:
+        raise CorruptFileError(f"{', '.join(twice)}: stored in more than one form (plain, int8 / int4 difference, "
+                               "low-rank factors)")
     for k, v in tensors.items():
         suffix = next((x for x in (DELTA, DELTA4, FACTORS[0]) if k.endswith(x)), None)
         if suffix is None:
@@ -242,12 +252,16 @@ def decode_state(tensors: dict[str, torch.Tensor], base: Base | None = None) -> 
         if suffix in (DELTA, DELTA4):
             stored = (rows, math.ceil(cols / 2)) if suffix == DELTA4 else shape
             if stored != tuple(v.shape):
-                raise ModelMismatchError(f"{key}: its difference has shape {tuple(v.shape)}, the base "
-                                         f"{base.source} {shape}")
+                packed = " (packed two a byte)" if suffix == DELTA4 else ""
+                raise ModelMismatchError(f"{key}: its difference has shape {tuple(v.shape)}{packed}, the base "
+                                         f"{base.source} {shape} (stored as {stored})")
             delta = _dequantize_rows(v, tensors.get(key + SCALE), key, cols)
         else:
             if key + FACTORS[1] not in tensors:
                 raise CorruptFileError(f"{key}: its low-rank difference lacks its second factor")
+            if tensors[key + FACTORS[1]].dtype != v.dtype:
+                raise CorruptFileError(f"{key}: its low-rank factors are {v.dtype} and "
+                                       f"{tensors[key + FACTORS[1]].dtype}, written as one")
             a, b = (_dequantize_rows(tensors[key + f], tensors.get(key + f + "_scale"), key + f) for f in FACTORS)
             if (a.shape[0], b.shape[0]) != (rows, cols) or a.shape[1] != b.shape[1]:
                 raise ModelMismatchError(f"{key}: its low-rank difference is {tuple(a.shape)} x {tuple(b.shape)}, "
@@ -265,9 +279,9 @@ def round_trip(module: torch.nn.Module, encoding: str, base: Base | None = None)
     return {k: v.to(like[k].dtype, copy=True) for k, v in state.items()}
 
 
-def encoded_bytes(module: torch.nn.Module, encoding: str, base: Base | None = None) -> int:
-    """The bytes of the module's tensors in `encoding` (the weights file less its header)."""
-    return sum(t.numel() * t.element_size() for t in encode_state(module, encoding, base).values())
+def tensor_bytes(tensors: dict[str, torch.Tensor]) -> int:
+    """The bytes of `tensors` (of `encode_state`: its weights file less the header)."""
+    return sum(t.numel() * t.element_size() for t in tensors.values())
 
 
 def save_model(name: str, module: torch.nn.Module, card: dict, encoding: str = "float32",

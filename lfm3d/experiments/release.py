@@ -14,6 +14,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from safetensors.torch import load_file
 
 from lfm3d.io import config_differences, load_checkpoint, read_json, write_json
 from lfm3d.shapes import SEEN_CATEGORIES
@@ -157,41 +158,45 @@ def _encoding_scores(model: Matcher, config, val: list[dict], base: models.Base 
     with a `base`)."""
     scores = {}
     for encoding in (e for e in encodings if base is not None or not models.is_delta(e)):
+        tensors = models.encode_state(model, encoding, base)
         copy = Matcher(config, pretrained=False)
-        copy.load_state_dict(models.round_trip(model, encoding, base))
+        copy.load_state_dict(models.decode_state(tensors, base))     # copied into the module's dtypes
         r = train.validate(copy.eval(), val)
-        scores[encoding] = {"precision": r["precision"], "recall": r["recall"],
-                            "bytes": models.encoded_bytes(model, encoding, base)}
+        scores[encoding] = {"precision": r["precision"], "recall": r["recall"], "bytes": models.tensor_bytes(tensors)}
     return scores
 
 
-def _smallest_encoding(scores: dict[str, dict], reference: dict | None = None) -> str:
+def _smallest_encoding(scores: dict[str, dict], reference: dict | None = None, fallback: str = "float32") -> str:
     """The encoding of fewest bytes among `scores` (those with "bytes") whose validation precision
     and recall are at most 0.5 points below `reference`'s (default: float32's; NaN precision,
-    nothing predicted, passes only against NaN); float32 when none is."""
+    nothing predicted, passes only against NaN); `fallback` when none is."""
     reference = reference or scores["float32"]
 
     def kept(a: float, b: float) -> bool:
         return bool(np.isnan(a) and np.isnan(b)) or (not np.isnan(a) and a > b - 0.005)
     fine = [e for e in models.ENCODINGS if e in scores and "bytes" in scores[e] and all(
         kept(scores[e][k], reference[k]) for k in ("precision", "recall"))]
-    return min(fine, key=lambda e: scores[e]["bytes"], default="float32")
+    return min(fine, key=lambda e: scores[e]["bytes"], default=fallback)
 
 
 def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
     """Rewrite the committed release matcher `variant` of seed `seed` in the most compact
     encoding within `_smallest_encoding`'s tolerance of its card's float32 scores (the file as
-    committed is what is re-encoded, so an fp16 file's int8 delta holds both roundings); the
-    card gains the new encodings' scores and "repacked" (from which dtype, at which commit)."""
+    committed is what is re-encoded, so an fp16 file's int8 delta holds both roundings): the
+    encodings the card has no scores for and that take fewer bytes than the file's tensors are
+    scored; the card gains their scores and "repacked" (from which dtype, at which commit)."""
     S = get_scale(scale)
     name, config = release_name(variant, seed), matchers.variant_config(S, variant)
     model, base = Matcher(config, pretrained=False), lightglue_base(config)
     card = models.load_model(name, model, asdict(config), base)
-    others = [e for e in models.ENCODINGS if e not in ("float32", card["dtype"])]
+    held = models.tensor_bytes(load_file(str(models.weights_path(name))))
+    new = [e for e in models.ENCODINGS if e not in card["precision"]
+           and (base is not None or not models.is_delta(e))
+           and models.tensor_bytes(models.encode_state(model, e, base)) < held]
     val = matchers.variant_pairs(S, variant, progress, "val")
-    fresh = _encoding_scores(model.eval(), config, val, base, others)
-    kept = {**card["precision"][card["dtype"]], "bytes": models.encoded_bytes(model, card["dtype"], base)}
-    encoding = _smallest_encoding({**fresh, card["dtype"]: kept}, card["precision"]["float32"])
+    fresh = _encoding_scores(model.eval(), config, val, base, new)
+    current = {**card["precision"][card["dtype"]], "bytes": held}
+    encoding = _smallest_encoding({**fresh, card["dtype"]: current}, card["precision"]["float32"], card["dtype"])
     if encoding == card["dtype"]:
         return card
     card = {**card, "precision": {**card["precision"], **fresh},
