@@ -2,6 +2,7 @@
 network trained here at smoke scale."""
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -63,9 +64,11 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     fit, val = (datasets.ensure_pairs(S, split, ["shoe"], progress=False) for split in ("release-train", "val"))
     assert set(fit.column("instance")) <= {100, 101} and set(val.column("instance")) == {900}
     assert all(90 <= a <= 120 for a in val.column("angle"))
+    shutil.rmtree(matchers.release_artefact(S, variant, 1).folder, ignore_errors=True)   # trained here
     card = release.release_matcher(S, variant, 1, progress=False)
     assert card["steps"] == 3 and [c["step"] for c in card["curve"]] == [0, 3] and card["recipe"]["seed"] == 1
     assert card["data"]["val_instance_range"] == [900, 901] and card["train_cpu_s"] > 0
+    assert [s["from_step"] for s in card["sessions"]] == [0] and card["sessions"][0]["commit"] == card["commit"]
     one = methods.load_variant(S, variant.name, 1)
     trained = io.load_checkpoint(matchers.release_artefact(S, variant, 1).folder / "model.pt")["model"]
     for k, v in one.state_dict().items():      # as encoded (card["dtype"]), the trained weights

@@ -104,7 +104,8 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     """Train (resumable) the release matcher `variant` of training seed `seed` and write it to
     models/ with its card. CPU and wall seconds are summed over resumed sessions (cost.json in
     its runs/ folder, written when a session ends, interrupted or not; a killed process's session
-    is lost), each session with the commit and machine it started on. Written in the most
+    is lost), each session with the commit and machine it started on and the step it resumed
+    from (the card's "sessions": a first one from a step above 0 says the cost omits a lost one). Written in the most
     compact encoding (`_smallest_encoding`: fewest bytes among those whose validation precision
     and recall are at most 0.5 points below fp32's; the int4 / int8 differences from the
     pretrained LightGlue, else fp16, else fp32)."""
@@ -114,7 +115,9 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     cost = read_json(cost_path) if cost_path.exists() else {"train_cpu_s": 0.0, "wall_s": 0.0, "sessions": []}
     if not (artefact.folder / "model.pt").exists():
         cpu0, wall0 = time.process_time(), time.time()
-        session = {"commit": models.repo_commit(), "machine": models.machine()}
+        history = artefact.folder / train.HISTORY      # written with each checkpoint
+        session = {"commit": models.repo_commit(), "machine": models.machine(),
+                   "from_step": len(read_json(history)["train"]) if history.exists() else 0}
         try:
             matchers.train_release_variant(S, variant, seed, progress)
         finally:
@@ -141,6 +144,7 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
                      "val_instance_range": list(S.train.val_instances)},
             "code": made["code"], "steps": len(history["train"]), "train_cpu_s": cost["train_cpu_s"],
             "wall_s": cost["wall_s"], "machine": sessions[-1].get("machine"), "commit": sessions[-1].get("commit"),
+            "sessions": cost["sessions"],
             "curve": [{k: v[k] for k in ("step", "loss", "precision", "recall")} for v in history["val"]],
             "train_loss": _window_means(history["train"], 25),
             "metric": "pooled match precision / recall on the validation pairs (90-120 deg, held-out "
