@@ -46,7 +46,7 @@ figures: setup
 # The release models, from scratch (resumable), into models/ with their cards: the two signal
 # networks side by side, one thread each (measured: 54 min wall on 2 cores, README); then the
 # release matchers' pair sets (shoe: it needs the NOCS network; camera; then mug and bottle for
-# the generic matchers), then the matchers in two queues of six, one thread each (~20 min each).
+# the generic matchers), then the matchers in two queues of six, one thread each (~65 min each at 9 layers).
 SHOE = matcher-sg-finetuned-shoe matcher-lfm-3d-nocs-shoe matcher-sg-nocs-shoe
 QUEUE0 = $(SHOE:=-seed0) matcher-lfm-3d-nocs-shoe-rendered-nocs-seed0 matcher-sg-finetuned-camera-seed0 \
   matcher-sg-finetuned-generic-seed0
