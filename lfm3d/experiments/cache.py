@@ -8,7 +8,9 @@ is a hash of
 and lives in `runs/<scale>/<kind>/<name>-<key>/` with `artefact.json` (those three parts spelled
 out) beside what it holds. Change a parameter, an input or the code, and the key changes: the
 artefact is rebuilt in a new folder, never reused stale. Evaluation records are not cached on
-disk: the notebooks recompute them from cached features and models.
+disk: the notebooks recompute them from cached features and models. A trained matcher's
+forward passes are (`runs/<scale>/predictions/`, `methods.StoredForward`), keyed by content
+instead: the model's weights and code and every input tensor, so they cannot be stale either.
 
 `LFM3D_RUNS` moves the `runs/` root.
 """

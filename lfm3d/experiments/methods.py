@@ -1,22 +1,29 @@
 """The experiments' trained matchers as evaluation `Method`s (lfm3d.evaluation): a variant's
 model (a release matcher of models/, or trained on first use) with the 3D signal source it was
-trained with (or another one), memoized per pair. Kept apart from `matchers` so that the
-matchers' cache keys do not follow this glue's code.
+trained with (or another one), memoized per pair, its forward passes stored on disk by
+content (`StoredForward`). Kept apart from `matchers` so that the matchers' cache keys do not
+follow this glue's code.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import asdict
 from functools import lru_cache
 from importlib import metadata
+from pathlib import Path
 from typing import Callable
 
-from lfm3d import train
+import numpy as np
+import torch
+
+from lfm3d import io, train
 from lfm3d.evaluation import Method, memoized_matcher
 from lfm3d.io import wheel_file
 from lfm3d.matcher import LIGHTGLUE_WEIGHTS, Matcher, MatcherConfig, pretrained_lightglue_base
 
 from . import models
-from .cache import slug
+from .cache import run_dir, slug
 from .estimators import make_source
 from .matchers import (Variant, ensure_variant, release_artefact, stage1_or_pretrained, train_release_variant,
                        variant_artefact, variant_by_name, variant_config)
@@ -111,5 +118,51 @@ def learned_method(scale: str | Scale, name: str, source=None, label: str | None
         variant = variant_by_name(name)
         model = load_variant(S, name, seed, progress)
         src = variant_source(S, variant, source)
-    return Method(label or name, S.features.extractor, memoized_matcher(train.pair_matcher(model, src)),
+    stored = StoredForward(model, run_dir(S.name, "predictions"))
+    return Method(label or name, S.features.extractor, memoized_matcher(train.pair_matcher(stored, src)),
                   nocs_filter, nocs_maps)
+
+
+class StoredForward(torch.nn.Module):
+    """`model`'s forward on one collated pair, stored on disk by content: the file under
+    `folder/<model key>/` is named by a hash of every input tensor (keypoints, descriptors,
+    scores, image sizes, 3D signals at the keypoints), the model key by a hash of its config,
+    its weights, the code of `lfm3d.matcher` and the torch and kornia versions (its layers). A changed model, feature
+    or signal thus finds no file, never a stale one; the tables that evaluate one matcher on the
+    same pairs (Table 1, Fig. 4, Tables 2 and 4, the signal-noise curve) run it once. Returns
+    what `train.pair_matcher` reads: matches0 (1, N0) and matching_scores0 (1, N0). A file that
+    cannot be read or does not fit the pair is recomputed and rewritten."""
+
+    def __init__(self, model: Matcher, folder: Path):
+        super().__init__()
+        self.model, self.config = model, model.config
+        h = hashlib.sha256(json.dumps(asdict(model.config), sort_keys=True, default=str).encode())
+        h.update(f"{io.source_fingerprint('matcher')} torch {torch.__version__} kornia {metadata.version('kornia')}".encode())
+        for name, tensor in sorted(model.state_dict().items()):
+            h.update(_tensor_fingerprint(name, tensor))
+        self.folder = Path(folder) / h.hexdigest()[:16]
+
+    @torch.no_grad()
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        h = hashlib.sha256()
+        for name, value in sorted(batch.items()):
+            h.update(_tensor_fingerprint(name, value))
+        path = self.folder / f"{h.hexdigest()[:24]}.npz"
+        n0 = batch["keypoints0"].shape[:2]
+        if path.exists():
+            try:
+                got = io.load_npz(path)
+                if got["matches0"].shape == n0 and got["matching_scores0"].shape == n0:
+                    return {k: torch.from_numpy(got[k]) for k in ("matches0", "matching_scores0")}
+            except (io.CorruptFileError, KeyError):
+                pass
+        out = self.model(batch)
+        arrays = {k: out[k].cpu().numpy() for k in ("matches0", "matching_scores0")}
+        io.save_npz(path, arrays, compress=False)
+        return {k: torch.from_numpy(v) for k, v in arrays.items()}
+
+
+def _tensor_fingerprint(name: str, value) -> bytes:
+    """Name, dtype, shape and bytes of a tensor or array, for a content hash."""
+    array = np.ascontiguousarray(value.detach().cpu().numpy() if torch.is_tensor(value) else np.asarray(value))
+    return f"{name} {array.dtype.str} {array.shape}".encode() + array.tobytes()
