@@ -120,45 +120,57 @@ def test_an_interrupted_feature_extraction_resumes_at_the_missing_shard(monkeypa
 
 def test_stored_forward_is_keyed_by_weights_and_inputs(tmp_path, monkeypatch):
     """A matcher's forward is stored by content (experiments.methods.StoredForward): the same
-    model on the same inputs reads the file instead of running; changed weights or a changed 3D
-    signal find none; a corrupt file is recomputed. Truth: the model's own forward."""
+    weights on the same inputs read the file instead of running, in another wrapper and another
+    model object; changed weights (also changed in place), config or 3D signal find none; a
+    corrupt file is recomputed. Truth: the model's own forward."""
     import torch
     from lfm3d.experiments.methods import StoredForward
     from lfm3d.featurepairs import collate_pairs, synthetic_pairs
     from lfm3d.matcher import Matcher, MatcherConfig
 
+    def build(**kw):
+        return Matcher(MatcherConfig(descriptor_dim=32, dim=32, layers=2, heads=2, keypoint_encoder=(16, 32),
+                                     sinkhorn_iterations=20, signal_encoding="pe", **kw)).eval()
+
+    def same(a, b):
+        return all(a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in ("matches0", "matching_scores0"))
+
     torch.manual_seed(0)
-    model = Matcher(MatcherConfig(descriptor_dim=32, dim=32, layers=2, heads=2, keypoint_encoder=(16, 32),
-                                  sinkhorn_iterations=20, signal_encoding="pe")).eval()
+    model = build()
     with torch.no_grad():
         model.signal_encoder.mlp[-1].weight.normal_(0, 0.5)       # a finetuned 3D branch
     batch = collate_pairs(synthetic_pairs(1, 48, 32, seed=1), torch.device("cpu"))
     with torch.no_grad():
         truth = model(batch)
     stored = StoredForward(model, tmp_path)
-    first = stored(batch)
+    assert same(stored(batch), truth)
     files = list(stored.folder.glob("*.npz"))
     assert len(files) == 1
-    for k in ("matches0", "matching_scores0"):
-        assert torch.equal(first[k], truth[k])
+
+    twin = build()                                                # same weights, another object
+    twin.load_state_dict(model.state_dict())
 
     def not_again(batch):
         raise AssertionError("recomputed a stored forward")
 
-    monkeypatch.setattr(model, "forward", not_again)
-    again = stored(batch)                                         # read back, not run
-    assert torch.equal(again["matches0"], truth["matches0"])
+    monkeypatch.setattr(twin, "forward", not_again)
+    reader = StoredForward(twin, tmp_path)
+    assert reader.folder == stored.folder
+    assert same(reader(batch), truth)                             # read from disk, not run
     with pytest.raises(AssertionError, match="recomputed"):      # another signal: no file for it
-        stored({**batch, "signal0": batch["signal0"] + 0.25})
+        reader({**batch, "signal0": batch["signal0"] + 0.25})
+    with torch.no_grad():
+        twin.signal_encoder.mlp[-1].weight.add_(1e-3)             # changed in place after wrapping
+    with pytest.raises(AssertionError, match="recomputed"):
+        reader(batch)
+    assert reader.folder != stored.folder
+    other = build(match_threshold=0.5)
+    other.load_state_dict(model.state_dict())
+    assert StoredForward(other, tmp_path).folder != stored.folder   # the config is in the key
     monkeypatch.undo()
 
-    changed = Matcher(model.config).eval()
-    changed.load_state_dict(model.state_dict())
-    with torch.no_grad():
-        changed.signal_encoder.mlp[-1].weight.add_(1e-3)
-    assert StoredForward(changed, tmp_path).folder != stored.folder
-    assert StoredForward(model, tmp_path).folder == stored.folder
-
     files[0].write_bytes(b"not an npz")                           # corrupt: recomputed and rewritten
-    assert torch.equal(stored(batch)["matches0"], truth["matches0"])
-    assert io.load_npz(files[0])["matches0"].shape == truth["matches0"].shape
+    assert same(stored(batch), truth)
+    rewritten = io.load_npz(files[0])
+    assert np.array_equal(rewritten["matches0"], truth["matches0"].numpy())
+    assert np.array_equal(rewritten["matching_scores0"], truth["matching_scores0"].numpy())

@@ -126,36 +126,52 @@ def learned_method(scale: str | Scale, name: str, source=None, label: str | None
 class StoredForward(torch.nn.Module):
     """`model`'s forward on one collated pair, stored on disk by content: the file under
     `folder/<model key>/` is named by a hash of every input tensor (keypoints, descriptors,
-    scores, image sizes, 3D signals at the keypoints), the model key by a hash of its config,
-    its weights, the code of `lfm3d.matcher` and the torch and kornia versions (its layers). A changed model, feature
-    or signal thus finds no file, never a stale one; the tables that evaluate one matcher on the
-    same pairs (Table 1, Fig. 4, Tables 2 and 4, the signal-noise curve) run it once. Returns
-    what `train.pair_matcher` reads: matches0 (1, N0) and matching_scores0 (1, N0). A file that
-    cannot be read or does not fit the pair is recomputed and rewritten."""
+    scores, image sizes, 3D signals at the keypoints) and of the device they are on, the model
+    key by a hash of its config, its weights and buffers, the code of `lfm3d.matcher` and of this
+    module and the torch and kornia versions (its layers). A changed model, feature or signal
+    thus finds no file, never a stale one; the tables that evaluate one matcher on the same pairs
+    (Table 1, Fig. 4, Tables 2 and 4, the signal-noise curve) run it once. Weights changed in
+    place after wrapping are noticed (torch's version counters) and re-keyed; a model in
+    training mode is run, nothing stored. Returns what `train.pair_matcher` reads: matches0 (1, N0) int64 and
+    matching_scores0 (1, N0) float32. A file that cannot be read or does not fit the pair is
+    recomputed and rewritten."""
 
     def __init__(self, model: Matcher, folder: Path):
         super().__init__()
-        self.model, self.config = model, model.config
-        h = hashlib.sha256(json.dumps(asdict(model.config), sort_keys=True, default=str).encode())
-        h.update(f"{io.source_fingerprint('matcher')} torch {torch.__version__} kornia {metadata.version('kornia')}".encode())
-        for name, tensor in sorted(model.state_dict().items()):
+        self.model, self.config, self.root = model, model.config, Path(folder)
+        self._versions, self.folder = None, None
+        self._rekey()
+
+    def _rekey(self) -> None:
+        state = sorted(self.model.state_dict().items())
+        versions = tuple(tensor._version for _, tensor in state)
+        if versions == self._versions:
+            return
+        h = hashlib.sha256(json.dumps(asdict(self.model.config), sort_keys=True, default=str).encode())
+        h.update(f"{io.source_fingerprint('matcher', 'experiments.methods')} torch {torch.__version__} "
+                 f"kornia {metadata.version('kornia')}".encode())
+        for name, tensor in state:
             h.update(_tensor_fingerprint(name, tensor))
-        self.folder = Path(folder) / h.hexdigest()[:16]
+        self._versions, self.folder = versions, self.root / h.hexdigest()[:16]
 
     @torch.no_grad()
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        h = hashlib.sha256()
+        if self.model.training:                  # batch statistics: not a stored result
+            return self.model(batch)
+        self._rekey()
+        h = hashlib.sha256(batch["keypoints0"].device.type.encode())
         for name, value in sorted(batch.items()):
             h.update(_tensor_fingerprint(name, value))
         path = self.folder / f"{h.hexdigest()[:24]}.npz"
-        n0 = batch["keypoints0"].shape[:2]
-        if path.exists():
-            try:
-                got = io.load_npz(path)
-                if got["matches0"].shape == n0 and got["matching_scores0"].shape == n0:
-                    return {k: torch.from_numpy(got[k]) for k in ("matches0", "matching_scores0")}
-            except (io.CorruptFileError, KeyError):
-                pass
+        n0, n1 = batch["keypoints0"].shape[1], batch["keypoints1"].shape[1]
+        try:
+            got = io.load_npz(path)
+            m, s = got["matches0"], got["matching_scores0"]
+            if (m.shape == s.shape == (1, n0) and m.dtype == np.int64 and s.dtype == np.float32
+                    and ((m >= -1) & (m < n1)).all()):
+                return {"matches0": torch.from_numpy(m), "matching_scores0": torch.from_numpy(s)}
+        except (FileNotFoundError, io.CorruptFileError, KeyError):
+            pass
         out = self.model(batch)
         arrays = {k: out[k].cpu().numpy() for k in ("matches0", "matching_scores0")}
         io.save_npz(path, arrays, compress=False)
