@@ -173,14 +173,17 @@ def write_results(splits: dict[str, list[dict]], out_dir: str | Path, stem: str,
 
 def summary_records(summaries: dict[str, list[dict]], table: str, scale: str, seed: int = 0) -> list:
     """`Record`s (Acc@5/10/15 and AUC@5/10/20 with intervals, lower-case metric names
-    as in lfm3d.experiments.paper: "acc@10", "auc@10") of `summaries` (split -> rows from `summarize`), for
-    figures/results.json."""
+    as in lfm3d.experiments.paper: "acc@10", "auc@10"; the median matches a pair, no interval, where
+    defined) of `summaries` (split -> rows from `summarize`), for figures/results.json."""
     out = []
     for split, rows in summaries.items():
         for r in rows:
             for col in ACC_COLUMNS + AUC_COLUMNS:
                 out.append(Record(table, r["method"], split, col.lower(), float(r[col]), float(r[f"{col}_lo"]),
                                   float(r[f"{col}_hi"]), scale, seed))
+            if np.isfinite(r.get("median_matches", np.nan)):
+                out.append(Record(table, r["method"], split, "median_matches", float(r["median_matches"]), None, None,
+                                  scale, seed))
     return out
 
 

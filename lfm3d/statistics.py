@@ -38,7 +38,7 @@ def _cluster_by_pair(records: list[dict]) -> dict:
 def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[dict]:
     """One row per method (in order of appearance): pairs, Acc@5/10/15 and AUC@5/10/20 of the
     rotation error with 95% cluster-bootstrap intervals (`<col>_lo`, `<col>_hi`), median rotation error,
-    mean matches, pooled match precision / recall with intervals (rendered pairs)."""
+    mean and median matches, pooled match precision / recall with intervals (rendered pairs)."""
     rows = []
     for name in dict.fromkeys(r["method"] for r in records):
         rs = [r for r in records if r["method"] == name]
@@ -50,6 +50,7 @@ def summarize(records: list[dict], n_boot: int = 1000, seed: int = 0) -> list[di
         row["median_rot_err"] = float(np.median(err))
         n = np.array([r["n_matches"] for r in rs], float)
         row["matches"] = float(np.nanmean(n)) if np.isfinite(n).any() else float("nan")
+        row["median_matches"] = float(np.nanmedian(n)) if np.isfinite(n).any() else float("nan")
         counts = np.array([[r["predicted"], r["correct"], r["gt"]] for r in rs], float)
         for col, stat in (("precision", lambda c: _pooled(c)[0]), ("recall", lambda c: _pooled(c)[1])):
             if np.isfinite(counts).all() and len(counts):

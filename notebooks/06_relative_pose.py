@@ -79,7 +79,7 @@ for row, why in rows.UNAVAILABLE_ROWS.items():
     print(f"not produced: {row}: {why}")
 
 # %% [markdown]
-# ### LFM-3D minus the finetuned 2D matcher on the same pairs (paired bootstrap)
+# ### Paired differences on the same pairs: LFM-3D minus the finetuned 2D matcher, the finetuned minus the pretrained one
 
 # %%
 print((out / "table1_lfm3d_vs_2d.md").read_text())

@@ -87,10 +87,10 @@ def test_records_without_matches_are_refused():
         statistics.pr_summary([_record("a", 0, *REF)], "missing")
 
 
-def test_lfm3d_differences_pair_each_lfm3d_row_with_its_2d_reference():
+def test_paired_differences_pair_each_lfm3d_row_with_its_2d_reference():
     errs = {"LFM-3D NOCS (shoe)": [1.0, 1.0, 20.0, 20.0], "SG-Finetuned (shoe)": [1.0, 20.0, 20.0, 20.0]}
     recs = [{"method": m, "pair": p, "rot_err": e} for m, es in errs.items() for p, e in enumerate(es)]
-    diffs = {d["metric"]: d for d in tables.lfm3d_differences(recs, n_boot=100)}
+    diffs = {d["metric"]: d for d in tables.paired_row_differences(recs, n_boot=100)}
     assert set(diffs) == {"Acc@5", "Acc@10", "Acc@15", "AUC@10"}
     assert diffs["Acc@5"]["difference"] == pytest.approx(25.0)     # 2 of 4 vs 1 of 4 pairs
     assert diffs["Acc@5"]["reference"] == "SG-Finetuned (shoe)" and diffs["Acc@5"]["pairs"] == 4
@@ -138,11 +138,12 @@ def test_table2_rows_name_the_papers():
 
 def test_report_records_carry_accuracy_and_auc_with_intervals():
     errs = np.array([1.0, 3.0, 8.0, 12.0, 30.0, 180.0])
-    recs = [{"method": "m", "pair": p, "rot_err": e, "n_matches": 10, "predicted": np.nan, "correct": np.nan,
-             "gt": np.nan} for p, e in enumerate(errs)]
+    recs = [{"method": "m", "pair": p, "rot_err": e, "n_matches": n, "predicted": np.nan, "correct": np.nan,
+             "gt": np.nan} for p, (e, n) in enumerate(zip(errs, [10, 40, 12, 30, 7, 90]))]
     records = report.summary_records({"shoe": statistics.summarize(recs, n_boot=50)}, "table1", "smoke")
     by = {r.metric: r for r in records}
-    assert set(by) == {"acc@5", "acc@10", "acc@15", "auc@5", "auc@10", "auc@20"}
+    assert set(by) == {"acc@5", "acc@10", "acc@15", "auc@5", "auc@10", "auc@20", "median_matches"}
+    assert by["median_matches"].value == 21.0 and by["median_matches"].ci_low is None   # (12 + 30) / 2
     assert by["acc@10"].value == pytest.approx(100 * 3 / 6)       # 1, 3 and 8 degrees
     assert by["acc@10"].ci_low <= by["acc@10"].value <= by["acc@10"].ci_high
 
@@ -161,3 +162,11 @@ def test_signal_noise_table_and_records_from_hand_built_rows():
     assert [r.metric for r in records] == [c.lower() for c in statistics.ACC_COLUMNS] + ["precision", "recall", "nocs_cm"]
     assert all((r.value, r.ci_low, r.ci_high) == (20.0, 10.0, 30.0) for r in records[:-1])
     assert (records[-1].value, records[-1].ci_low) == (1.5, None)
+
+
+def test_seed_references_pair_every_seed_with_the_unseeded_pretrained_matcher():
+    refs = tables.seed_references("release", {"SG-Finetuned (shoe)": rows.PRETRAINED_2D,
+                                              "LFM-3D NOCS (shoe)": "SG-Finetuned (shoe)"})
+    assert refs[rows.seed_row("SG-Finetuned (shoe)", 1)] == rows.PRETRAINED_2D
+    assert refs[rows.seed_row("LFM-3D NOCS (shoe)", 1)] == rows.seed_row("SG-Finetuned (shoe)", 1)
+    assert len(refs) == 4                     # the release matchers of the shoe rows have seeds 0 and 1

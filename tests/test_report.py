@@ -49,7 +49,10 @@ def test_claims_read_paired_differences_and_separated_intervals():
     records = [as_json("table1", "LFM-3D NOCS (shoe)", "shoe", "acc@15", 30.0, 20.0, 40.0),
                as_json("table1", "SG-Finetuned (shoe)", "shoe", "acc@15", 10.0, 5.0, 15.0),
                as_json("table1", "LFM-3D NOCS (shoe)", "shoe", "acc@15 - SG-Finetuned (shoe)", 20.0, 8.0, 31.0),
-               as_json("table1", "2D matcher (pretrained)", "shoe", "acc@15", 12.0, 6.0, 18.0),
+               as_json("table1", "2D matcher (pretrained)", "shoe", "acc@15", 6.0, 2.0, 11.0),
+               as_json("table1", "SG-Finetuned (shoe)", "shoe", "acc@15 - 2D matcher (pretrained)", 4.0, 1.0, 7.0),
+               as_json("table1", "SG-Finetuned (camera)", "camera", "acc@15", 30.0, 20.0, 40.0),
+               as_json("table1", "2D matcher (pretrained)", "camera", "acc@15", 10.0, 5.0, 15.0),
                as_json("fig4", "LFM-3D MDE (camera)", "camera", "recall_gain", -4.0, -6.0, -1.0),
                as_json("fig4", "LFM-3D NOCS (shoe)", "shoe", "recall_gain", 0.3, -0.1, 0.8)]
     ref = "LFM-3D NOCS (shoe, rendered NOCS)"
@@ -65,9 +68,11 @@ def test_claims_read_paired_differences_and_separated_intervals():
     # the paper's +6.2 recall gain lies above [-0.1, 0.8]
     shoe_gain = next(v for c, v in found.items() if c.startswith("Fig. 4: LFM-3D raises the match recall") and "(shoe)" in c)
     assert shoe_gain[1] == results.UNRESOLVED + "; smaller than the paper's (+6.2 lies above the interval)"
-    # finetuned 10 [5, 15] vs pretrained 12 [6, 18]: overlapping intervals are not a result
-    assert found["Table 1: finetuning on object renders beats the pretrained 2D matcher (shoe)"][1].startswith(
-        "not resolved")
+    # finetuned 10 [5, 15] vs pretrained 6 [2, 11]: the intervals overlap, the paired difference decides
+    assert found["Table 1: finetuning on object renders beats the pretrained 2D matcher (shoe)"] == (
+        "Acc@15 10.0 [5.0, 15.0] vs 6.0 [2.0, 11.0]; paired difference 4.0 [1.0, 7.0]", results.SIGNIFICANT)
+    # separated intervals without the paired record are not read as a paired result
+    assert found["Table 1: finetuning on object renders beats the pretrained 2D matcher (camera)"][1] == results.MISSING
     noise = next(v for c, v in found.items() if c.startswith("beyond the paper: LFM-3D's gain needs"))
     assert noise == ("precision by input error 0.0 cm: 40.0; with the NOCS network (5.7 cm): 1.0 [0.5, 2.0]",
                      results.SIGNIFICANT)
@@ -160,3 +165,27 @@ def test_the_nocs_claim_compares_the_interval_with_the_papers_error(value, lo, h
     rec = asdict(Record("nocs", "nocs_net, unseen instances", "synthetic", "nocs_cm", value, lo, hi, "release", 0))
     (claim,) = [c for c in results.claims([rec]) if "NOCS network" in c[0]]
     assert claim[1].startswith(f"{value:.2f} [{lo:.2f}, {hi:.2f}]") and claim[2].startswith(verdict)
+
+
+def test_targets_are_read_off_the_records_at_every_seed():
+    ft, lfm, gt = "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", results.GROUND_TRUTH_ROW
+    ft1, lfm1 = seed_row(ft, 1), seed_row(lfm, 1)
+    records = [as_json("table1", gt, "shoe", "median_matches", 41.0, None, None),
+               as_json("table1", gt, "shoe", "acc@15", 80.0, 70.0, 90.0),
+               as_json("fig4", ft, "shoe", "max_recall", 26.0, 20.0, 30.0),
+               as_json("fig4", ft1, "shoe", "max_recall", 24.0, 18.0, 29.0),
+               as_json("fig4", lfm, "shoe", "recall_gain", 6.0, 1.0, 9.0),
+               as_json("fig4", lfm1, "shoe", "recall_gain", 5.5, 0.5, 8.0),
+               as_json("table1", lfm, "shoe", f"acc@15 - {ft}", 3.0, -1.0, 7.0),
+               as_json("table1", ft, "shoe", "acc@15 - 2D matcher (pretrained)", 9.0, 2.0, 15.0)]
+    found = {w: (p, o, t, m) for w, p, o, t, m in results.targets(records)}
+    assert found["ground-truth matches per shoe pair (median)"] == ("–", "41.0", "≥ 40", "met")
+    assert found["pose from all ground-truth matches, shoe Acc@15 (%)"][3] == "missed"     # 80 < 85
+    # seed 0 meets 25 %, seed 1 does not: missed, both shown
+    paper, ours, target, met = found[f"{ft} Fig. 4 max recall (%)"]
+    assert (paper, met) == ("44.3", "missed") and "training seed 1: 24.0 [18.0, 29.0]" in ours
+    assert found[f"{lfm} − {ft}: max-recall gain (points)"][2:] == ("≥ 5, interval above 0", "met")
+    acc = found[f"{lfm} − {ft}: Acc@15, paired (points)"]
+    assert acc[0] == "+8.6" and acc[3] == "missed"             # 40.2 - 31.6 in the paper; ours contains 0
+    assert found[f"{ft} − 2D matcher (pretrained): Acc@15 on shoe, paired (points)"][::3] == ("+23.0", "met")
+    assert found[f"{ft} Acc@15 (%)"][1:] == ("–", "≥ 15", results.MISSING)

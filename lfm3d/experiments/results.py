@@ -11,7 +11,7 @@ from lfm3d.report import Record, format_value, load_results, metric_order, recor
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 
 from . import paper
-from .rows import (FIG4_SPLITS, LEARNED_PAPER_ROWS, LFM3D_REFERENCES, LFM3D_SPLITS, PAPER_ROWS, PRETRAINED_2D,
+from .rows import (FIG4_SPLITS, FINETUNED_SPLITS, LEARNED_PAPER_ROWS, LFM3D_REFERENCES, LFM3D_SPLITS, PAPER_ROWS, PRETRAINED_2D,
                    REFERENCE_3D, TABLE1_LEARNED, TABLE2_PAPER_ROWS, seed_row)
 from .scales import get_scale
 
@@ -92,8 +92,9 @@ def _over_seeds(parts: list[tuple[str, str, str, str]]) -> tuple[str, str]:
 
 def claims(records: list[dict]) -> list[tuple[str, str, str]]:
     """The paper's claims checked against our records: (claim, our evidence, verdict). LFM-3D
-    against the finetuned 2D matcher uses the paired-bootstrap differences of Table 1 and
-    Fig. 4 (same pairs); other comparisons need non-overlapping intervals. Where the release
+    against the finetuned 2D matcher and the finetuned against the pretrained one use the
+    paired-bootstrap differences of Table 1 and Fig. 4 (same pairs); other comparisons need
+    non-overlapping intervals. Where the release
     matchers have several training seeds, each seed is checked and the verdicts must agree."""
     out = []
     for lfm, ref in LFM3D_REFERENCES.items():
@@ -136,12 +137,13 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
                     *_over_seeds(precision)))
         out.append((f"Fig. 4: the positional encoding helps: LFM-3D above +3D without PE ({split})",
                     *_over_seeds(pe)))
-    for split, ft in (("shoe", "SG-Finetuned (shoe)"), ("camera", "SG-Finetuned (camera)"),
-                      ("unseen", "SG-Finetuned (generic)")):
+    for ft, split in FINETUNED_SPLITS.items():
         parts = []
         for label, (ft_s, pre) in _seeds(records, ft, PRETRAINED_2D):
+            d = _find(records, "table1", ft_s, split, f"acc@15 - {pre}")
             a, b = (_find(records, "table1", n, split, "acc@15") for n in (ft_s, pre))
-            parts.append((label, f"Acc@15 {_cell(a)} vs {_cell(b)}", _separated(a, b), ""))
+            parts.append((label, f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}",
+                          FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"]), ""))
         out.append((f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
                     *_over_seeds(parts)))
     noisy = [r for r in records if r["table"] == "signal_noise" and r["metric"] == "precision"
@@ -174,6 +176,60 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
     return out
 
 
+GROUND_TRUTH_ROW = "ALIKED + all ground-truth matches (upper bound)"
+
+
+def _paper_acc15(row: str, split: str) -> float:
+    return paper.TABLE1[LEARNED_PAPER_ROWS[row]][split]["acc@15"]
+
+
+def targets(records: list[dict]) -> list[tuple[str, str, str, str, str]]:
+    """The paper-regime issue's targets on the rendered 90-120 deg test pairs, read off the
+    records: (what, the paper's, ours, target, met). A learned row is checked at every training
+    seed it has records of and meets its target only at all of them; "–" where not measured."""
+    ft, lfm = "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)"
+    fig4 = paper.FIG4["shoe"]
+    checks = [  # what, paper, (table, row, split, metric), minimum value, interval above 0 needed
+        ("ground-truth matches per shoe pair (median)", "–", ("table1", GROUND_TRUTH_ROW, "shoe", "median_matches"),
+         40.0, False),
+        ("pose from all ground-truth matches, shoe Acc@15 (%)", "–", ("table1", GROUND_TRUTH_ROW, "shoe", "acc@15"),
+         85.0, False),
+        (f"{ft} Fig. 4 max recall (%)", f"{fig4['finetuned_max_recall']:g}", ("fig4", ft, "shoe", "max_recall"),
+         25.0, False),
+        (f"{ft} Acc@15 (%)", f"{_paper_acc15(ft, 'shoe'):g}", ("table1", ft, "shoe", "acc@15"), 15.0, False),
+        (f"{lfm} − {ft}: max-recall gain (points)", f"+{fig4['recall_gain_over_finetuned']:g}",
+         ("fig4", lfm, "shoe", "recall_gain"), 5.0, True),
+        (f"{lfm} − {ft}: precision at the 2D matcher's max recall (points)",
+         f"+{fig4['precision_gain_at_finetuned_max_recall']:g}",
+         ("fig4", lfm, "shoe", "precision_gain@baseline_max_recall"), None, True),
+        (f"{lfm} − {ft}: Acc@15, paired (points)", f"+{_paper_acc15(lfm, 'shoe') - _paper_acc15(ft, 'shoe'):.1f}",
+         ("table1", lfm, "shoe", f"acc@15 - {ft}"), None, True)]
+    checks += [(f"{row} − {PRETRAINED_2D}: Acc@15 on {split}, paired (points)",
+                f"+{_paper_acc15(row, split) - _paper_acc15(PRETRAINED_2D, split):.1f}",
+                ("table1", row, split, f"acc@15 - {PRETRAINED_2D}"), None, True) for row, split in FINETUNED_SPLITS.items()]
+    out = []
+    for what, paper_value, (table, row, split, metric), minimum, above_zero in checks:
+        found = []
+        for label, (row_s, *others) in _seeds(records, row, *([ft] if row == lfm else [])):
+            metric_s = metric if not others else metric.replace(ft, others[0])
+            r = _find(records, table, row_s, split, metric_s)
+            if r is not None:
+                found.append((label, r))
+        if not found:
+            out.append((what, paper_value, "–", _target_text(minimum, above_zero), MISSING))
+            continue
+        met = all((minimum is None or r["value"] >= minimum) and (not above_zero or (r["ci_low"] or 0) > 0)
+                  for _, r in found)
+        ours = "; ".join((f"{label}: " if len(found) > 1 else "") + _cell(r) for label, r in found)
+        out.append((what, paper_value, ours, _target_text(minimum, above_zero), "met" if met else "missed"))
+    return out
+
+
+def _target_text(minimum: float | None, above_zero: bool) -> str:
+    parts = ([f"≥ {minimum:g}"] if minimum is not None else []) + (["interval above 0"] if above_zero else [])
+    return ", ".join(parts)
+
+
 def results_markdown(records: list[dict], header: str) -> str:
     """figures/RESULTS.md: `header` (scale, seed, data, stand-ins), the claims, then every table
     of `records` beside the paper's numbers (italic rows)."""
@@ -190,6 +246,11 @@ def results_markdown(records: list[dict], header: str) -> str:
     parts = [header.rstrip() + "\n", "## Which of the paper's claims hold here\n",
              "| claim | ours (95% interval) | verdict |", "| --- | --- | --- |"]
     parts += [f"| {c} | {e} | {v} |" for c, e, v in claims(records)]
+    parts += ["", "## Targets of the paper-regime issue (rendered 90–120° test pairs)\n",
+              "Where one is missed, the release matchers' cards (`models/`) and "
+              "`figures/training_curves.png` show the validation curves it comes from.\n",
+              "| what | paper | ours (95% interval) | target | |", "| --- | --- | --- | --- | --- |"]
+    parts += [f"| {w} | {p} | {o} | {t} | {m} |" for w, p, o, t, m in targets(records)]
     parts.append("")
     row_maps = {"table1": {**PAPER_ROWS, **LEARNED_PAPER_ROWS}, "table2": TABLE2_PAPER_ROWS, "table3": LEARNED_PAPER_ROWS,
                 "table4": {**{f"SG-Finetuned ({n})": f"SP ({p}) + SG" for n, p in _table4_counts(recs)},
@@ -215,7 +276,8 @@ def results_markdown(records: list[dict], header: str) -> str:
         parts += [f"## {title}\n", records_table(rs, metrics, splits_of(rs), paper_table, row_maps.get(name), digits)]
     diffs = [r for r in recs if " - " in r.metric]
     if diffs:
-        parts += ["## LFM-3D minus the finetuned 2D matcher on the same pairs (paired bootstrap)\n",
+        parts += ["## Paired differences on the same pairs: LFM-3D minus the finetuned 2D matcher, the finetuned "
+                  "minus the pretrained one (paired bootstrap)\n",
                   "| split | method | metric | difference [95% interval] | verdict |", "| --- | --- | --- | --- | --- |"]
         parts += [f"| {r.split} | {r.row} | {r.metric} | {format_value(r.value, r.ci_low, r.ci_high)} | "
                   f"{verdict(r.ci_low, r.ci_high)} |" for r in diffs]

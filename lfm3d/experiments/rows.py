@@ -84,6 +84,10 @@ LFM3D_REFERENCES = {"LFM-3D NOCS (shoe)": "SG-Finetuned (shoe)", REFERENCE_3D: "
 # the test split each LFM-3D row is checked on
 LFM3D_SPLITS = {"LFM-3D NOCS (shoe)": "shoe", REFERENCE_3D: "shoe", "LFM-3D MDE (camera)": "camera",
                 "LFM-3D MDE (generic)": "unseen"}
+# finetuned 2D row -> the test split its gain over the pretrained 2D matcher is checked on
+FINETUNED_SPLITS = {"SG-Finetuned (shoe)": "shoe", "SG-Finetuned (camera)": "camera", "SG-Finetuned (generic)": "unseen"}
+# every paired comparison of Table 1's learned rows: row -> the row it is compared with
+PAIRED_REFERENCES = {**LFM3D_REFERENCES, **{ft: PRETRAINED_2D for ft in FINETUNED_SPLITS}}
 
 
 def keypoint_counts(scale, ratios: tuple[int, ...] = (1, 2, 4)) -> tuple[int, ...]:

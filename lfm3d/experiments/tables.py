@@ -22,7 +22,7 @@ from .datasets import (EVAL_SPLITS, TEMPLE_BANDS, ensure_features, eval_features
 from .estimators import ensure_nocs_net
 from .methods import learned_method
 from .paper import FIG4
-from .rows import (ALIKED_LIGHTGLUE, ANGLE_BAND_ROWS, ANGLE_BANDS, FIG4_SPLITS, LFM3D_REFERENCES, NOISE_SIGMAS,
+from .rows import (ALIKED_LIGHTGLUE, ANGLE_BAND_ROWS, ANGLE_BANDS, FIG4_SPLITS, NOISE_SIGMAS, PAIRED_REFERENCES,
                    PRETRAINED_2D, REFERENCE_3D, TABLE1_LEARNED, TABLE1_METHODS, UNAVAILABLE_ROWS, extra_seeds,
                    keypoint_counts, seed_row)
 from .scales import get_scale
@@ -141,17 +141,20 @@ def seed_methods(scale, names, progress: bool = False) -> list[Method]:
 
 def seed_references(scale, references: dict[str, str]) -> dict[str, str]:
     """`references` (row -> the row it is compared with) and the same pairs at every other
-    training seed both rows have."""
+    training seed both rows have (the pretrained 2D matcher has no seed: every seed of a row is
+    compared with it)."""
     out = dict(references)
     for a, b in references.items():
-        out.update({seed_row(a, s): seed_row(b, s) for s in extra_seeds(scale, a) if s in extra_seeds(scale, b)})
+        out.update({seed_row(a, s): b if b == PRETRAINED_2D else seed_row(b, s) for s in extra_seeds(scale, a)
+                    if b == PRETRAINED_2D or s in extra_seeds(scale, b)})
     return out
 
 
-def lfm3d_differences(records: list[dict], n_boot: int = 1000, seed: int = 0,
-                      references: dict[str, str] = LFM3D_REFERENCES) -> list[dict]:
-    """Paired-bootstrap differences (Acc@5/10/15, AUC@10) of each LFM-3D row minus its finetuned
-    2D reference (`references`), on the same pairs."""
+def paired_row_differences(records: list[dict], n_boot: int = 1000, seed: int = 0,
+                           references: dict[str, str] = PAIRED_REFERENCES) -> list[dict]:
+    """Paired-bootstrap differences (Acc@5/10/15, AUC@10) of each row minus its reference
+    (`references`: each LFM-3D row minus its finetuned 2D one, each finetuned 2D row minus the
+    pretrained 2D matcher), on the same pairs."""
     names = set(r["method"] for r in records)
     out = []
     for lfm, ref in references.items():
@@ -194,10 +197,11 @@ def learned_tables(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000
                for split in EVAL_SPLITS}
     out = {"table1": write_results(records, out_dir, "table1_learned", "Table 1: learned matchers on rendered "
                                    "90–120° test pairs", reference=PRETRAINED_2D, n_boot=n_boot, seed=seed, notes=note)}
-    references = seed_references(S, LFM3D_REFERENCES)
-    out["differences"] = {split: lfm3d_differences(rs, n_boot, seed, references) for split, rs in records.items()}
+    references = seed_references(S, PAIRED_REFERENCES)
+    out["differences"] = {split: paired_row_differences(rs, n_boot, seed, references) for split, rs in records.items()}
     atomic_write_bytes(Path(out_dir) / "table1_lfm3d_vs_2d.md",
-                       ("# LFM-3D minus the finetuned 2D matcher (paired bootstrap over instances)\n\n"
+                       ("# LFM-3D minus the finetuned 2D matcher, the finetuned minus the pretrained 2D matcher "
+                        "(paired bootstrap over instances)\n\n"
                         + differences_markdown(out["differences"])).encode())
 
     # Table 2: NOCS filtering of the finetuned shoe matcher (network NOCS), LFM-3D beside
