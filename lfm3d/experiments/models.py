@@ -32,9 +32,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file, save
 
-from lfm3d.io import CorruptFileError, config_differences, read_json, write_json
+from lfm3d.io import CorruptFileError, atomic_write_bytes, config_differences, read_json, write_json
 
 from .cache import REPO_ROOT
 
@@ -294,14 +294,7 @@ def save_model(name: str, module: torch.nn.Module, card: dict, encoding: str = "
     if missing:
         raise ValueError(f"card of {name!r} lacks {missing}")
     tensors = encode_state(module, encoding, base)
-    path = weights_path(name)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        save_file(tensors, str(tmp))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    path = atomic_write_bytes(weights_path(name), save(tensors))
     card = {k: v for k, v in card.items() if k != "base"}
     if is_delta(encoding):
         card["base"] = {"source": base.source, "sha256": base.sha256}
