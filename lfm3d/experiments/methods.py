@@ -132,9 +132,9 @@ class StoredForward(torch.nn.Module):
     thus finds no file, never a stale one; the tables that evaluate one matcher on the same pairs
     (Table 1, Fig. 4, Tables 2 and 4, the signal-noise curve) run it once. Weights changed in
     place after wrapping are noticed (torch's version counters) and re-keyed; a model in
-    training mode is run, nothing stored. Returns what `train.pair_matcher` reads: matches0 (1, N0) int64 and
-    matching_scores0 (1, N0) float32. A file that cannot be read or does not fit the pair is
-    recomputed and rewritten."""
+    training mode is run, nothing stored. Returns what `train.pair_matcher` reads: matches0
+    (1, N0) int64 and matching_scores0 (1, N0) float32. A file that cannot be read or does not
+    fit the pair is recomputed and rewritten."""
 
     def __init__(self, model: Matcher, folder: Path):
         super().__init__()

@@ -11,8 +11,8 @@ from lfm3d.report import Record, format_value, load_results, metric_order, recor
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 
 from . import paper
-from .rows import (FIG4_SPLITS, FINETUNED_SPLITS, LEARNED_PAPER_ROWS, LFM3D_REFERENCES, LFM3D_SPLITS, PAPER_ROWS, PRETRAINED_2D,
-                   REFERENCE_3D, TABLE1_LEARNED, TABLE2_PAPER_ROWS, seed_row)
+from .rows import (FIG4_SPLITS, FINETUNED_SPLITS, LEARNED_PAPER_ROWS, LFM3D_REFERENCES, LFM3D_SPLITS, PAPER_ROWS,
+                   PRETRAINED_2D, REFERENCE_3D, TABLE1_LEARNED, TABLE2_PAPER_ROWS, seed_row)
 from .scales import get_scale
 
 SPLIT_ORDER = ("shoe", "camera", "unseen")
@@ -90,21 +90,25 @@ def _over_seeds(parts: list[tuple[str, str, str, str]]) -> tuple[str, str]:
     return evidence, "not resolved here (the training seeds disagree: " + " / ".join(v for _, _, v, _ in parts) + ")"
 
 
+def _paired_acc15(records: list[dict], label: str, split: str, row: str, ref: str) -> tuple[str, str, str, str]:
+    """One seed's (label, evidence, verdict, note) for `row` beating `ref` in Acc@15 on `split`:
+    the paired-bootstrap difference of Table 1 decides."""
+    d = _find(records, "table1", row, split, f"acc@15 - {ref}")
+    a, b = (_find(records, "table1", n, split, "acc@15") for n in (row, ref))
+    return (label, f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}",
+            FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"]), "")
+
+
 def claims(records: list[dict]) -> list[tuple[str, str, str]]:
     """The paper's claims checked against our records: (claim, our evidence, verdict). LFM-3D
     against the finetuned 2D matcher and the finetuned against the pretrained one use the
     paired-bootstrap differences of Table 1 and Fig. 4 (same pairs); other comparisons need
-    non-overlapping intervals. Where the release
-    matchers have several training seeds, each seed is checked and the verdicts must agree."""
+    non-overlapping intervals. Where the release matchers have several training seeds, each seed
+    is checked and the verdicts must agree."""
     out = []
     for lfm, ref in LFM3D_REFERENCES.items():
         split = LFM3D_SPLITS[lfm]
-        parts = []
-        for label, (lfm_s, ref_s) in _seeds(records, lfm, ref):
-            d = _find(records, "table1", lfm_s, split, f"acc@15 - {ref_s}")
-            a, b = (_find(records, "table1", n, split, "acc@15") for n in (lfm_s, ref_s))
-            parts.append((label, f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}",
-                          FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"]), ""))
+        parts = [_paired_acc15(records, label, split, *pair) for label, pair in _seeds(records, lfm, ref)]
         what = ("beyond the paper: LFM-3D with the rendered (exact) NOCS beats" if lfm == REFERENCE_3D
                 else f"Table 1: {lfm} beats") + f" {ref} on {split} 90–120° pairs (Acc@15)"
         out.append((what, *_over_seeds(parts)))
@@ -138,12 +142,7 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
         out.append((f"Fig. 4: the positional encoding helps: LFM-3D above +3D without PE ({split})",
                     *_over_seeds(pe)))
     for ft, split in FINETUNED_SPLITS.items():
-        parts = []
-        for label, (ft_s, pre) in _seeds(records, ft, PRETRAINED_2D):
-            d = _find(records, "table1", ft_s, split, f"acc@15 - {pre}")
-            a, b = (_find(records, "table1", n, split, "acc@15") for n in (ft_s, pre))
-            parts.append((label, f"Acc@15 {_cell(a)} vs {_cell(b)}; paired difference {_cell(d)}",
-                          FLOOR if _both_zero(a, b) else verdict(d and d["ci_low"], d and d["ci_high"]), ""))
+        parts = [_paired_acc15(records, label, split, *pair) for label, pair in _seeds(records, ft, PRETRAINED_2D)]
         out.append((f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
                     *_over_seeds(parts)))
     noisy = [r for r in records if r["table"] == "signal_noise" and r["metric"] == "precision"
