@@ -19,9 +19,9 @@ MODELS = {"pretrained": (ALIKED_LIGHTGLUE.name, "ALIKED + the pretrained LightGl
           "finetuned": ("SG-Finetuned (generic)", "the 2D matcher finetuned on every seen category"),
           "lfm3d-depth": ("LFM-3D MDE (generic)", "LFM-3D with the inverse-depth network (every seen category)"),
           "lfm3d-nocs": ("LFM-3D NOCS (shoe)", "LFM-3D with the shoe NOCS network (shoes only)")}
-# the default: the best measured on the real temple pairs at 60-120 deg (43 pairs, figures/
-# table1_temple_learned.md, release run of b0402d9): Acc@15 11.6 % (5 pairs) against 4.7 % for
-# the finetuned 2D matcher and the pretrained LightGlue; not resolved (README)
+# the default: on the real temple pairs at 60-120 deg (43 pairs, figures/table1_temple_learned.md)
+# it led at 3 layers (11.6 % Acc@15 against 4.7, b0402d9) and ties with the finetuned and pretrained
+# ones at 9 layers (4.7 % each, 09deb1b); kept for its validation precision (cards); not resolved (README)
 DEFAULT_MODEL = "lfm3d-depth"
 
 

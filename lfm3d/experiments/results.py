@@ -326,6 +326,12 @@ def results_header(scale, seed: int) -> str:
         release_matchers += f" The other variants ({', '.join(unreleased)}) train{small_recipe}."
     small_recipe = small_recipe if unreleased else ""
     train_size = d.train_image_size or d.image_size
+    # Where every matcher is released, the scale's own training split is only drawn (01_data).
+    train_split = (f"{d.train_instances} training instances each, {d.train_pairs} training pairs at "
+                   f"{d.train_angle[0]:g}–{d.train_angle[1]:g}°" + ("" if unreleased else
+                   ": the scale's own training split, drawn in 01_data and used by no loaded model; the release "
+                   "matchers' pair sets are under Stand-ins"))
+    layers = f"all {m.layers} of its layers" if m.layers == 9 else f"its first {m.layers} layers"
     reference = (f"; it is not a release matcher (trained here{small_recipe}): its gains over "
                  "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.names and \
         REFERENCE_3D not in r.names else ""
@@ -340,15 +346,14 @@ evaluates on Objectron and GSO renders; our numbers are on different data, so co
 *orderings and gaps*, not the absolute values.
 
 **Data.** Procedural textured objects rendered with pyrender (EGL, longer side {d.image_size} px
-for the test pairs, {train_size} px for the training pairs): seen categories {", ".join(SEEN_CATEGORIES)} ({d.train_instances} training instances
-each, {d.train_pairs} training pairs at {d.train_angle[0]:g}–{d.train_angle[1]:g}°), unseen
+for the test pairs, {train_size} px for the training pairs): seen categories {", ".join(SEEN_CATEGORIES)} ({train_split}), unseen
 categories {", ".join(UNSEEN_CATEGORIES)}; test pairs are {d.test_pairs} per category of
 {d.test_instances} held-out instances at {d.test_angle[0]:g}–{d.test_angle[1]:g}° between the
 optical axes. Real photographs: the Middlebury temple ring (`data/templeSparseRing`).
 
 **Stand-ins.** SuperPoint → pretrained ALIKED-n16 ({f.max_keypoints} keypoints per view at
 test, {t.max_keypoints} in training); SG-MegaDepth → the pretrained ALIKED LightGlue
-("2D matcher (pretrained)"); SuperGlue finetuning → its first {m.layers} layers
+("2D matcher (pretrained)"); SuperGlue finetuning → {layers}
 finetuned{small_recipe}.{release_matchers} The paper's NOCS U-Net and DPT → small
 U-Nets trained on single crops rendered for them (`lfm3d.signaldata`: {S.signals.instances}
 instances of their own id range, {S.signals.train_crops} crops, {S.signals.steps} steps; no pair-set
