@@ -21,6 +21,13 @@ from lfm3d.experiments.release import MATCHERS  # noqa: E402
 from lfm3d.experiments.scales import get_scale  # noqa: E402
 
 
+def regime_scale(S, regime: str):
+    """`S` with its validation (and training) renders at regime "PX/KP": image size / keypoints per view."""
+    size, keypoints = (int(x) for x in regime.split("/"))
+    return dataclasses.replace(S, data=dataclasses.replace(S.data, train_image_size=size),
+                               train=dataclasses.replace(S.train, max_keypoints=keypoints))
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--only", nargs="+", choices=sorted(MATCHERS),
@@ -32,11 +39,7 @@ def main():
     S = get_scale("release")
     regimes = args.regimes or [f"{S.data.train_image_size}/{S.train.max_keypoints}",
                                f"{S.data.image_size}/{S.features.max_keypoints}"]
-    scales = []
-    for regime in regimes:
-        size, keypoints = (int(x) for x in regime.split("/"))
-        scales.append(dataclasses.replace(S, data=dataclasses.replace(S.data, train_image_size=size),
-                                          train=dataclasses.replace(S.train, max_keypoints=keypoints)))
+    scales = [regime_scale(S, regime) for regime in regimes]
     for name in args.only:
         variant, seed = MATCHERS[name]
         model = methods.load_variant(S, variant.name, seed)
