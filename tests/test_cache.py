@@ -174,3 +174,34 @@ def test_stored_forward_is_keyed_by_weights_and_inputs(tmp_path, monkeypatch):
     rewritten = io.load_npz(files[0])
     assert np.array_equal(rewritten["matches0"], truth["matches0"].numpy())
     assert np.array_equal(rewritten["matching_scores0"], truth["matching_scores0"].numpy())
+
+
+def test_the_scales_match_threshold_sets_which_matches_a_model_returns():
+    """`methods.at_match_threshold`: a scale's evaluation threshold replaces the model's; its
+    matches are the assignment's mutual matches above that probability (truth: mutual_matches
+    on the model's own log-assignment), a superset of those at a higher threshold."""
+    import dataclasses
+    import torch
+    from lfm3d.experiments.methods import at_match_threshold
+    from lfm3d.experiments.scales import get_scale
+    from lfm3d.featurepairs import collate_pairs, synthetic_pairs
+    from lfm3d.matcher import Matcher, MatcherConfig, mutual_matches
+
+    torch.manual_seed(0)
+    config = MatcherConfig(descriptor_dim=32, dim=32, layers=2, heads=2, keypoint_encoder=(16, 32),
+                           sinkhorn_iterations=20, match_threshold=0.5)
+    model = Matcher(config).eval()
+    batch = collate_pairs(synthetic_pairs(1, 48, 32, seed=1), torch.device("cpu"))
+    with torch.no_grad():
+        strict = model(batch)
+    unchanged = at_match_threshold(get_scale("smoke"), model)         # smoke has no threshold of its own
+    assert unchanged.config.match_threshold == 0.5
+    loose = at_match_threshold(dataclasses.replace(get_scale("smoke"), match_threshold=1e-4), model)
+    with torch.no_grad():
+        out = loose(batch)
+    valid0, valid1 = (torch.ones(batch[f"keypoints{i}"].shape[:2], dtype=torch.bool) for i in "01")
+    truth = mutual_matches(out["log_assignment"], 1e-4, valid0, valid1)[0]
+    assert torch.equal(out["matches0"], truth)
+    kept = strict["matches0"] >= 0
+    assert torch.equal(out["matches0"][kept], strict["matches0"][kept])
+    assert (out["matches0"] >= 0).sum() > kept.sum()

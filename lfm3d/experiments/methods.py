@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -118,9 +118,18 @@ def learned_method(scale: str | Scale, name: str, source=None, label: str | None
         variant = variant_by_name(name)
         model = load_variant(S, name, seed, progress)
         src = variant_source(S, variant, source)
-    stored = StoredForward(model, run_dir(S.name, "predictions"))
+    stored = StoredForward(at_match_threshold(S, model), run_dir(S.name, "predictions"))
     return Method(label or name, S.features.extractor, memoized_matcher(train.pair_matcher(stored, src)),
                   nocs_filter, nocs_maps)
+
+
+def at_match_threshold(scale: str | Scale, model: Matcher) -> Matcher:
+    """`model` taking its matches at the scale's evaluation `match_threshold` (the probability a
+    mutual match of the assignment must exceed), in place; unchanged where the scale has none."""
+    S = get_scale(scale)
+    if S.match_threshold is not None:
+        model.config = replace(model.config, match_threshold=S.match_threshold)
+    return model
 
 
 class StoredForward(torch.nn.Module):

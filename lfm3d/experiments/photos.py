@@ -10,7 +10,7 @@ from lfm3d import baselines, train
 from lfm3d.signals import memoized_source
 
 from .matchers import variant_by_name
-from .methods import load_variant, trained_without_models, variant_source
+from .methods import at_match_threshold, load_variant, trained_without_models, variant_source
 from .rows import ALIKED_LIGHTGLUE
 from .scales import get_scale
 
@@ -39,7 +39,7 @@ def photo_matcher(name: str, scale="release", progress: bool = True):
     if trained_without_models(S, row):
         print(f"lfm3d: training the `{S.name}` model {row!r} on first use (cached under runs/{S.name}/; "
               "minutes to an hour on a CPU)", file=sys.stderr)
-    model = load_variant(S, row, progress=progress)
+    model = at_match_threshold(S, load_variant(S, row, progress=progress))   # as the tables measured it
     source = memoized_source(variant_source(S, variant))
     return train.pair_matcher(model, source), source
 

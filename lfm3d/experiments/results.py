@@ -331,6 +331,9 @@ def results_header(scale, seed: int) -> str:
                    f"{d.train_angle[0]:g}–{d.train_angle[1]:g}°" + ("" if unreleased else
                    ": the scale's own training split, drawn in 01_data and used by no loaded model; the release "
                    "matchers' pair sets are under Stand-ins"))
+    threshold = (f" The learned matchers take their mutual matches above probability {S.match_threshold:g} "
+                 "(LightGlue's default 0.1 left most 90–120° pairs without a match on held-out training-range "
+                 "pairs: benchmarks/sweep_match_threshold.py).") if S.match_threshold is not None else ""
     layers = f"all {m.layers} of its layers" if m.layers == 9 else f"its first {m.layers} layers"
     reference = (f"; it is not a release matcher (trained here{small_recipe}): its gains over "
                  "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.names and \
@@ -364,6 +367,6 @@ are absent.
 **Recipe deviations at `{S.name}`** (each chosen on held-out *training* pairs, never the test
 pairs): the 3D term is bounded (gate × LayerNorm, gate starting at 0:
 `signal_gate={m.signal_gate}`), gradients are clipped at {t.grad_clip:g}, stage-2 lr {t.lr:g} with
-the 3D branch at ×{t.signal_lr_factor:g}. "LFM-3D NOCS (shoe, rendered NOCS)" is beyond the paper:
+the 3D branch at ×{t.signal_lr_factor:g}.{threshold} "LFM-3D NOCS (shoe, rendered NOCS)" is beyond the paper:
 trained and tested with the exact rendered NOCS, the upper bound of what the 3D input adds{reference}.
 """

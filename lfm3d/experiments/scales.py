@@ -175,6 +175,7 @@ class Scale:
     train: TrainScale = field(default_factory=TrainScale)
     signals: SignalScale = field(default_factory=SignalScale)
     matcher_release: MatcherReleaseScale = field(default_factory=MatcherReleaseScale)
+    match_threshold: float | None = None   # the learned matchers' threshold in the tables (None: each model's own)
 
 
 SCALES: dict[str, Scale] = {
@@ -201,9 +202,13 @@ SCALES: dict[str, Scale] = {
     # The matchers keep all 9 of the pretrained LightGlue's layers: on the held-out training-range
     # pairs (benchmarks/sweep_matcher_layers.py, same recipe) 9 layers reached by step 300 the
     # recall 3 layers end with at step 750, at higher precision.
+    # The tables take matches at probability 0.005, not the training's 0.1: on the held-out
+    # training-range pairs in the test regime (benchmarks/sweep_match_threshold.py, the six shoe
+    # release matchers) it gave the highest mean Acc@15 (19.8 %, 11.2 at 0.1): at 0.1 the
+    # finetuned matchers return no match on most 90-120 deg pairs.
     "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16),
                      features=FeatureScale(max_keypoints=1024), matcher=MatcherScale(layers=9), signals=RELEASE_SIGNALS,
-                     matcher_release=RELEASE_MATCHERS),
+                     matcher_release=RELEASE_MATCHERS, match_threshold=0.005),
     "paper": Scale(
         name="paper",
         data=DataScale(image_size=640, train_instances=300, test_instances=27,
