@@ -176,13 +176,14 @@ def test_stored_forward_is_keyed_by_weights_and_inputs(tmp_path, monkeypatch):
     assert np.array_equal(rewritten["matching_scores0"], truth["matching_scores0"].numpy())
 
 
-def test_the_scales_match_threshold_sets_which_matches_a_model_returns():
+def test_the_scales_match_threshold_sets_which_matches_a_model_returns(tmp_path):
     """`methods.at_match_threshold`: a scale's evaluation threshold replaces the model's; its
     matches are the assignment's mutual matches above that probability (truth: mutual_matches
-    on the model's own log-assignment), a superset of those at a higher threshold."""
+    on the model's own log-assignment), a superset of those at a higher threshold; a stored forward
+    of the old threshold is not reused."""
     import dataclasses
     import torch
-    from lfm3d.experiments.methods import at_match_threshold
+    from lfm3d.experiments.methods import StoredForward, at_match_threshold
     from lfm3d.experiments.scales import get_scale
     from lfm3d.featurepairs import collate_pairs, synthetic_pairs
     from lfm3d.matcher import Matcher, MatcherConfig, mutual_matches
@@ -196,7 +197,11 @@ def test_the_scales_match_threshold_sets_which_matches_a_model_returns():
         strict = model(batch)
     unchanged = at_match_threshold(get_scale("smoke"), model)         # smoke has no threshold of its own
     assert unchanged.config.match_threshold == 0.5
+    stored = StoredForward(model, tmp_path)
+    strict_folder = stored.folder
     loose = at_match_threshold(dataclasses.replace(get_scale("smoke"), match_threshold=1e-4), model)
+    stored._rekey()                                                   # a stored strict forward is not reused
+    assert stored.folder != strict_folder and stored.config.match_threshold == 1e-4
     with torch.no_grad():
         out = loose(batch)
     valid0, valid1 = (torch.ones(batch[f"keypoints{i}"].shape[:2], dtype=torch.bool) for i in "01")

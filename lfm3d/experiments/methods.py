@@ -147,16 +147,21 @@ class StoredForward(torch.nn.Module):
 
     def __init__(self, model: Matcher, folder: Path):
         super().__init__()
-        self.model, self.config, self.root = model, model.config, Path(folder)
+        self.model, self.root = model, Path(folder)
         self._versions, self.folder = None, None
         self._rekey()
 
+    @property
+    def config(self):
+        return self.model.config
+
     def _rekey(self) -> None:
         state = sorted(self.model.state_dict().items())
-        versions = tuple(tensor._version for _, tensor in state)
+        config = json.dumps(asdict(self.model.config), sort_keys=True, default=str)
+        versions = (config, *(tensor._version for _, tensor in state))
         if versions == self._versions:
             return
-        h = hashlib.sha256(json.dumps(asdict(self.model.config), sort_keys=True, default=str).encode())
+        h = hashlib.sha256(config.encode())
         h.update(f"{io.source_fingerprint('matcher', 'experiments.methods')} torch {torch.__version__} "
                  f"kornia {metadata.version('kornia')}".encode())
         for name, tensor in state:

@@ -331,9 +331,10 @@ def results_header(scale, seed: int) -> str:
                    f"{d.train_angle[0]:g}–{d.train_angle[1]:g}°" + ("" if unreleased else
                    ": the scale's own training split, drawn in 01_data and used by no loaded model; the release "
                    "matchers' pair sets are under Stand-ins"))
-    threshold = (f" The learned matchers take their mutual matches above probability {S.match_threshold:g} "
-                 "(LightGlue's default 0.1 left most 90–120° pairs without a match on held-out training-range "
-                 "pairs: benchmarks/sweep_match_threshold.py).") if S.match_threshold is not None else ""
+    threshold = (f" The trained matchers and \"{PRETRAINED_2D}\" take their mutual matches above probability "
+                 f"{S.match_threshold:g}, the wheel's ALIKED + LightGlue baseline LightGlue's default 0.1 (at 0.1 the "
+                 "finetuned 2D shoe matcher returned no match on most held-out training-range 90–120° pairs: "
+                 "benchmarks/sweep_match_threshold.py, which chose the value).") if S.match_threshold is not None else ""
     layers = f"all {m.layers} of its layers" if m.layers == 9 else f"its first {m.layers} layers"
     reference = (f"; it is not a release matcher (trained here{small_recipe}): its gains over "
                  "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.names and \
