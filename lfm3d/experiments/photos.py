@@ -20,8 +20,9 @@ MODELS = {"pretrained": (ALIKED_LIGHTGLUE.name, "ALIKED + the pretrained LightGl
           "lfm3d-depth": ("LFM-3D MDE (generic)", "LFM-3D with the inverse-depth network (every seen category)"),
           "lfm3d-nocs": ("LFM-3D NOCS (shoe)", "LFM-3D with the shoe NOCS network (shoes only)")}
 # the default: on the real temple pairs at 60-120 deg (43 pairs, figures/table1_temple_learned.md)
-# it led at 3 layers (11.6 % Acc@15 against 4.7, b0402d9) and ties with the finetuned and pretrained
-# ones at 9 layers (4.7 % each, 09deb1b); kept for its validation precision (cards); not resolved (README)
+# it led at 3 layers (11.6 % Acc@15 against 4.7, b0402d9); at 9 layers it is 1 pair behind the
+# finetuned and pretrained ones (2.3 against 4.7 %, d1751f1); kept for its validation precision
+# (cards); not resolved (README)
 DEFAULT_MODEL = "lfm3d-depth"
 
 
