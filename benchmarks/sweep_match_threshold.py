@@ -1,14 +1,18 @@
-"""Pose accuracy of the release shoe matchers against their match threshold (paper-regime issue):
-on the test pairs most 90-120 deg shoe pairs get no match at the default 0.1. Measured on the
-held-out training-range instances (900-915, 64 pairs at 90-120 deg, never a test pair) rendered
-in the test regime (512 px, 1024 keypoints per view): each matcher runs once a pair, then every
-threshold extracts its mutual matches from the same assignment; the pose is the evaluation's
-(`evaluation.evaluate_pair` on the stored matches, a failure counts 180 deg). The release scale's
-`match_threshold` is the threshold of the highest mean Acc@15 over these six shoe matchers (the
-camera and generic matchers were not swept; the value applies to every learned matcher). One JSON
-line per model and threshold on stdout.
+"""Pose accuracy of the release matchers against their match threshold (paper-regime issue):
+on the test pairs most 90-120 deg shoe pairs get no match at LightGlue's default 0.1. Measured on
+held-out training-range instances (900-915, 64 pairs a category at 90-120 deg, never a test
+pair) rendered in the test regime (512 px, 1024 keypoints per view), per family of matchers:
+shoe (the six shoe matchers, on shoe pairs), camera (the three camera matchers, on camera
+pairs) and generic (the two generic matchers, on the pairs of every seen category); each
+family also runs the pretrained 2D matcher on its pairs, since the threshold applies to it too.
+Each matcher runs once a pair, then every threshold extracts its mutual matches from the same
+assignment; the pose is the evaluation's (`evaluation.evaluate_pair` on the stored matches, a
+failure counts 180 deg). One JSON line per model and threshold on stdout, then one per
+threshold with each family's mean Acc@15 and their mean: the rule that chose the release
+scale's `match_threshold` is the highest mean of the family means (each family counts once).
+The rendered-NOCS shoe matcher is left out (its signal is not an estimate).
 
-    OMP_NUM_THREADS=2 python benchmarks/sweep_match_threshold.py [--thresholds 0.002 0.005 0.01 0.02 0.05 0.1 0.2]
+    OMP_NUM_THREADS=2 python benchmarks/sweep_match_threshold.py [--families shoe camera generic]
 """
 import argparse
 import json
@@ -26,42 +30,72 @@ from lfm3d.featurepairs import collate_pairs  # noqa: E402
 from lfm3d.matcher import mutual_matches  # noqa: E402
 from lfm3d.experiments import datasets, matchers, methods  # noqa: E402
 from lfm3d.experiments.release import MATCHERS  # noqa: E402
+from lfm3d.experiments.rows import PRETRAINED_2D  # noqa: E402
 from lfm3d.experiments.scales import get_scale  # noqa: E402
 from matcher_regime_shift import regime_scale  # noqa: E402
 
+FAMILIES = ("shoe", "camera", "generic")
+THRESHOLDS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
+
+
+def family_of(variant) -> str:
+    return variant.category or "generic"
+
+
+def sweep(name: str, model, pairs: list[dict], dataset: list[dict], thresholds) -> list[dict]:
+    """One row a threshold: Acc@15 / Acc@30 (%), pairs without a match, pooled precision and
+    recall (%) of `model` on the feature pairs `pairs` (pair k of the rendered `dataset`)."""
+    features_of = datasets.stored_features(pairs)           # checks that pair k is render k
+    with torch.no_grad():
+        outputs = [(model(batch)["log_assignment"], batch) for batch in (collate_pairs([q]) for q in pairs)]
+    method = Method(name, "aliked", "stored")
+    rows = []
+    for threshold in thresholds:
+        records = []
+        for i, (log_assignment, batch) in enumerate(outputs):
+            m0, _, s0, _ = mutual_matches(log_assignment, threshold, batch["keypoint_mask0"], batch["keypoint_mask1"])
+            f0, f1, labels = features_of(i, dataset[i], method.extractor)
+            records.append(evaluate_pair(dataset[i], method, (f0, f1), labels, matches=(m0[0].numpy(), s0[0].numpy())))
+        errors = np.array([r["rot_err"] for r in records])
+        counts = {k: sum(r[k] for r in records) for k in ("predicted", "correct", "gt")}
+        precision, recall = metrics.pooled_precision_recall(counts)
+        rows.append({"model": name, "threshold": threshold, "pairs": len(records),
+                     "acc@15": round(metrics.accuracy_at(errors, 15), 1),
+                     "acc@30": round(metrics.accuracy_at(errors, 30), 1),
+                     "pairs_without_match": sum(r["n_matches"] == 0 for r in records),
+                     "precision": round(100 * precision, 1), "recall": round(100 * recall, 1)})
+    return rows
+
 
 def main():
-    shoe = [n for n, (v, _) in MATCHERS.items() if v.categories == ("shoe",) and "rendered" not in v.name]
     p = argparse.ArgumentParser()
-    p.add_argument("--only", nargs="+", choices=shoe, default=shoe)
-    p.add_argument("--thresholds", nargs="+", type=float, default=[0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2])
+    p.add_argument("--families", nargs="+", choices=FAMILIES, default=list(FAMILIES))
+    p.add_argument("--thresholds", nargs="+", type=float, default=list(THRESHOLDS))
     p.add_argument("--regime", default=None, metavar="PX/KP", help="default: the test regime")
     args = p.parse_args()
     S = get_scale("release")
     scale = regime_scale(S, args.regime or f"{S.data.image_size}/{S.features.max_keypoints}")
-    dataset = datasets.ensure_pairs(scale, "val", ["shoe"], progress=False)
-    for name in args.only:
-        variant, seed = MATCHERS[name]
-        model = methods.load_variant(S, variant.name, seed).eval()
-        pairs = matchers.variant_pairs(scale, variant, False, "val")
-        features_of = datasets.stored_features(pairs)           # checks that pair k is render k
-        with torch.no_grad():
-            outputs = [(model(batch)["log_assignment"], batch) for batch in (collate_pairs([q]) for q in pairs)]
-        method = Method(name, S.features.extractor, "stored")
-        for threshold in args.thresholds:
-            records = []
-            for i, (log_assignment, batch) in enumerate(outputs):
-                m0, _, s0, _ = mutual_matches(log_assignment, threshold, batch["keypoint_mask0"], batch["keypoint_mask1"])
-                f0, f1, labels = features_of(i, dataset[i], method.extractor)
-                records.append(evaluate_pair(dataset[i], method, (f0, f1), labels, matches=(m0[0].numpy(), s0[0].numpy())))
-            errors = np.array([r["rot_err"] for r in records])
-            counts = {k: sum(r[k] for r in records) for k in ("predicted", "correct", "gt")}
-            precision, recall = metrics.pooled_precision_recall(counts)
-            print(json.dumps({"model": name, "threshold": threshold, "pairs": len(records),
-                              "acc@15": round(metrics.accuracy_at(errors, 15), 1),
-                              "acc@30": round(metrics.accuracy_at(errors, 30), 1),
-                              "pairs_without_match": sum(r["n_matches"] == 0 for r in records),
-                              "precision": round(100 * precision, 1), "recall": round(100 * recall, 1)}), flush=True)
+    pretrained = matchers.stage1_or_pretrained(S, progress=False)
+    acc = {}                                                 # (family, threshold) -> Acc@15 of each model
+    for family in args.families:
+        members = [(n, v, s) for n, (v, s) in MATCHERS.items() if family_of(v) == family and "rendered" not in v.name]
+        categories = list(members[0][1].categories)
+        dataset = []
+        for c in categories:
+            rendered = datasets.ensure_pairs(scale, "val", [c], progress=False)
+            dataset += [rendered[i] for i in range(len(rendered))]
+        two_d = next(v for _, v, _ in members if v.signal is None)
+        runs = [(f"{PRETRAINED_2D} on {family} pairs", pretrained, matchers.variant_pairs(scale, two_d, False, "val"))]
+        runs += [(n, methods.load_variant(S, v.name, s).eval(), matchers.variant_pairs(scale, v, False, "val"))
+                 for n, v, s in members]
+        for name, model, pairs in runs:
+            for row in sweep(name, model, pairs, dataset, args.thresholds):
+                acc.setdefault((family, row["threshold"]), []).append(row["acc@15"])
+                print(json.dumps({"family": family, **row}), flush=True)
+    for threshold in args.thresholds:
+        means = {f: round(float(np.mean(acc[f, threshold])), 1) for f in args.families}
+        print(json.dumps({"threshold": threshold, "family_mean_acc@15": means,
+                          "mean_of_families": round(float(np.mean(list(means.values()))), 1)}), flush=True)
 
 
 if __name__ == "__main__":

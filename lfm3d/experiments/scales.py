@@ -203,10 +203,11 @@ SCALES: dict[str, Scale] = {
     # pairs (benchmarks/sweep_matcher_layers.py, same recipe) 9 layers reached by step 300 the
     # recall 3 layers end with at step 750, at higher precision.
     # The tables take matches at probability 0.005, not the training's 0.1: on the held-out
-    # training-range pairs in the test regime (benchmarks/sweep_match_threshold.py, the six shoe
-    # release matchers; the camera and generic ones were not swept) it gave the highest mean
-    # Acc@15 (19.8 %, 11.2 at 0.1): at 0.1 the finetuned 2D matcher returned no match on 38 of
-    # the 64 pairs. It applies to every trained matcher and the pretrained 2D one.
+    # training-range pairs in the test regime (benchmarks/sweep_match_threshold.py: the shoe,
+    # camera and generic release matchers and the pretrained 2D one, each family on its classes'
+    # pairs) it gave the highest mean of the families' mean Acc@15 (12.4 %; 12.3 at 0.01, 9.7 at
+    # 0.1): at 0.1 the finetuned 2D shoe matcher returned no match on 38 of the 64 shoe pairs.
+    # It applies to every trained matcher and the pretrained 2D one.
     "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16),
                      features=FeatureScale(max_keypoints=1024), matcher=MatcherScale(layers=9), signals=RELEASE_SIGNALS,
                      matcher_release=RELEASE_MATCHERS, match_threshold=0.005),
