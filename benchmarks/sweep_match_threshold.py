@@ -8,9 +8,11 @@ family also runs the pretrained 2D matcher on its pairs, since the threshold app
 Each matcher runs once a pair, then every threshold extracts its mutual matches from the same
 assignment; the pose is the evaluation's (`evaluation.evaluate_pair` on the stored matches, a
 failure counts 180 deg). One JSON line per model and threshold on stdout, then one per
-threshold with each family's mean Acc@15 and their mean: the rule that chose the release
-scale's `match_threshold` is the highest mean of the family means (each family counts once).
-The rendered-NOCS shoe matcher is left out (its signal is not an estimate).
+threshold with each family's mean Acc@15 and their mean. The release scale's `match_threshold`
+was chosen by the shoe family alone (f054b7d: the highest mean Acc@15 of its six trained
+matchers); the rule over every family, the highest mean of the family means (each family
+counts once), confirmed it. The rendered-NOCS shoe matcher is left out (its signal is not an
+estimate).
 
     OMP_NUM_THREADS=2 python benchmarks/sweep_match_threshold.py [--families shoe camera generic]
 """
@@ -42,13 +44,24 @@ def family_of(variant) -> str:
     return variant.category or "generic"
 
 
-def sweep(name: str, model, pairs: list[dict], dataset: list[dict], thresholds) -> list[dict]:
-    """One row a threshold: Acc@15 / Acc@30 (%), pairs without a match, pooled precision and
-    recall (%) of `model` on the feature pairs `pairs` (pair k of the rendered `dataset`)."""
+def val_renders(scale, variant) -> list[dict]:
+    """The rendered validation pairs of `variant`'s classes, in the order of
+    `matchers.variant_pairs(scale, variant, split="val")` (class by class)."""
+    out = []
+    for category in variant.categories:
+        rendered = datasets.ensure_pairs(scale, "val", [category], progress=False)
+        out += [rendered[i] for i in range(len(rendered))]
+    return out
+
+
+def sweep(name: str, model, pairs: list[dict], dataset: list[dict], thresholds, extractor: str = "aliked") -> list[dict]:
+    """One row a threshold: Acc@15 / Acc@30 (%, unrounded), pairs without a match, pooled
+    precision and recall (%) of `model` (on the CPU) on the feature pairs `pairs` (pair k of the
+    rendered `dataset`)."""
     features_of = datasets.stored_features(pairs)           # checks that pair k is render k
     with torch.no_grad():
         outputs = [(model(batch)["log_assignment"], batch) for batch in (collate_pairs([q]) for q in pairs)]
-    method = Method(name, "aliked", "stored")
+    method = Method(name, extractor, "stored")
     rows = []
     for threshold in thresholds:
         records = []
@@ -60,11 +73,15 @@ def sweep(name: str, model, pairs: list[dict], dataset: list[dict], thresholds) 
         counts = {k: sum(r[k] for r in records) for k in ("predicted", "correct", "gt")}
         precision, recall = metrics.pooled_precision_recall(counts)
         rows.append({"model": name, "threshold": threshold, "pairs": len(records),
-                     "acc@15": round(metrics.accuracy_at(errors, 15), 1),
-                     "acc@30": round(metrics.accuracy_at(errors, 30), 1),
+                     "acc@15": metrics.accuracy_at(errors, 15), "acc@30": metrics.accuracy_at(errors, 30),
                      "pairs_without_match": sum(r["n_matches"] == 0 for r in records),
                      "precision": round(100 * precision, 1), "recall": round(100 * recall, 1)})
     return rows
+
+
+def rounded(row: dict) -> dict:
+    """`row` with its Acc@ values (and other floats) to 2 decimals, for printing."""
+    return {k: round(v, 2) if isinstance(v, float) else v for k, v in row.items()}
 
 
 def main():
@@ -79,23 +96,19 @@ def main():
     acc = {}                                                 # (family, threshold) -> Acc@15 of each model
     for family in args.families:
         members = [(n, v, s) for n, (v, s) in MATCHERS.items() if family_of(v) == family and "rendered" not in v.name]
-        categories = list(members[0][1].categories)
-        dataset = []
-        for c in categories:
-            rendered = datasets.ensure_pairs(scale, "val", [c], progress=False)
-            dataset += [rendered[i] for i in range(len(rendered))]
+        dataset = val_renders(scale, members[0][1])
         two_d = next(v for _, v, _ in members if v.signal is None)
-        runs = [(f"{PRETRAINED_2D} on {family} pairs", pretrained, matchers.variant_pairs(scale, two_d, False, "val"))]
-        runs += [(n, methods.load_variant(S, v.name, s).eval(), matchers.variant_pairs(scale, v, False, "val"))
-                 for n, v, s in members]
-        for name, model, pairs in runs:
-            for row in sweep(name, model, pairs, dataset, args.thresholds):
+        runs = [(f"{PRETRAINED_2D} on {family} pairs", lambda: pretrained, two_d)]       # models loaded one at a time
+        runs += [(n, lambda v=v, s=s: methods.load_variant(S, v.name, s).eval(), v) for n, v, s in members]
+        for name, load, variant in runs:
+            pairs = matchers.variant_pairs(scale, variant, False, "val")
+            for row in sweep(name, load(), pairs, dataset, args.thresholds, S.features.extractor):
                 acc.setdefault((family, row["threshold"]), []).append(row["acc@15"])
-                print(json.dumps({"family": family, **row}), flush=True)
+                print(json.dumps({"family": family, **rounded(row)}), flush=True)
     for threshold in args.thresholds:
-        means = {f: round(float(np.mean(acc[f, threshold])), 1) for f in args.families}
-        print(json.dumps({"threshold": threshold, "family_mean_acc@15": means,
-                          "mean_of_families": round(float(np.mean(list(means.values()))), 1)}), flush=True)
+        means = {f: float(np.mean(acc[f, threshold])) for f in args.families}
+        print(json.dumps({"threshold": threshold, "family_mean_acc@15": rounded(means),
+                          "mean_of_families": round(float(np.mean(list(means.values()))), 2)}), flush=True)
 
 
 if __name__ == "__main__":
