@@ -2,7 +2,8 @@
 The matchers learn at 256 px / 256 keypoints and are tested at 512 px / 1024 keypoints, where the
 NOCS gain halves (benchmarks/matcher_regime_shift.py). Each --only release matcher continues
 from its committed weights for --steps steps of the release recipe (its lr schedule restarted,
-batch, seed, trainable layers), on --pairs release-train pairs (instances 100-163, 10-120 deg)
+batch, seed, trainable layers; `--at-final-lr`: no restart, the schedule's final lr held),
+on --pairs release-train pairs (instances 100-163, 10-120 deg)
 rendered in regime --regime, validated every --every steps on the held-out training-range
 pairs (900-915, 90-120 deg, 64 a class) in the test regime, at the model's own match threshold
 (0.1, as the cards' curves); `--regime 256/256` is the control (the same extra steps at the
@@ -39,6 +40,8 @@ def main():
     p.add_argument("--pairs", type=int, default=512, help="release-train pairs of the class")
     p.add_argument("--steps", type=int, default=150)
     p.add_argument("--every", type=int, default=50)
+    p.add_argument("--at-final-lr", action="store_true",
+                   help="no restart: continue at the release schedule's final learning rate, constant")
     p.add_argument("--prepare", action="store_true", help="render and featurise the pairs, then stop")
     p.add_argument("--cache", default="runs/train-at-test-density")
     p.add_argument("--out", default="train_at_test_density.jsonl")
@@ -60,13 +63,17 @@ def main():
         model = methods.load_variant(S, variant.name, seed)
         cfg = dataclasses.replace(matchers.release_training_config(S, seed), steps=args.steps,
                                   val_every=args.every, checkpoint_every=args.every)
+        if args.at_final_lr:
+            cfg = dataclasses.replace(cfg, lr=cfg.lr * cfg.final_lr_factor, constant_fraction=1.0)
         t1, w1 = time.process_time(), time.time()
-        history = train.train_matcher(model, fit, Path(args.cache) / f"{name}-{size}-{keypoints}-{args.pairs}-{args.steps}",
+        history = train.train_matcher(model, fit, Path(args.cache) / f"{name}-{size}-{keypoints}-{args.pairs}-{args.steps}"
+                                      f"{'-final-lr' if args.at_final_lr else ''}",
                                       cfg, val, progress=True)
         train_s, wall_s = time.process_time() - t1, time.time() - w1
         end = sweep(name, model.cpu().eval(), val, val_renders(test_scale, variant), [S.match_threshold],
                     S.features.extractor)[0]
-        row = {"model": name, "regime": args.regime, "pairs": len(fit), "steps": args.steps,
+        row = {"model": name, "regime": args.regime, "pairs": len(fit), "steps": args.steps, "lr": cfg.lr,
+               "constant_fraction": cfg.constant_fraction,
                "validation_threshold": model.config.match_threshold,
                "data_cpu_s": round(data_s), "train_cpu_s": round(train_s), "train_wall_s": round(wall_s),
                "validation": history["val"], "held_out_at_threshold": end}
