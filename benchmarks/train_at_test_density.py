@@ -14,7 +14,7 @@ is used. Resumable (one folder per model, regime, pairs and steps under --cache)
 per model in --out.
 
     OMP_NUM_THREADS=1 python benchmarks/train_at_test_density.py --only matcher-sg-finetuned-shoe-seed0 \
-        --regime 512/1024 --pairs 512 --steps 150
+        --regime 512/1024 --pairs 512 --steps 80 --every 40 [--at-final-lr]     (the README's runs)
 """
 import argparse
 import dataclasses
@@ -38,8 +38,8 @@ def main():
     p.add_argument("--only", nargs="+", choices=sorted(MATCHERS), required=True)
     p.add_argument("--regime", default="512/1024", metavar="PX/KP", help="of the training pairs")
     p.add_argument("--pairs", type=int, default=512, help="release-train pairs of the class")
-    p.add_argument("--steps", type=int, default=150)
-    p.add_argument("--every", type=int, default=50)
+    p.add_argument("--steps", type=int, default=80)
+    p.add_argument("--every", type=int, default=40)
     p.add_argument("--at-final-lr", action="store_true",
                    help="no restart: continue at the release schedule's final learning rate, constant")
     p.add_argument("--prepare", action="store_true", help="render and featurise the pairs, then stop")

@@ -205,8 +205,8 @@ SCALES: dict[str, Scale] = {
     # The tables take matches at probability 0.005, not the training's 0.1: on the held-out
     # training-range pairs in the test regime (benchmarks/sweep_match_threshold.py: the shoe,
     # camera and generic release matchers and the pretrained 2D one, each family on its classes'
-    # pairs) it gave the highest mean of the families' mean Acc@15 (12.4 %; 12.3 at 0.01, 9.7 at
-    # 0.1): at 0.1 the finetuned 2D shoe matcher returned no match on 38 of the 64 shoe pairs.
+    # pairs) it gave the highest mean of the families' mean Acc@15 (12.38 %, a tie with 0.01's
+    # 12.31; 9.7 at 0.1): at 0.1 the finetuned 2D shoe matcher returned no match on 38 of the 64 shoe pairs.
     # It applies to every trained matcher and the pretrained 2D one.
     "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16),
                      features=FeatureScale(max_keypoints=1024), matcher=MatcherScale(layers=9), signals=RELEASE_SIGNALS,
