@@ -1,0 +1,97 @@
+"""Does instance diversity move the release matchers (paper-regime issue: "data volume and
+diversity are the lever")? Each --only release matcher is retrained from the pretrained LightGlue
+with the release recipe unchanged (steps, batch, schedule, seed, validation on the held-out
+training-range pairs 900-915 at 90-120 deg) except its pair set: --pairs release-train pairs a
+class (10-120 deg, 256 px) of --instances instances from 100 on (the release set: 2048 pairs of
+64 instances; instances stay below the validation range, 900, and the signal networks' range,
+1000; the test instances are 16-31). Its validation curve is printed beside the committed card's,
+step for step (same schedule: a curve cut short compares at the steps it reached), and both
+models are scored on the same held-out pairs in the test regime (512 px / 1024 keypoints) at the
+release match threshold (`sweep_match_threshold.sweep`: recall, precision, Acc@15). No test pair
+is used. Resumable (runs/release/, keyed like every artefact); one JSON line per model in --out.
+
+    python benchmarks/release_instances.py --instances 256 --pairs 2048 --prepare --shard 0/2  (and 1/2)
+    python benchmarks/release_instances.py --instances 256 --pairs 2048 --prepare --only M ...  (features)
+    OMP_NUM_THREADS=1 python benchmarks/release_instances.py --instances 256 --pairs 2048 \
+        --only matcher-sg-finetuned-shoe-seed0                  (one process a matcher, side by side)
+"""
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from lfm3d import train  # noqa: E402
+from lfm3d.experiments import datasets, matchers, methods, models  # noqa: E402
+from lfm3d.experiments.release import MATCHERS  # noqa: E402
+from lfm3d.experiments.scales import get_scale  # noqa: E402
+from lfm3d.io import load_checkpoint  # noqa: E402
+from matcher_regime_shift import regime_scale  # noqa: E402
+from sweep_match_threshold import sweep, val_renders  # noqa: E402
+
+
+def instance_scale(instances: int, pairs: int):
+    """The release scale with its matchers' pair set of `instances` instances from the release
+    set's first one and `pairs` pairs a class; ValueError if it would reach the validation range."""
+    S = get_scale("release")
+    start = S.matcher_release.instances[0]
+    if start + instances > S.train.val_instances[0]:
+        raise ValueError(f"instances {start}..{start + instances - 1} reach the validation range "
+                         f"{S.train.val_instances}")
+    return dataclasses.replace(S, matcher_release=dataclasses.replace(
+        S.matcher_release, instances=(start, start + instances), pairs=pairs))
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--only", nargs="+", choices=sorted(MATCHERS), default=[])
+    p.add_argument("--instances", type=int, default=256)
+    p.add_argument("--pairs", type=int, default=2048, help="release-train pairs a class")
+    p.add_argument("--prepare", action="store_true",
+                   help="render the pairs (of --shard; without one: and the --only matchers' features), then stop")
+    p.add_argument("--shard", default=None, metavar="K/N", help="with --prepare: render shard K of N only")
+    p.add_argument("--categories", nargs="+", default=["shoe"], help="with --prepare: the classes to render")
+    p.add_argument("--out", default="release_instances.jsonl")
+    args = p.parse_args()
+    S = instance_scale(args.instances, args.pairs)
+    if args.prepare:
+        shard = tuple(int(x) for x in args.shard.split("/")) if args.shard else None
+        for category in args.categories:
+            datasets.ensure_pairs(S, "release-train", [category], shard=shard)
+        for name in args.only if shard is None else []:
+            matchers.variant_pairs(S, MATCHERS[name][0], True, "release-train")
+        return
+    for name in args.only:
+        variant, seed = MATCHERS[name]
+        t0, w0 = time.process_time(), time.time()
+        path = matchers.train_release_variant(S, variant, seed)
+        history = load_checkpoint(path, required=("history",))["history"]
+        curve = [{k: v[k] for k in ("step", "loss", "precision", "recall")} for v in history["val"]]
+        cpu_s, wall_s = time.process_time() - t0, time.time() - w0
+        released = models.read_card(name)["curve"] if models.released(name) else []
+        test_regime = regime_scale(S, f"{S.data.image_size}/{S.features.max_keypoints}")
+        val, renders = matchers.variant_pairs(test_regime, variant, True, "val"), val_renders(test_regime, variant)
+        held_out = {label: sweep(label, model.cpu().eval(), val, renders, [S.match_threshold], S.features.extractor)[0]
+                    for label, model in (("retrained", train.load_trained(path)),
+                                         ("released", methods.load_variant(S, variant.name, seed)))}
+        row = {"model": name, "instances": args.instances, "pairs": args.pairs,
+               "instance_range": list(S.matcher_release.instances), "artefact": str(path.parent),
+               "cpu_s_this_session": cpu_s, "wall_s_this_session": wall_s,
+               "curve": curve, "released_curve": released, "held_out_test_regime": held_out}
+        with open(args.out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        mine = {r["step"]: r for r in curve}
+        print(f"{name}: step, validation recall / precision (%), {args.instances} instances vs released")
+        for r in released:
+            if r["step"] in mine:
+                m = mine[r["step"]]
+                print(f"  {r['step']:4d}  {100 * m['recall']:5.1f} / {100 * m['precision']:5.1f}   "
+                      f"{100 * r['recall']:5.1f} / {100 * r['precision']:5.1f}")
+        print(f"  test regime, threshold {S.match_threshold}: {held_out}")
+
+
+if __name__ == "__main__":
+    main()
