@@ -1,19 +1,20 @@
-"""Does instance diversity move the release matchers (paper-regime issue: "data volume and
+"""Which training pairs move the release matchers (paper-regime issue: "data volume and
 diversity are the lever")? Each --only release matcher is retrained from the pretrained LightGlue
 with the release recipe unchanged (steps, batch, schedule, seed, validation on the held-out
 training-range pairs 900-915 at 90-120 deg) except its pair set: --pairs release-train pairs a
-class (10-120 deg, 256 px) of --instances instances from 100 on (the release set: 2048 pairs of
-64 instances; instances stay below the validation range, 900, and the signal networks' range,
-1000; the test instances are 16-31). Its validation curve is printed beside the committed card's,
+class (256 px) of --instances instances from 100 on, at optical-axis angles in --angle (the
+release set: 2048 pairs of 64 instances at 10-120 deg; instances stay below the validation range,
+900, and the signal networks' range, 1000; the test instances are 16-31). Its validation curve is printed beside the committed card's,
 step for step (same schedule: a curve cut short compares at the steps it reached), and both
 models are scored on the same held-out pairs in the test regime (512 px / 1024 keypoints) at the
 release match threshold (`sweep_match_threshold.sweep`: recall, precision, Acc@15). No test pair
 is used. Resumable (runs/release/, keyed like every artefact); one JSON line per model in --out.
 
-    python benchmarks/release_instances.py --instances 256 --pairs 2048 --prepare --shard 0/2  (and 1/2)
-    python benchmarks/release_instances.py --instances 256 --pairs 2048 --prepare --only M ...  (features)
-    OMP_NUM_THREADS=1 python benchmarks/release_instances.py --instances 256 --pairs 2048 \
+    python benchmarks/retrain_on_pair_set.py --instances 256 --prepare --shard 0/2  (and 1/2)
+    python benchmarks/retrain_on_pair_set.py --instances 256 --prepare --only M ...  (features)
+    OMP_NUM_THREADS=1 python benchmarks/retrain_on_pair_set.py --instances 256 \
         --only matcher-sg-finetuned-shoe-seed0                  (one process a matcher, side by side)
+    ... --instances 64 --angle 90 120 ...                       (the release instances, wide pairs only)
 """
 import argparse
 import dataclasses
@@ -33,16 +34,18 @@ from matcher_regime_shift import regime_scale  # noqa: E402
 from sweep_match_threshold import sweep, val_renders  # noqa: E402
 
 
-def instance_scale(instances: int, pairs: int):
+def pair_set_scale(instances: int, pairs: int, angle: tuple[float, float]):
     """The release scale with its matchers' pair set of `instances` instances from the release
-    set's first one and `pairs` pairs a class; ValueError if it would reach the validation range."""
+    set's first one, `pairs` pairs a class at optical-axis angles `angle` (deg); ValueError if the
+    instances would reach the validation range."""
     S = get_scale("release")
     start = S.matcher_release.instances[0]
     if start + instances > S.train.val_instances[0]:
         raise ValueError(f"instances {start}..{start + instances - 1} reach the validation range "
                          f"{S.train.val_instances}")
-    return dataclasses.replace(S, matcher_release=dataclasses.replace(
-        S.matcher_release, instances=(start, start + instances), pairs=pairs))
+    return dataclasses.replace(S, data=dataclasses.replace(S.data, train_angle=tuple(angle)),
+                               matcher_release=dataclasses.replace(
+                                   S.matcher_release, instances=(start, start + instances), pairs=pairs))
 
 
 def main():
@@ -50,13 +53,15 @@ def main():
     p.add_argument("--only", nargs="+", choices=sorted(MATCHERS), default=[])
     p.add_argument("--instances", type=int, default=256)
     p.add_argument("--pairs", type=int, default=2048, help="release-train pairs a class")
+    p.add_argument("--angle", type=float, nargs=2, default=[10.0, 120.0], metavar=("LO", "HI"),
+                   help="optical-axis angle band of the training pairs (deg)")
     p.add_argument("--prepare", action="store_true",
                    help="render the pairs (of --shard; without one: and the --only matchers' features), then stop")
     p.add_argument("--shard", default=None, metavar="K/N", help="with --prepare: render shard K of N only")
     p.add_argument("--categories", nargs="+", default=["shoe"], help="with --prepare: the classes to render")
-    p.add_argument("--out", default="release_instances.jsonl")
+    p.add_argument("--out", default="retrain_on_pair_set.jsonl")
     args = p.parse_args()
-    S = instance_scale(args.instances, args.pairs)
+    S = pair_set_scale(args.instances, args.pairs, args.angle)
     if args.prepare:
         shard = tuple(int(x) for x in args.shard.split("/")) if args.shard else None
         for category in args.categories:
@@ -71,20 +76,20 @@ def main():
         history = load_checkpoint(path, required=("history",))["history"]
         curve = [{k: v[k] for k in ("step", "loss", "precision", "recall")} for v in history["val"]]
         cpu_s, wall_s = time.process_time() - t0, time.time() - w0
-        released = models.read_card(name)["curve"] if models.released(name) else []
+        released = models.read_card(name)["curve"]           # the committed model's card
         test_regime = regime_scale(S, f"{S.data.image_size}/{S.features.max_keypoints}")
         val, renders = matchers.variant_pairs(test_regime, variant, True, "val"), val_renders(test_regime, variant)
         held_out = {label: sweep(label, model.cpu().eval(), val, renders, [S.match_threshold], S.features.extractor)[0]
                     for label, model in (("retrained", train.load_trained(path)),
                                          ("released", methods.load_variant(S, variant.name, seed)))}
-        row = {"model": name, "instances": args.instances, "pairs": args.pairs,
+        row = {"model": name, "instances": args.instances, "pairs": args.pairs, "angle": args.angle,
                "instance_range": list(S.matcher_release.instances), "artefact": str(path.parent),
                "cpu_s_this_session": cpu_s, "wall_s_this_session": wall_s,
                "curve": curve, "released_curve": released, "held_out_test_regime": held_out}
         with open(args.out, "a") as f:
             f.write(json.dumps(row) + "\n")
         mine = {r["step"]: r for r in curve}
-        print(f"{name}: step, validation recall / precision (%), {args.instances} instances vs released")
+        print(f"{name}: step, validation recall / precision (%), {args.instances} instances at {args.angle} deg vs released")
         for r in released:
             if r["step"] in mine:
                 m = mine[r["step"]]
