@@ -29,7 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from lfm3d import train  # noqa: E402
-from lfm3d.experiments import datasets, matchers, methods, models  # noqa: E402
+from lfm3d.experiments import datasets, matchers, methods, models, release  # noqa: E402
 from lfm3d.experiments.release import MATCHERS  # noqa: E402
 from lfm3d.experiments.scales import get_scale  # noqa: E402
 from lfm3d.io import load_checkpoint  # noqa: E402
@@ -40,7 +40,8 @@ from sweep_match_threshold import sweep, val_renders  # noqa: E402
 def pair_set_scale(instances: int, pairs: int, angle: tuple[float, float], steps: int | None = None):
     """The release scale with its matchers' pair set of `instances` instances from the release
     set's first one, `pairs` pairs a class at optical-axis angles `angle` (deg), trained `steps`
-    steps (None: the release's; the learning-rate schedule stretches with them); ValueError if the
+    steps (None: each variant's release steps; the learning-rate schedule stretches with them),
+    every variant alike when given; ValueError if the
     instances would reach the validation range."""
     S = get_scale("release")
     start = S.matcher_release.instances[0]
@@ -50,7 +51,8 @@ def pair_set_scale(instances: int, pairs: int, angle: tuple[float, float], steps
     return dataclasses.replace(S, data=dataclasses.replace(S.data, train_angle=tuple(angle)),
                                matcher_release=dataclasses.replace(
                                    S.matcher_release, instances=(start, start + instances), pairs=pairs,
-                                   steps=steps or S.matcher_release.steps))
+                                   steps=steps or S.matcher_release.steps,
+                                   variant_steps=() if steps else S.matcher_release.variant_steps))
 
 
 def main():
@@ -67,18 +69,20 @@ def main():
     p.add_argument("--categories", nargs="+", default=["shoe"], help="with --prepare: the classes to render")
     p.add_argument("--out", default="retrain_on_pair_set.jsonl")
     args = p.parse_args()
-    S = pair_set_scale(args.instances, args.pairs, args.angle, args.steps)
+    pair_set = pair_set_scale(args.instances, args.pairs, args.angle, args.steps)
     if args.prepare:
         shard = tuple(int(x) for x in args.shard.split("/")) if args.shard else None
         for category in args.categories:
-            datasets.ensure_pairs(S, "release-train", [category], shard=shard)
+            datasets.ensure_pairs(pair_set, "release-train", [category], shard=shard)
         for name in args.only if shard is None else []:
-            matchers.variant_pairs(S, MATCHERS[name][0], True, "release-train")
+            matchers.variant_pairs(pair_set, MATCHERS[name][0], True, "release-train")
         return
     for name in args.only:
         variant, seed = MATCHERS[name]
+        S = pair_set.for_release_matcher(variant.name)
         t0, w0 = time.process_time(), time.time()
-        path = matchers.train_release_variant(S, variant, seed)
+        release.train_recorded(S, variant, seed)       # cost.json beside it, as `make train` keeps it
+        path = matchers.release_artefact(S, variant, seed).folder / "model.pt"
         history = load_checkpoint(path, required=("history",))["history"]
         curve = [{k: v[k] for k in ("step", "loss", "precision", "recall")} for v in history["val"]]
         cpu_s, wall_s = time.process_time() - t0, time.time() - w0

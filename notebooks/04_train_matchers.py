@@ -45,7 +45,7 @@ cards = {}   # the release matchers: their cards (models/), or trained here wher
 for name, s in S.matcher_release.releases():
     variant, label = matchers.variant_by_name(name), f"{name} (release, seed {s})"
     if not S.matcher_release.from_models:
-        checkpoints[label] = matchers.train_release_variant(S, variant, s)
+        checkpoints[label] = matchers.train_release_variant(S.for_release_matcher(name), variant, s)
     elif retrain:   # the recipe's runs/ folder (reused when already trained), written to models/
         cards[label] = release.release_matcher(S, variant, s)
     else:

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from lfm3d import io
-from lfm3d.experiments import datasets, estimators, matchers, methods, models, release, tables
+from lfm3d.experiments import datasets, estimators, matchers, methods, models, release, results, tables
 from lfm3d.experiments.rows import seed_row
 from lfm3d.experiments.scales import MatcherReleaseScale, get_scale
 from lfm3d.io import CorruptFileError
@@ -47,7 +47,7 @@ def test_every_committed_matcher_card_matches_its_weights_and_recipe(name):
     assert card["architecture"] == json.loads(json.dumps(dataclasses.asdict(config)))
     assert card["recipe"]["seed"] == seed and card["recipe"]["train"]["seed"] == seed
     assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"] == \
-        get_scale("release").matcher_release.steps
+        card["recipe"]["release"]["steps"] == get_scale("release").matcher_release.steps_of(variant.name)
     assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
     methods.load_variant("release", variant.name, seed)   # sha256 and architecture checked
 
@@ -347,6 +347,27 @@ def test_one_seed_variants_are_released_for_the_first_seed_only():
         MatcherReleaseScale(variants=("SG-Finetuned (shoe)",), one_seed_variants=("SG-Finetuned (shoe)",))
     every = {n for n, _ in get_scale("release").matcher_release.releases()}
     assert every == {v.name for v in matchers.all_variants()}      # release trains every variant of the tables
+
+
+def test_variant_steps_train_and_key_a_release_matcher_at_its_own_steps():
+    """A variant of `variant_steps` is trained, keyed and described at its own steps; the others
+    keep the recipe's, and so keep their artefacts (no retraining of what is unchanged)."""
+    S = get_scale("smoke")
+    long, short = "LFM-3D NOCS (shoe)", "SG-Finetuned (shoe)"
+    r = MatcherReleaseScale(variants=(short, long), steps=3, variant_steps=((long, 7),))
+    L = dataclasses.replace(S, matcher_release=r)
+    assert (r.steps_of(long), r.steps_of(short)) == (7, 3)
+    assert matchers.release_training_config(L.for_release_matcher(long), 1).steps == 7
+    assert matchers.release_training_config(L.for_release_matcher(short), 1).steps == 3
+    as_if_all = dataclasses.replace(S, matcher_release=dataclasses.replace(r, steps=7, variant_steps=()))
+    as_before = dataclasses.replace(S, matcher_release=dataclasses.replace(r, variant_steps=()))
+    for name, same in ((long, as_if_all), (short, as_before)):
+        variant = matchers.variant_by_name(name)
+        assert matchers.release_artefact(L.for_release_matcher(name), variant, 1).key == \
+            matchers.release_artefact(same, variant, 1).key
+    assert "3 steps (7: LFM-3D NOCS (shoe))" in results.results_header(L, 0)
+    with pytest.raises(ValueError, match="not released"):
+        MatcherReleaseScale(variants=(short,), variant_steps=((long, 7),))
 
 
 def test_all_released_weights_stay_under_60_mb():

@@ -68,15 +68,16 @@ def release_seed(scale: str | Scale, name: str, seed: int | None) -> int:
 def load_variant(scale: str | Scale, name: str, seed: int | None = None, progress: bool = True) -> Matcher:
     """The trained matcher of variant `name`. A release matcher of the scale (training seed
     `seed`, default the first): the committed model of models/ (checked against its card) when
-    `matcher_release.from_models`, else trained on first use (`matchers.train_release_variant`,
-    cached in runs/). Any other variant: trained on first use (`ensure_variant`, the scale's
-    seed only)."""
+    `matcher_release.from_models`, else trained on first use (`matchers.train_release_variant`
+    at its own steps, cached in runs/). Any other variant: trained on first use
+    (`ensure_variant`, the scale's seed only)."""
     S = get_scale(scale)
     variant = variant_by_name(name)
     if is_released(S, name):
         seed = release_seed(S, name, seed)
         if not S.matcher_release.from_models:
-            return train.load_trained(train_release_variant(S, variant, seed, progress)).eval()
+            path = train_release_variant(S.for_release_matcher(name), variant, seed, progress)
+            return train.load_trained(path).eval()
         config = variant_config(S, variant)
         model = Matcher(config, pretrained=False)
         models.load_model(release_name(variant, seed), model, asdict(config), lightglue_base(config))
@@ -92,7 +93,8 @@ def trained_without_models(scale: str | Scale, name: str, seed: int | None = Non
     if is_released(S, name):
         if S.matcher_release.from_models:
             return False
-        return not (release_artefact(S, variant_by_name(name), release_seed(S, name, seed)).folder / "model.pt").exists()
+        artefact = release_artefact(S.for_release_matcher(name), variant_by_name(name), release_seed(S, name, seed))
+        return not (artefact.folder / "model.pt").exists()
     return not (variant_artefact(S, variant_by_name(name)).folder / "model.pt").exists()
 
 

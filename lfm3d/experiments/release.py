@@ -100,15 +100,13 @@ def _window_means(train_log: list[dict], width: int) -> list[dict]:
             for i in range(0, len(train_log), width)]
 
 
-def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
-    """Train (resumable) the release matcher `variant` of training seed `seed` and write it to
-    models/ with its card. CPU and wall seconds are summed over resumed sessions (cost.json in
-    its runs/ folder, written when a session ends, interrupted or not; a killed process's session
-    is lost), each session with the commit and machine it started on and the step it resumed
-    from (the card's "sessions": a first one from a step above 0 says the cost omits a lost one). Written in the most
-    compact encoding (`_smallest_encoding`: fewest bytes among those whose validation precision
-    and recall are at most 0.5 points below fp32's; the int4 / int8 differences from the
-    pretrained LightGlue, else fp16, else fp32)."""
+def train_recorded(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
+    """Train (resumable) the release matcher `variant` of training seed `seed` at the steps of
+    `scale` as given (`release_matcher` passes `Scale.for_release_matcher`'s) and return its
+    cost: CPU and wall seconds summed over resumed sessions (cost.json in its runs/ folder,
+    written when a session ends, interrupted or not; a killed process's session is lost), each
+    session with the commit and machine it started on and the step it resumed from (a first
+    one from a step above 0 says the cost omits a lost one)."""
     S = get_scale(scale)
     artefact = matchers.release_artefact(S, variant, seed)
     cost_path = artefact.folder / "cost.json"
@@ -125,6 +123,18 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
             cost["wall_s"] += time.time() - wall0
             cost["sessions"].append({**session, "wall_s": time.time() - wall0})
             write_json(cost_path, cost)
+    return cost
+
+
+def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
+    """Train (resumable, `train_recorded`, at the variant's own steps) the release matcher
+    `variant` of training seed `seed` and write it to models/ with its card ("sessions": what
+    each training session cost). Written in the most compact encoding (`_smallest_encoding`:
+    fewest bytes among those whose validation precision and recall are at most 0.5 points
+    below fp32's; the int4 / int8 differences from the pretrained LightGlue, else fp16, else fp32)."""
+    S = get_scale(scale).for_release_matcher(variant.name)
+    artefact = matchers.release_artefact(S, variant, seed)
+    cost = train_recorded(S, variant, seed, progress)
     state = load_checkpoint(artefact.folder / "model.pt", required=("model", "history", "matcher_config"))
     config = matchers.variant_config(S, variant)
     model = Matcher(config, pretrained=False)

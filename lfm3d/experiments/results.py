@@ -304,6 +304,14 @@ def write_results_markdown(figures_dir: str | Path) -> Path:
     return path
 
 
+def _release_steps(r) -> str:
+    """'750 steps', or with `variant_steps`: '750 steps (1500: A, B)' (a MatcherReleaseScale)."""
+    longer = {}
+    for name, steps in r.variant_steps:
+        longer.setdefault(steps, []).append(name)
+    return f"{r.steps} steps" + "".join(f" ({steps}: {', '.join(names)})" for steps, names in longer.items())
+
+
 def results_header(scale, seed: int) -> str:
     """RESULTS.md's opening: how it was made, the scale, seed, data sources and stand-ins."""
     S = get_scale(scale)
@@ -315,7 +323,7 @@ def results_header(scale, seed: int) -> str:
     one_seed = f"; {', '.join(r.one_seed_variants)} at seed {r.seeds[0]}" if r.one_seed_variants else ""
     release_matchers = (f" The release matchers ({', '.join(r.variants)} at training seeds {seeds}{one_seed}; "
                         f"`models/`, trained by "
-                        f"`make train`) are finetuned for {r.steps} steps on their own pair set, {r.pairs} pairs a "
+                        f"`make train`) are finetuned for {_release_steps(r)} on their own pair set, {r.pairs} pairs a "
                         f"class of {r.instances[1] - r.instances[0]} instances ({r.image_size} px; the generic ones: "
                         "every seen class's), validated "
                         "on 90–120° pairs of held-out training-range instances; a second seed's row is marked "

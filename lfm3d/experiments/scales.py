@@ -132,6 +132,9 @@ class MatcherReleaseScale:
     pairs: int = 2048
     image_size: int = 256
     steps: int = 750
+    # (variant name, steps) of those trained for other than `steps` (the schedule's shape
+    # stretched: `train.lr_factor` scales its phases with the steps).
+    variant_steps: tuple[tuple[str, int], ...] = ()
     # Load them from models/ (checked against their cards); False: train them on first use
     # into runs/ like every other variant (the smoke preset's tiny stand-ins).
     from_models: bool = False
@@ -140,6 +143,9 @@ class MatcherReleaseScale:
         both = set(self.variants) & set(self.one_seed_variants)
         if both:
             raise ValueError(f"{sorted(both)} are both in variants and one_seed_variants")
+        stray = {name for name, _ in self.variant_steps} - set(self.names)
+        if stray:
+            raise ValueError(f"variant_steps names {sorted(stray)}, which are not released")
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -149,6 +155,14 @@ class MatcherReleaseScale:
     def seeds_of(self, name: str) -> tuple[int, ...]:
         """The training seeds variant `name` is released for (none: not a release matcher)."""
         return self.seeds if name in self.variants else self.seeds[:1] if name in self.one_seed_variants else ()
+
+    def steps_of(self, name: str) -> int:
+        """The training steps of release matcher `name`."""
+        return dict(self.variant_steps).get(name, self.steps)
+
+    def of_variant(self, name: str) -> MatcherReleaseScale:
+        """This release recipe as `name` is trained: its own `steps`, no `variant_steps`."""
+        return dataclasses.replace(self, steps=self.steps_of(name), variant_steps=())
 
     def releases(self) -> tuple[tuple[str, int], ...]:
         """(variant name, training seed) of every release matcher."""
@@ -176,6 +190,10 @@ class Scale:
     signals: SignalScale = field(default_factory=SignalScale)
     matcher_release: MatcherReleaseScale = field(default_factory=MatcherReleaseScale)
     match_threshold: float | None = None   # the learned matchers' threshold in the tables (None: each model's own)
+
+    def for_release_matcher(self, name: str) -> Scale:
+        """This scale as release matcher `name` is trained and keyed (`MatcherReleaseScale.of_variant`)."""
+        return dataclasses.replace(self, matcher_release=self.matcher_release.of_variant(name))
 
 
 SCALES: dict[str, Scale] = {
