@@ -4,7 +4,7 @@ retrained from the pretrained LightGlue with the release recipe unchanged (batch
 shape, seed, validation on the held-out training-range pairs 900-915 at 90-120 deg) except its
 steps (--steps; the learning-rate schedule stretches with them) or its pair set: --pairs
 release-train pairs a class (256 px) of --instances instances from 100 on, at optical-axis
-angles in --angle (the release set: 2048 pairs of 64 instances at 10-120 deg, 750 steps;
+angles in --angle (the release set: 2048 pairs of 64 instances at 10-120 deg, each variant's steps;
 instances stay below the validation range, 900, and the signal networks' range, 1000; the test
 instances are 16-31). Its validation curve is printed beside the committed card's, step for
 step, and both models are scored on the same held-out pairs in the test regime (512 px / 1024
@@ -62,7 +62,7 @@ def main():
     p.add_argument("--pairs", type=int, default=2048, help="release-train pairs a class")
     p.add_argument("--angle", type=float, nargs=2, default=[10.0, 120.0], metavar=("LO", "HI"),
                    help="optical-axis angle band of the training pairs (deg)")
-    p.add_argument("--steps", type=int, default=None, help="training steps (default: the release's)")
+    p.add_argument("--steps", type=int, default=None, help="training steps, every variant alike (default: each variant's release steps)")
     p.add_argument("--prepare", action="store_true",
                    help="render the pairs (of --shard; without one: and the --only matchers' features), then stop")
     p.add_argument("--shard", default=None, metavar="K/N", help="with --prepare: render shard K of N only")
@@ -81,8 +81,8 @@ def main():
         variant, seed = MATCHERS[name]
         S = pair_set.for_release_matcher(variant.name)
         t0, w0 = time.process_time(), time.time()
-        release.train_recorded(S, variant, seed)       # cost.json beside it, as `make train` keeps it
-        path = matchers.release_artefact(S, variant, seed).folder / "model.pt"
+        artefact, _ = release.train_recorded(S, variant, seed)   # cost.json beside it, as `make train` keeps it
+        path = artefact.folder / "model.pt"
         history = load_checkpoint(path, required=("history",))["history"]
         curve = [{k: v[k] for k in ("step", "loss", "precision", "recall")} for v in history["val"]]
         cpu_s, wall_s = time.process_time() - t0, time.time() - w0

@@ -25,7 +25,7 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--variant", default="SG-Finetuned (shoe)")
     p.add_argument("--layers", type=int, default=9)
-    p.add_argument("--steps", type=int, default=None, help="default: the release recipe's")
+    p.add_argument("--steps", type=int, default=None, help="default: the variant's release steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pretrained-only", action="store_true", help="validate the pretrained layers, no training")
     p.add_argument("--cache", default="/tmp/lfm3d-sweep-layers")
@@ -34,7 +34,7 @@ def main():
     S = get_scale("release")
     variant = matchers.variant_by_name(args.variant)
     config = dataclasses.replace(matchers.variant_config(S, variant), layers=args.layers)
-    cfg = matchers.release_training_config(S, args.seed)
+    cfg = matchers.release_training_config(S.for_release_matcher(variant.name), args.seed)
     if args.steps:
         cfg = dataclasses.replace(cfg, steps=args.steps)
     val = matchers.variant_pairs(S, variant, False, "val")

@@ -61,7 +61,7 @@ def main():
         if args.prepare:
             continue
         model = methods.load_variant(S, variant.name, seed)
-        cfg = dataclasses.replace(matchers.release_training_config(S, seed), steps=args.steps,
+        cfg = dataclasses.replace(matchers.release_training_config(S.for_release_matcher(variant.name), seed), steps=args.steps,
                                   val_every=args.every, checkpoint_every=args.every)
         if args.at_final_lr:
             cfg = dataclasses.replace(cfg, lr=cfg.lr * cfg.final_lr_factor, constant_fraction=1.0)

@@ -98,6 +98,14 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     wider = dataclasses.replace(S, matcher=dataclasses.replace(S.matcher, signal_gate=False))
     with pytest.raises(models.ModelMismatchError, match="signal_gate"):
         methods.load_variant(wider, variant.name, 1)
+    longer = dataclasses.replace(S, matcher_release=dataclasses.replace(
+        S.matcher_release, variant_steps=((variant.name, 4),)))      # a recipe of more steps: not this model
+    with pytest.raises(models.ModelMismatchError, match="trained for 3 steps.*for 4"):
+        methods.load_variant(longer, variant.name, 1)
+    card = release.release_matcher(longer, variant, 1, progress=False)      # trained anew at its own steps
+    assert card["steps"] == card["recipe"]["release"]["steps"] == card["recipe"]["train"]["steps"] == 4
+    assert card["data"]["matcher_key"] != matchers.release_artefact(S, variant, 1).key
+    methods.load_variant(longer, variant.name, 1)
 
 
 def test_fig4_compares_each_training_seed_with_the_finetuned_model_of_its_own_seed(monkeypatch, tmp_path):

@@ -67,7 +67,8 @@ def release_seed(scale: str | Scale, name: str, seed: int | None) -> int:
 
 def load_variant(scale: str | Scale, name: str, seed: int | None = None, progress: bool = True) -> Matcher:
     """The trained matcher of variant `name`. A release matcher of the scale (training seed
-    `seed`, default the first): the committed model of models/ (checked against its card) when
+    `seed`, default the first): the committed model of models/ (checked against its card:
+    architecture, sha256, and its steps against the scale's, else models.ModelMismatchError) when
     `matcher_release.from_models`, else trained on first use (`matchers.train_release_variant`
     at its own steps, cached in runs/). Any other variant: trained on first use
     (`ensure_variant`, the scale's seed only)."""
@@ -80,7 +81,11 @@ def load_variant(scale: str | Scale, name: str, seed: int | None = None, progres
             return train.load_trained(path).eval()
         config = variant_config(S, variant)
         model = Matcher(config, pretrained=False)
-        models.load_model(release_name(variant, seed), model, asdict(config), lightglue_base(config))
+        card = models.load_model(release_name(variant, seed), model, asdict(config), lightglue_base(config))
+        steps = S.matcher_release.steps_of(name)
+        if card["steps"] != steps:
+            raise models.ModelMismatchError(f"released model {card['name']!r} was trained for {card['steps']} steps, "
+                                            f"scale {S.name!r} trains {name!r} for {steps}: retrain it (`make train`)")
         return model.eval()
     if seed not in (None, S.seed):
         raise ValueError(f"{name!r} is not a release matcher of scale {S.name!r}: only seed {S.seed} is trained")

@@ -52,7 +52,7 @@ _AUXILIARIES = {SCALE: (DELTA, DELTA4), FACTORS[0] + "_scale": (FACTORS[0],), FA
 
 
 class ModelMismatchError(ValueError):
-    """A released model's card does not describe the architecture (or base) it is loaded into."""
+    """A released model's card does not describe the architecture, base or steps it is loaded as."""
 
 
 @dataclass(frozen=True)

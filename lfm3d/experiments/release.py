@@ -26,7 +26,7 @@ from lfm3d import train
 from lfm3d.matcher import Matcher
 
 from . import estimators, matchers, models
-from .cache import artefact_folder, seeded
+from .cache import Artefact, artefact_folder, seeded
 from .methods import lightglue_base, release_name
 from .scales import Scale, get_scale
 
@@ -100,14 +100,15 @@ def _window_means(train_log: list[dict], width: int) -> list[dict]:
             for i in range(0, len(train_log), width)]
 
 
-def train_recorded(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
-    """Train (resumable) the release matcher `variant` of training seed `seed` at the steps of
-    `scale` as given (`release_matcher` passes `Scale.for_release_matcher`'s) and return its
-    cost: CPU and wall seconds summed over resumed sessions (cost.json in its runs/ folder,
-    written when a session ends, interrupted or not; a killed process's session is lost), each
-    session with the commit and machine it started on and the step it resumed from (a first
-    one from a step above 0 says the cost omits a lost one)."""
-    S = get_scale(scale)
+def train_recorded(scale: str | Scale, variant: matchers.Variant, seed: int,
+                   progress: bool = True) -> tuple[Artefact, dict]:
+    """Train (resumable) the release matcher `variant` of training seed `seed` at its own steps
+    (`Scale.for_release_matcher`) and return its artefact (model.pt in its folder) and cost: CPU and wall seconds summed
+    over resumed sessions (cost.json in its runs/ folder, written when a session ends,
+    interrupted or not; a killed process's session is lost), each session with the commit and
+    machine it started on and the step it resumed from (a first one from a step above 0 says
+    the cost omits a lost one)."""
+    S = get_scale(scale).for_release_matcher(variant.name)
     artefact = matchers.release_artefact(S, variant, seed)
     cost_path = artefact.folder / "cost.json"
     cost = read_json(cost_path) if cost_path.exists() else {"train_cpu_s": 0.0, "wall_s": 0.0, "sessions": []}
@@ -123,7 +124,7 @@ def train_recorded(scale: str | Scale, variant: matchers.Variant, seed: int, pro
             cost["wall_s"] += time.time() - wall0
             cost["sessions"].append({**session, "wall_s": time.time() - wall0})
             write_json(cost_path, cost)
-    return cost
+    return artefact, cost
 
 
 def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True) -> dict:
@@ -133,8 +134,7 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     fewest bytes among those whose validation precision and recall are at most 0.5 points
     below fp32's; the int4 / int8 differences from the pretrained LightGlue, else fp16, else fp32)."""
     S = get_scale(scale).for_release_matcher(variant.name)
-    artefact = matchers.release_artefact(S, variant, seed)
-    cost = train_recorded(S, variant, seed, progress)
+    artefact, cost = train_recorded(S, variant, seed, progress)
     state = load_checkpoint(artefact.folder / "model.pt", required=("model", "history", "matcher_config"))
     config = matchers.variant_config(S, variant)
     model = Matcher(config, pretrained=False)

@@ -306,10 +306,10 @@ def write_results_markdown(figures_dir: str | Path) -> Path:
 
 def _release_steps(r) -> str:
     """'750 steps', or with `variant_steps`: '750 steps (1500: A, B)' (a MatcherReleaseScale)."""
-    longer = {}
+    by_steps = {}
     for name, steps in r.variant_steps:
-        longer.setdefault(steps, []).append(name)
-    return f"{r.steps} steps" + "".join(f" ({steps}: {', '.join(names)})" for steps, names in longer.items())
+        by_steps.setdefault(steps, []).append(name)
+    return f"{r.steps} steps" + "".join(f" ({steps}: {', '.join(names)})" for steps, names in by_steps.items())
 
 
 def results_header(scale, seed: int) -> str:
