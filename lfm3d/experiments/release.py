@@ -103,11 +103,11 @@ def _window_means(train_log: list[dict], width: int) -> list[dict]:
 def train_recorded(scale: str | Scale, variant: matchers.Variant, seed: int,
                    progress: bool = True) -> tuple[Artefact, dict]:
     """Train (resumable) the release matcher `variant` of training seed `seed` at its own steps
-    (`Scale.for_release_matcher`) and return its artefact (model.pt in its folder) and cost: CPU and wall seconds summed
-    over resumed sessions (cost.json in its runs/ folder, written when a session ends,
-    interrupted or not; a killed process's session is lost), each session with the commit and
-    machine it started on and the step it resumed from (a first one from a step above 0 says
-    the cost omits a lost one)."""
+    (`Scale.for_release_matcher`); returns its artefact (model.pt in its folder) and cost: CPU
+    and wall seconds summed over resumed sessions (cost.json in its runs/ folder, written when a
+    session ends, interrupted or not; a killed process's session is lost), each session with the
+    commit and machine it started on and the step it resumed from (a first one from a step above
+    0 says the cost omits a lost one)."""
     S = get_scale(scale).for_release_matcher(variant.name)
     artefact = matchers.release_artefact(S, variant, seed)
     cost_path = artefact.folder / "cost.json"
