@@ -13,6 +13,7 @@ from lfm3d.experiments import datasets, estimators, matchers, methods, models, r
 from lfm3d.experiments.rows import seed_row
 from lfm3d.experiments.scales import MatcherReleaseScale, get_scale
 from lfm3d.io import CorruptFileError
+from lfm3d.matcher import Matcher
 from lfm3d.signalnet import UNet
 from lfm3d.signals import Oracle
 
@@ -106,6 +107,17 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     assert card["steps"] == card["recipe"]["release"]["steps"] == card["recipe"]["train"]["steps"] == 4
     assert card["data"]["matcher_key"] != matchers.release_artefact(S, variant, 1).key
     methods.load_variant(longer, variant.name, 1)
+    # staged (release --next): kept while its recipe's key holds, even with runs/ gone; else retrained
+    staged = models.next_dir()
+    first = release.release_matcher(longer, variant, 1, progress=False, folder=staged)
+    assert models.released(methods.release_name(variant, 1), staged) and first["steps"] == 4
+    shutil.rmtree(matchers.release_artefact(longer.for_release_matcher(variant.name), variant, 1).folder)
+    monkeypatch.setattr(release, "train_recorded", lambda *a, **k: pytest.fail("retrained"))
+    kept = release.release_matcher(longer, variant, 1, progress=False, folder=staged)
+    assert kept == json.loads(json.dumps(first)) and kept["sha256"] == models.sha256_file(
+        models.weights_path(methods.release_name(variant, 1), staged))
+    with pytest.raises(pytest.fail.Exception, match="retrained"):
+        release.release_matcher(S, variant, 1, progress=False, folder=staged)   # 3 steps: another key
 
 
 def test_fig4_compares_each_training_seed_with_the_finetuned_model_of_its_own_seed(monkeypatch, tmp_path):
@@ -378,8 +390,24 @@ def test_variant_steps_train_and_key_a_release_matcher_at_its_own_steps():
         MatcherReleaseScale(variants=(short,), variant_steps=((long, 7),))
 
 
+@pytest.mark.parametrize("name", sorted(p.stem for p in models.next_dir().glob("*.json")))
+def test_every_staged_matcher_card_matches_its_weights_and_the_next_recipe(name):
+    """models/next/ (`release --next`): each card one of the next release's matchers, with its
+    weights, architecture and the next recipe's steps."""
+    assert name in release.NEXT_MATCHERS, f"models/next/{name}.json is not a matcher of the next release"
+    variant, seed = release.NEXT_MATCHERS[name]
+    card = models.read_card(name, folder=models.next_dir())     # sha256 of the weights checked
+    config = matchers.variant_config("release", variant)
+    assert card["architecture"] == json.loads(json.dumps(dataclasses.asdict(config)))
+    assert card["recipe"]["seed"] == seed and card["steps"] == card["curve"][-1]["step"] == \
+        card["recipe"]["train"]["steps"] == release.NEXT_SCALE.matcher_release.steps_of(variant.name)
+    assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
+    models.load_model(name, Matcher(config, pretrained=False), dataclasses.asdict(config),
+                      methods.lightglue_base(config), folder=models.next_dir())
+
+
 def test_all_released_weights_stay_under_60_mb():
-    total = sum(p.stat().st_size for p in models.models_dir().glob("*.safetensors"))
+    total = sum(p.stat().st_size for p in models.models_dir().rglob("*.safetensors"))   # models/next/ too
     assert total <= 60e6
 
 

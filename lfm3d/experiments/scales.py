@@ -178,6 +178,16 @@ RELEASE_MATCHERS = MatcherReleaseScale(
                        "LFM-3D MDE (generic)", "LFM-3D NOCS (shoe, rendered NOCS)"),
     from_models=True)
 
+# The next release of the matchers: the shoe ones at 1500 steps (held-out pairs, two training
+# seeds: the NOCS matcher's test-regime recall +3.9 / +2.7 points, the NOCS gain wider; README
+# "Which training pairs, how many steps"). Each of them takes ~2 h of one core here, so they are
+# trained a few a session into models/next/ (`python -m lfm3d.experiments.release --next`; a
+# model already there with its recipe's key is kept, not retrained) and promoted together to
+# RELEASE_MATCHERS and models/ once all are there: every row of a comparison keeps one schedule.
+NEXT_RELEASE_MATCHERS = dataclasses.replace(
+    RELEASE_MATCHERS, variant_steps=tuple((name, 1500) for name in RELEASE_MATCHERS.variants +
+                                          ("LFM-3D NOCS (shoe, rendered NOCS)",)))
+
 
 @dataclass(frozen=True)
 class Scale:
