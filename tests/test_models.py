@@ -39,18 +39,63 @@ def test_every_committed_card_matches_its_weights_and_architecture(name):
     assert models.weights_path(name).stat().st_size == card["bytes"]
 
 
+def check_matcher_card(name: str, variant, seed: int, scale, folder=None) -> dict:
+    """The card of release matcher `name` in `folder` (default models/): weights (sha256, load),
+    architecture, seed and steps as release recipe `scale` trains `variant`."""
+    card = models.read_card(name, folder=folder)
+    config = matchers.variant_config("release", variant)
+    assert card["architecture"] == json.loads(json.dumps(dataclasses.asdict(config)))
+    assert card["recipe"]["scale"] == "release"
+    recipe = json.loads(json.dumps(dataclasses.asdict(scale.for_release_matcher(variant.name).matcher_release)))
+    assert recipe.pop("variant_steps") == []       # always, as trained; cards before it lack the field
+    assert {k: v for k, v in card["recipe"]["release"].items() if k != "variant_steps"} == recipe
+    assert card["recipe"]["seed"] == seed and card["recipe"]["train"]["seed"] == seed
+    assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"] == \
+        card["recipe"]["release"]["steps"] == scale.matcher_release.steps_of(variant.name)
+    assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
+    models.load_model(name, Matcher(config, pretrained=False), dataclasses.asdict(config),
+                      methods.lightglue_base(config), folder=folder)
+    return card
+
+
 @pytest.mark.parametrize("name", sorted(release.MATCHERS))
 def test_every_committed_matcher_card_matches_its_weights_and_recipe(name):
     variant, seed = release.MATCHERS[name]
     assert models.released(name), f"scale release loads {name} from models/, which has no card: run make train"
-    card = models.read_card(name)
-    config = matchers.variant_config("release", variant)
-    assert card["architecture"] == json.loads(json.dumps(dataclasses.asdict(config)))
-    assert card["recipe"]["seed"] == seed and card["recipe"]["train"]["seed"] == seed
-    assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"] == \
-        card["recipe"]["release"]["steps"] == get_scale("release").matcher_release.steps_of(variant.name)
-    assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
-    methods.load_variant("release", variant.name, seed)   # sha256 and architecture checked
+    check_matcher_card(name, variant, seed, get_scale("release"))
+    methods.load_variant("release", variant.name, seed)   # as make figures loads it
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in models.next_dir().glob("*.json")))
+def test_every_staged_matcher_card_matches_its_weights_and_the_next_recipe(name):
+    """models/next/ (`release --next`): each card one of the next release's matchers, checked as
+    the committed ones are, against the next recipe."""
+    assert name in release.NEXT_MATCHERS, f"models/next/{name}.json is not a matcher of the next release"
+    check_matcher_card(name, *release.NEXT_MATCHERS[name], release.NEXT_SCALE, models.next_dir())
+
+
+def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path))
+    calls = []
+    monkeypatch.setattr(release, "release_matcher", lambda *a, **k: calls.append((a, k)) or {
+        "curve": [{"precision": 0.5, "recall": 0.2}], "steps": 1500, "dtype": "int4-delta", "bytes": 1})
+    name = "matcher-sg-finetuned-shoe-seed0"
+    assert release.main(["--next", "--only", name]) == 0
+    (args, kwargs), = calls
+    assert args == (release.NEXT_SCALE, *release.NEXT_MATCHERS[name])
+    assert kwargs == {"folder": tmp_path / "next", "keep_current": True}
+    assert "matcher-sg-finetuned-camera-seed0" not in release.NEXT_MATCHERS   # its recipe does not change
+    for argv in (["--next", "--only", "matcher-sg-finetuned-camera-seed0"], ["--next", "--repack"],
+                 ["--retrain-stale"]):
+        with pytest.raises(SystemExit):
+            release.main(argv)
+    (tmp_path / "next").mkdir()
+    (tmp_path / "next" / f"{name}.json").write_text("{}")          # damaged: stale, kept until asked
+    assert release.main(["--next", "--list", "--only", name]) == 0 and f"{name}: stale" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        release.main(["--next", "--only", name])
+    assert len(calls) == 1
+    assert release.main(["--next", "--only", name, "--retrain-stale"]) == 0 and len(calls) == 2
 
 
 def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypatch, tmp_path):
@@ -109,15 +154,15 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     methods.load_variant(longer, variant.name, 1)
     # staged (release --next): kept while its recipe's key holds, even with runs/ gone; else retrained
     staged = models.next_dir()
-    first = release.release_matcher(longer, variant, 1, progress=False, folder=staged)
+    first = release.release_matcher(longer, variant, 1, progress=False, folder=staged, keep_current=True)
     assert models.released(methods.release_name(variant, 1), staged) and first["steps"] == 4
     shutil.rmtree(matchers.release_artefact(longer.for_release_matcher(variant.name), variant, 1).folder)
     monkeypatch.setattr(release, "train_recorded", lambda *a, **k: pytest.fail("retrained"))
-    kept = release.release_matcher(longer, variant, 1, progress=False, folder=staged)
+    kept = release.release_matcher(longer, variant, 1, progress=False, folder=staged, keep_current=True)
     assert kept == json.loads(json.dumps(first)) and kept["sha256"] == models.sha256_file(
         models.weights_path(methods.release_name(variant, 1), staged))
     with pytest.raises(pytest.fail.Exception, match="retrained"):
-        release.release_matcher(S, variant, 1, progress=False, folder=staged)   # 3 steps: another key
+        release.release_matcher(S, variant, 1, progress=False, folder=staged, keep_current=True)  # another key
 
 
 def test_fig4_compares_each_training_seed_with_the_finetuned_model_of_its_own_seed(monkeypatch, tmp_path):
@@ -390,25 +435,12 @@ def test_variant_steps_train_and_key_a_release_matcher_at_its_own_steps():
         MatcherReleaseScale(variants=(short,), variant_steps=((long, 7),))
 
 
-@pytest.mark.parametrize("name", sorted(p.stem for p in models.next_dir().glob("*.json")))
-def test_every_staged_matcher_card_matches_its_weights_and_the_next_recipe(name):
-    """models/next/ (`release --next`): each card one of the next release's matchers, with its
-    weights, architecture and the next recipe's steps."""
-    assert name in release.NEXT_MATCHERS, f"models/next/{name}.json is not a matcher of the next release"
-    variant, seed = release.NEXT_MATCHERS[name]
-    card = models.read_card(name, folder=models.next_dir())     # sha256 of the weights checked
-    config = matchers.variant_config("release", variant)
-    assert card["architecture"] == json.loads(json.dumps(dataclasses.asdict(config)))
-    assert card["recipe"]["seed"] == seed and card["steps"] == card["curve"][-1]["step"] == \
-        card["recipe"]["train"]["steps"] == release.NEXT_SCALE.matcher_release.steps_of(variant.name)
-    assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
-    models.load_model(name, Matcher(config, pretrained=False), dataclasses.asdict(config),
-                      methods.lightglue_base(config), folder=models.next_dir())
-
-
 def test_all_released_weights_stay_under_60_mb():
-    total = sum(p.stat().st_size for p in models.models_dir().rglob("*.safetensors"))   # models/next/ too
-    assert total <= 60e6
+    """The release make figures loads, and the one it will load once models/next/ is promoted
+    (each staged model replacing its namesake)."""
+    now = {p.name: p.stat().st_size for p in models.models_dir().glob("*.safetensors")}
+    staged = {p.name: p.stat().st_size for p in models.next_dir().glob("*.safetensors")}
+    assert sum(now.values()) <= 60e6 and sum((now | staged).values()) <= 60e6
 
 
 def test_a_released_network_loads_predicts_as_trained_and_fails_clearly_when_damaged(monkeypatch, tmp_path):

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from safetensors.torch import load_file
 
-from lfm3d.io import config_differences, load_checkpoint, read_json, write_json
+from lfm3d.io import CorruptFileError, config_differences, load_checkpoint, read_json, write_json
 from lfm3d.shapes import SEEN_CATEGORIES
 from lfm3d.signaldata import load_crops
 from lfm3d.signalnet import UNet, count_parameters
@@ -133,16 +133,17 @@ def train_recorded(scale: str | Scale, variant: matchers.Variant, seed: int,
 
 
 def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, progress: bool = True,
-                    folder: Path | None = None) -> dict:
+                    folder: Path | None = None, keep_current: bool = False) -> dict:
     """Train (resumable, `train_recorded`, at the variant's own steps) the release matcher
     `variant` of training seed `seed` and write it to `folder` (default models/) with its card
     ("sessions": what each training session cost). Written in the most compact encoding
     (`_smallest_encoding`: fewest bytes among those whose validation precision and recall are at
     most 0.5 points below fp32's; the int4 / int8 differences from the pretrained LightGlue, else
-    fp16, else fp32). With a `folder`, a model already there whose card has this recipe's key is
-    kept (its card returned): a staged release survives the loss of runs/, a stale one is retrained."""
+    fp16, else fp32). `keep_current`: a model already in `folder` whose card has this recipe's
+    key is kept (its card returned; `current_card`), so a staged release survives the loss of
+    runs/; a stale one is retrained."""
     S = get_scale(scale).for_release_matcher(variant.name)
-    kept = current_card(S, variant, seed, folder) if folder is not None else None
+    kept = current_card(S, variant, seed, folder) if keep_current else None
     if kept is not None:
         return kept
     artefact, cost = train_recorded(S, variant, seed, progress)
@@ -179,11 +180,15 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
 
 def current_card(scale: str | Scale, variant: matchers.Variant, seed: int, folder: Path | None = None) -> dict | None:
     """The card of release matcher `variant` / `seed` in `folder` (default models/) if it was
-    trained by the recipe of `scale` as the code now keys it (same runs/ key), else None."""
+    trained by the recipe of `scale` as the code now keys it (same runs/ key), else None (none
+    there, another key, or a card that fails `models.read_card`'s checks)."""
     name = release_name(variant, seed)
     if not models.released(name, folder):
         return None
-    card = models.read_card(name, folder=folder)
+    try:
+        card = models.read_card(name, folder=folder)
+    except CorruptFileError:
+        return None
     key = matchers.release_artefact(get_scale(scale).for_release_matcher(variant.name), variant, seed).key
     return card if card["data"]["matcher_key"] == key else None
 
@@ -249,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--next", action="store_true",
                    help="the next release's matchers (scales.NEXT_RELEASE_MATCHERS), into models/next/; "
                         "those already there with their recipe's key are kept")
+    p.add_argument("--retrain-stale", action="store_true",
+                   help="with --next: retrain models of models/next/ whose key the code no longer gives")
     p.add_argument("--repack", action="store_true",
                    help="rewrite the committed --only matchers in the most compact encoding that keeps their scores")
     p.add_argument("--from", dest="folder", help="write the network trained in this runs/ folder (one --only)")
@@ -256,27 +263,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wall-s", type=float, help="the wall seconds of --from's training (when its train.json lacks it)")
     p.add_argument("--machine", help="the machine that trained --from, in words (when its train.json lacks it)")
     args = p.parse_args(argv)
-    scale, out_dir, matcher_set = ((NEXT_SCALE, models.next_dir(), NEXT_MATCHERS) if args.next
-                                  else ("release", None, MATCHERS))
-    if args.next and (args.repack or args.folder or set(args.only or ()) - set(NEXT_MATCHERS)):
-        p.error(f"--next trains the next release's matchers only: {sorted(NEXT_MATCHERS)}")
+    if args.retrain_stale and not args.next:
+        p.error("--retrain-stale acts on models/next/ (--next)")
+    if args.next:
+        return _main_next(p, args)
     if args.list:
-        for name in ([] if args.next else list(NETWORKS)) + list(matcher_set):
-            state = models.read_card(name, folder=out_dir)["sha256"][:12] if models.released(name, out_dir) \
-                else "not released"
-            if args.next and models.released(name, out_dir):
-                current = current_card(scale, *matcher_set[name], out_dir)
-                state += ", current" if current else ", stale: --next retrains it"
+        for name in list(NETWORKS) + list(MATCHERS):
+            state = models.read_card(name)["sha256"][:12] if models.released(name) else "not released"
             print(f"{name}: {state}")
         return 0
-    names = args.only or ([] if args.next else sorted(NETWORKS)) + sorted(matcher_set)
+    names = args.only or sorted(NETWORKS) + sorted(MATCHERS)
     if args.repack:
         names = args.only or [n for n in sorted(MATCHERS) if models.released(n)]
     if args.prepare:
-        for name in names:
-            if name in MATCHERS:
-                for split in ("release-train", "val"):
-                    matchers.variant_pairs(scale, MATCHERS[name][0], True, split)
+        _prepare("release", [n for n in names if n in MATCHERS])
         return 0
     if args.repack:
         for name in names:
@@ -296,10 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         t0 = time.time()
         if name in MATCHERS:
-            card = release_matcher(scale, *matcher_set[name], folder=out_dir)
-            last = card["curve"][-1]
-            print(f"{name}: {card['steps']} steps, validation precision {100 * last['precision']:.1f} % recall "
-                  f"{100 * last['recall']:.1f} %, {card['dtype']}, {card['bytes'] / 1e6:.1f} MB ({time.time() - t0:.0f} s)")
+            _report(name, release_matcher("release", *MATCHERS[name]), t0)
             continue
         signal, cats = NETWORKS[name]
         card = release_network("release", signal, cats, args.folder, **facts)
@@ -307,6 +304,50 @@ def main(argv: list[str] | None = None) -> int:
               f"{card['dtype']}, {card['bytes'] / 1e6:.1f} MB -> {models.weights_path(name)} "
               f"({time.time() - t0:.0f} s)")
     return 0
+
+
+def _main_next(p: argparse.ArgumentParser, args) -> int:
+    """--next: list, prepare or train the next release's matchers into models/next/, keeping
+    those already there with their recipe's key; a stale one (another key, or a damaged card) is
+    retrained only with --retrain-stale (each is hours of training)."""
+    if args.repack or args.folder:
+        p.error("--next trains the next release's matchers; --repack and --from act on models/")
+    stray = sorted(set(args.only or ()) - set(NEXT_MATCHERS))
+    if stray:
+        p.error(f"{stray} are not matchers of the next release (those whose recipe changes): {sorted(NEXT_MATCHERS)}")
+    folder, names = models.next_dir(), args.only or sorted(NEXT_MATCHERS)
+    states = {n: "not staged" if not models.released(n, folder) else
+              "current" if current_card(NEXT_SCALE, *NEXT_MATCHERS[n], folder) else "stale" for n in names}
+    if args.list:
+        for name in names:
+            print(f"{name}: {states[name]}")
+        return 0
+    stale = [n for n in names if states[n] == "stale"]
+    if stale and not args.retrain_stale:
+        p.error(f"models/next/ holds {stale}, trained by another recipe or code than this one (their key "
+                "differs) or damaged: retrain them with --retrain-stale, or check out the code that keyed them")
+    if args.prepare:
+        _prepare(NEXT_SCALE, names)
+        return 0
+    for name in names:
+        t0 = time.time()
+        _report(name, release_matcher(NEXT_SCALE, *NEXT_MATCHERS[name], folder=folder, keep_current=True), t0,
+                "kept" if states[name] == "current" else "trained", models.weights_path(name, folder))
+    return 0
+
+
+def _prepare(scale: str | Scale, names: list[str]) -> None:
+    """Render and featurise the training and validation pairs of release matchers `names`."""
+    for name in names:
+        for split in ("release-train", "val"):
+            matchers.variant_pairs(scale, MATCHERS[name][0], True, split)
+
+
+def _report(name: str, card: dict, t0: float, how: str = "trained", path: Path | None = None) -> None:
+    last = card["curve"][-1]
+    print(f"{name}: {how}, {card['steps']} steps, validation precision {100 * last['precision']:.1f} % recall "
+          f"{100 * last['recall']:.1f} %, {card['dtype']}, {card['bytes'] / 1e6:.1f} MB -> "
+          f"{path or models.weights_path(name)} ({time.time() - t0:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -182,11 +182,15 @@ RELEASE_MATCHERS = MatcherReleaseScale(
 # seeds: the NOCS matcher's test-regime recall +3.9 / +2.7 points, the NOCS gain wider; README
 # "Which training pairs, how many steps"). Each of them takes ~2 h of one core here, so they are
 # trained a few a session into models/next/ (`python -m lfm3d.experiments.release --next`; a
-# model already there with its recipe's key is kept, not retrained) and promoted together to
-# RELEASE_MATCHERS and models/ once all are there: every row of a comparison keeps one schedule.
+# model already there with its recipe's key is kept, not retrained; one the code no longer keys
+# so, e.g. after an edit of lfm3d/matcher.py, lfm3d/train.py or experiments/matchers.py, is
+# stale and retrained only with --retrain-stale) and promoted together (their files moved to
+# models/, these variant_steps into RELEASE_MATCHERS) once all are there: every row of a
+# comparison keeps one schedule.
 NEXT_RELEASE_MATCHERS = dataclasses.replace(
-    RELEASE_MATCHERS, variant_steps=tuple((name, 1500) for name in RELEASE_MATCHERS.variants +
-                                          ("LFM-3D NOCS (shoe, rendered NOCS)",)))
+    RELEASE_MATCHERS, variant_steps=RELEASE_MATCHERS.variant_steps + tuple(
+        (name, 1500) for name in ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)",
+                                  "LFM-3D NOCS (shoe, rendered NOCS)")))
 
 
 @dataclass(frozen=True)
