@@ -436,11 +436,12 @@ def test_variant_steps_train_and_key_a_release_matcher_at_its_own_steps():
 
 
 def test_all_released_weights_stay_under_60_mb():
-    """The release make figures loads, and the one it will load once models/next/ is promoted
-    (each staged model replacing its namesake)."""
+    """The release make figures loads, the one it will load once models/next/ is promoted
+    (each staged model replacing its namesake), and both together as committed."""
     now = {p.name: p.stat().st_size for p in models.models_dir().glob("*.safetensors")}
     staged = {p.name: p.stat().st_size for p in models.next_dir().glob("*.safetensors")}
     assert sum(now.values()) <= 60e6 and sum((now | staged).values()) <= 60e6
+    assert sum(now.values()) + sum(staged.values()) <= 60e6          # and all committed at once
 
 
 def test_a_released_network_loads_predicts_as_trained_and_fails_clearly_when_damaged(monkeypatch, tmp_path):
