@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import save
 
 from lfm3d import io
 from lfm3d.experiments import datasets, estimators, matchers, methods, models, release, results, tables
@@ -85,8 +86,8 @@ def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage
     assert args == (release.NEXT_SCALE, *release.NEXT_MATCHERS[name])
     assert kwargs == {"folder": tmp_path / "next", "keep_current": True}
     assert "matcher-sg-finetuned-camera-seed0" not in release.NEXT_MATCHERS   # its recipe does not change
-    for argv in (["--next", "--only", "matcher-sg-finetuned-camera-seed0"], ["--next", "--repack"],
-                 ["--retrain-stale"]):
+    for argv in (["--next", "--only", "matcher-sg-finetuned-camera-seed0"], ["--retrain-stale"],
+                 ["--next", "--repack", "--only", "matcher-sg-nocs-shoe-seed0"]):      # the last: not staged
         with pytest.raises(SystemExit):
             release.main(argv)
     (tmp_path / "next").mkdir()
@@ -96,6 +97,13 @@ def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage
         release.main(["--next", "--only", name])
     assert len(calls) == 1
     assert release.main(["--next", "--only", name, "--retrain-stale"]) == 0 and len(calls) == 2
+    # --next --repack: the staged and current ones, in models/next/, against the next recipe
+    repacked = []
+    monkeypatch.setattr(release, "current_card", lambda *a, **k: {"current": True})
+    monkeypatch.setattr(release, "repack_matcher", lambda *a, **k: repacked.append((a, k)) or {
+        "dtype": "int4-delta", "bytes": 1, "precision": {}})
+    assert release.main(["--next", "--repack"]) == 0
+    assert repacked == [((release.NEXT_SCALE, *release.NEXT_MATCHERS[name]), {"folder": tmp_path / "next"})]
 
 
 def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypatch, tmp_path):
@@ -376,23 +384,26 @@ def test_a_low_rank_delta_keeps_the_singular_directions_that_hold_the_energy(mon
         models.decode_state(tensors, other)
 
 
-def test_the_smallest_encoding_at_most_half_a_point_below_fp32_is_chosen():
+def test_the_smallest_encoding_at_most_one_point_below_fp32_is_chosen():
     def s(p, r, nbytes):
         return {"precision": p, "recall": r, "bytes": nbytes}
     fp32 = s(0.40, 0.10, 400)
+    assert release.ENCODING_TOLERANCE == 0.01
     assert release._smallest_encoding({"float32": fp32, "float16": s(0.401, 0.10, 200),
-                                       "int8-delta": s(0.396, 0.099, 100)}) == "int8-delta"
+                                       "int8-delta": s(0.391, 0.09, 100)}) == "int8-delta"  # 0.9, 1.0 below
     assert release._smallest_encoding({"float32": fp32, "float16": s(0.401, 0.10, 200),
-                                       "int8-delta": s(0.394, 0.10, 100)}) == "float16"   # 0.6 points below
+                                       "int8-delta": s(0.389, 0.10, 100)}) == "float16"   # 1.1 points below
+    assert release._smallest_encoding({"float32": fp32, "float16": s(0.40, 0.10, 200),
+                                       "int8-delta": s(0.40, 0.089, 100)}) == "float16"   # recall too
     assert release._smallest_encoding({"float32": fp32, "int8-delta": s(0.43, 0.12, 100),
                                        "int4-delta": s(0.40, 0.10, 60)}) == "int4-delta"  # higher scores pass
-    assert release._smallest_encoding({"float32": fp32, "float16": s(0.40, 0.09, 200)}) == "float32"
+    assert release._smallest_encoding({"float32": fp32, "float16": s(0.40, 0.085, 200)}) == "float32"
     # fewest bytes wins, whatever the order of ENCODINGS; an entry without bytes is no candidate
     assert release._smallest_encoding({"float32": fp32, "int4-delta-energy90": s(0.40, 0.10, 90),
                                        "int4-delta-energy99": s(0.40, 0.10, 50), "int4-delta": {
                                            "precision": 0.4, "recall": 0.1}}) == "int4-delta-energy99"
     # a repack scores against its card's fp32 (the file holds another encoding)
-    assert release._smallest_encoding({"int8-delta": s(0.40, 0.10, 100), "int4-delta": s(0.39, 0.10, 60)},
+    assert release._smallest_encoding({"int8-delta": s(0.40, 0.10, 100), "int4-delta": s(0.385, 0.10, 60)},
                                       fp32) == "int8-delta"
     nan = s(float("nan"), 0.0, 400)                    # nothing predicted: NaN precision passes only against NaN
     assert release._smallest_encoding({"float32": nan, "float16": {**nan, "bytes": 200},
@@ -440,8 +451,29 @@ def test_all_released_weights_stay_under_60_mb():
     (each staged model replacing its namesake), and both together as committed."""
     now = {p.name: p.stat().st_size for p in models.models_dir().glob("*.safetensors")}
     staged = {p.name: p.stat().st_size for p in models.next_dir().glob("*.safetensors")}
-    assert sum(now.values()) <= 60e6 and sum((now | staged).values()) <= 60e6
-    assert sum(now.values()) + sum(staged.values()) <= 60e6          # and all committed at once
+    assert models.BUDGET_BYTES == 60e6 and sum((now | staged).values()) <= 60e6
+    assert sum(now.values()) + sum(staged.values()) == models.committed_bytes() <= 60e6   # all at once
+
+
+def test_a_model_that_would_break_the_budget_is_not_written(monkeypatch, tmp_path):
+    """save_model refuses (BudgetError, nothing written) a file that would take models/ and
+    models/next/ together over BUDGET_BYTES; the file it overwrites is not counted, nor a folder
+    that is not committed."""
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
+    net = torch.nn.Linear(10, 10)               # 110 fp32 values: 440 bytes of tensors
+    card = {k: 0 for k in models.CARD_KEYS}
+    size = len(save(models.encode_state(net, "float32")))
+    models.next_dir().mkdir(parents=True)
+    (models.next_dir() / "other.safetensors").write_bytes(b"x" * 1000)
+    monkeypatch.setattr(models, "BUDGET_BYTES", 1000 + size)
+    models.save_model("a", net, card)                              # exactly at the budget
+    models.save_model("a", net, card)                              # overwriting itself: still fits
+    assert models.committed_bytes() == 1000 + size
+    with pytest.raises(models.BudgetError, match="over the .* MB budget: not written"):
+        models.save_model("b", net, card, folder=models.next_dir())
+    assert not models.weights_path("b", models.next_dir()).exists() and not models.released("b", models.next_dir())
+    models.save_model("b", net, card, folder=tmp_path / "elsewhere")   # not committed: not counted
+    assert models.committed_bytes() == 1000 + size
 
 
 def test_a_released_network_loads_predicts_as_trained_and_fails_clearly_when_damaged(monkeypatch, tmp_path):

@@ -40,6 +40,7 @@ from lfm3d.io import CorruptFileError, atomic_write_bytes, config_differences, r
 
 from .cache import REPO_ROOT
 
+BUDGET_BYTES = 60_000_000     # all committed weights (models/ and models/next/ together)
 CARD_KEYS = ("name", "kind", "architecture", "recipe", "data", "steps", "train_cpu_s", "wall_s", "machine",
              "commit", "dtype", "sha256", "bytes", "curve", "metric", "reproduce")
 
@@ -51,6 +52,10 @@ FACTORS = ("@lowrank_a", "@lowrank_b")          # of a low-rank one: difference 
 # auxiliary entry suffix -> the suffixes of the entries it may belong to
 _AUXILIARIES = {SCALE: (DELTA, DELTA4), FACTORS[0] + "_scale": (FACTORS[0],), FACTORS[1]: (FACTORS[0],),
                 FACTORS[1] + "_scale": (FACTORS[1],)}
+
+
+class BudgetError(ValueError):
+    """Writing a model would take the committed weights over BUDGET_BYTES."""
 
 
 class ModelMismatchError(ValueError):
@@ -290,17 +295,40 @@ def tensor_bytes(tensors: dict[str, torch.Tensor]) -> int:
     return sum(t.numel() * t.element_size() for t in tensors.values())
 
 
+def committed_bytes(replacing: Path | None = None) -> int:
+    """The bytes of every weights file of models/ and models/next/, less `replacing`'s (a file
+    about to be overwritten)."""
+    files = set(models_dir().glob("*.safetensors")) | set(next_dir().glob("*.safetensors"))
+    return sum(f.stat().st_size for f in files if replacing is None or f.resolve() != replacing.resolve())
+
+
+def check_budget(name: str, nbytes: int, folder: Path | None = None) -> None:
+    """BudgetError when writing `nbytes` of weights as <folder>/<name>.safetensors would take the
+    committed weights (`committed_bytes`, that file's old version not counted) over BUDGET_BYTES;
+    a folder other than models/ and models/next/ is not committed, not checked."""
+    path = weights_path(name, folder)
+    if path.parent.resolve() not in (models_dir().resolve(), next_dir().resolve()):
+        return
+    total = committed_bytes(path) + nbytes
+    if total > BUDGET_BYTES:
+        raise BudgetError(f"{path} ({nbytes / 1e6:.1f} MB) would take the committed weights to {total / 1e6:.1f} MB, "
+                          f"over the {BUDGET_BYTES / 1e6:.0f} MB budget: not written (its training stays in runs/); "
+                          "repack others (release --repack) or promote models/next/ first")
+
+
 def save_model(name: str, module: torch.nn.Module, card: dict, encoding: str = "float32",
                base: Base | None = None, folder: Path | None = None) -> dict:
     """Write <folder, default models/>/<name>.safetensors in `encoding` (`encode_state`; a delta
     one from `base`) and its card (`card` + name, dtype, sha256, bytes, and base for a delta
-    one), both atomically; returns the card. The card must hold every CARD_KEYS field but those this
-    function fills."""
+    one), both atomically; BudgetError, nothing written, when the file would take the committed
+    weights over BUDGET_BYTES (`check_budget`). Returns the card, which must hold every CARD_KEYS
+    field but those this function fills."""
     missing = [k for k in CARD_KEYS if k not in card and k not in ("name", "dtype", "sha256", "bytes")]
     if missing:
         raise ValueError(f"card of {name!r} lacks {missing}")
-    tensors = encode_state(module, encoding, base)
-    path = atomic_write_bytes(weights_path(name, folder), save(tensors))
+    data = save(encode_state(module, encoding, base))
+    check_budget(name, len(data), folder)
+    path = atomic_write_bytes(weights_path(name, folder), data)
     card = {k: v for k, v in card.items() if k != "base"}
     if is_delta(encoding):
         card["base"] = {"source": base.source, "sha256": base.sha256}
