@@ -54,6 +54,8 @@ def check_matcher_card(name: str, variant, seed: int, scale, folder=None) -> dic
     assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"] == \
         card["recipe"]["release"]["steps"] == scale.matcher_release.steps_of(variant.name)
     assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
+    # written in the smallest encoding within the tolerance it was chosen at (0.5 points: uncarded)
+    assert card["dtype"] == release._smallest_encoding(card["precision"], tolerance=card.get("encoding_tolerance", 0.005))
     models.load_model(name, Matcher(config, pretrained=False), dataclasses.asdict(config),
                       methods.lightglue_base(config), folder=folder)
     return card
@@ -93,8 +95,9 @@ def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage
     (tmp_path / "next").mkdir()
     (tmp_path / "next" / f"{name}.json").write_text("{}")          # damaged: stale, kept until asked
     assert release.main(["--next", "--list", "--only", name]) == 0 and f"{name}: stale" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        release.main(["--next", "--only", name])
+    for argv in (["--next", "--only", name], ["--next", "--repack"], ["--next", "--repack", "--retrain-stale"]):
+        with pytest.raises(SystemExit):                    # a stale one is neither trained on nor repacked
+            release.main(argv)
     assert len(calls) == 1
     assert release.main(["--next", "--only", name, "--retrain-stale"]) == 0 and len(calls) == 2
     # --next --repack: the staged and current ones, in models/next/, against the next recipe
@@ -130,15 +133,23 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     assert set(card["precision"]) == set(models.ENCODINGS)
     if models.is_delta(card["dtype"]):
         assert card["base"]["sha256"] == methods.lightglue_base(matchers.variant_config(S, variant)).sha256
-    # a committed fp16 file re-encoded (release --repack): scores re-measured, the weights kept
+    assert card["encoding_tolerance"] == release.ENCODING_TOLERANCE
+    # a committed fp16 file re-encoded (release --repack; every encoding passing at this
+    # tolerance): each smaller encoding scored anew from the file (the card's planted score
+    # replaced), the smallest written, the weights kept
     name = methods.release_name(variant, 1)
-    models.save_model(name, one, {k: v for k, v in card.items() if k != "precision"} |
-                      {"precision": {e: card["precision"][e] for e in ("float32", "float16")}}, "float16")
+    planted = {"precision": 1.0, "recall": 1.0, "bytes": 1}
+    models.save_model(name, one, {k: v for k, v in card.items() if k != "precision"} | {"precision": {
+        **{e: card["precision"][e] for e in ("float32", "float16")}, "int4-delta": planted}}, "float16")
+    monkeypatch.setattr(release, "ENCODING_TOLERANCE", 2.0)
     repacked = release.repack_matcher(S, variant, 1, progress=False)
-    assert repacked["dtype"] != "float32"                         # never back to the larger fp32
-    if models.is_delta(repacked["dtype"]):
-        assert repacked["repacked"]["from"] == "float16" and set(repacked["precision"]) == set(models.ENCODINGS)
-        assert all(repacked["precision"][e] == card["precision"][e] for e in ("float32", "float16"))  # kept
+    assert repacked["dtype"] == min((e for e in models.ENCODINGS if models.is_delta(e)),
+                                    key=lambda e: repacked["precision"][e]["bytes"])
+    assert repacked["repacked"]["from"] == "float16" and repacked["encoding_tolerance"] == 2.0
+    assert set(repacked["precision"]) == set(models.ENCODINGS) and repacked["precision"]["int4-delta"] != planted
+    assert all(repacked["precision"][e] == card["precision"][e] for e in ("float32", "float16"))  # kept
+    monkeypatch.undo()
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
     for k, v in methods.load_variant(S, variant.name, 1).state_dict().items():
         assert torch.allclose(v, trained[k], atol=1e-2), k
     with pytest.raises(FileNotFoundError, match="make train"):
@@ -463,17 +474,21 @@ def test_a_model_that_would_break_the_budget_is_not_written(monkeypatch, tmp_pat
     net = torch.nn.Linear(10, 10)               # 110 fp32 values: 440 bytes of tensors
     card = {k: 0 for k in models.CARD_KEYS}
     size = len(save(models.encode_state(net, "float32")))
-    models.next_dir().mkdir(parents=True)
-    (models.next_dir() / "other.safetensors").write_bytes(b"x" * 1000)
     monkeypatch.setattr(models, "BUDGET_BYTES", 1000 + size)
-    models.save_model("a", net, card)                              # exactly at the budget
-    models.save_model("a", net, card)                              # overwriting itself: still fits
+    models.save_model("a", net, card)                              # no models/next/ yet
+    models.next_dir().mkdir()
+    (models.next_dir() / "other.safetensors").write_bytes(b"x" * 1000)
+    models.save_model("a", net, card)                              # exactly at the budget, overwriting itself
     assert models.committed_bytes() == 1000 + size
     with pytest.raises(models.BudgetError, match="over the .* MB budget: not written"):
         models.save_model("b", net, card, folder=models.next_dir())
     assert not models.weights_path("b", models.next_dir()).exists() and not models.released("b", models.next_dir())
     models.save_model("b", net, card, folder=tmp_path / "elsewhere")   # not committed: not counted
     assert models.committed_bytes() == 1000 + size
+    monkeypatch.setattr(models, "BUDGET_BYTES", 1000)                  # over it already: a file may shrink
+    models.save_model("a", net, card, "float16")
+    with pytest.raises(models.BudgetError):
+        models.save_model("a", net, card)                              # but not grow back
 
 
 def test_a_released_network_loads_predicts_as_trained_and_fails_clearly_when_damaged(monkeypatch, tmp_path):

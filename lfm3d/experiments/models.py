@@ -304,15 +304,16 @@ def committed_bytes(replacing: Path | None = None) -> int:
 
 def check_budget(name: str, nbytes: int, folder: Path | None = None) -> None:
     """BudgetError when writing `nbytes` of weights as <folder>/<name>.safetensors would take the
-    committed weights (`committed_bytes`, that file's old version not counted) over BUDGET_BYTES;
-    a folder other than models/ and models/next/ is not committed, not checked."""
+    committed weights (`committed_bytes`, that file's old version not counted) over BUDGET_BYTES
+    and is not smaller than the file it replaces (a repack may always shrink); a folder other
+    than models/ and models/next/ is not committed, not checked."""
     path = weights_path(name, folder)
     if path.parent.resolve() not in (models_dir().resolve(), next_dir().resolve()):
         return
-    total = committed_bytes(path) + nbytes
-    if total > BUDGET_BYTES:
+    total, old = committed_bytes(path) + nbytes, path.stat().st_size if path.exists() else 0
+    if total > BUDGET_BYTES and nbytes >= old:
         raise BudgetError(f"{path} ({nbytes / 1e6:.1f} MB) would take the committed weights to {total / 1e6:.1f} MB, "
-                          f"over the {BUDGET_BYTES / 1e6:.0f} MB budget: not written (its training stays in runs/); "
+                          f"over the {BUDGET_BYTES / 1e6:.0f} MB budget: not written (a training stays in runs/); "
                           "repack others (release --repack) or promote models/next/ first")
 
 

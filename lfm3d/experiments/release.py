@@ -37,9 +37,9 @@ NETWORKS = {estimators.network_name(signal, cats): (signal, cats)
 MATCHERS = {release_name(v, seed): (v, seed) for v, seed in
             ((matchers.variant_by_name(name), seed) for name, seed in get_scale("release").matcher_release.releases())}
 # An encoding is kept when its validation precision and recall are at most this below fp32's
-# (1 point; 0.5 for the files written before it): measured on the 64 validation pairs of a
-# 1500-step shoe matcher, the pooled scores' own bootstrap SE is 6.6 / 4.2 points, the paired
-# difference of its int4 file 0.6 / 0.2 (README "Release models").
+# (1 point; 0.5 for cards without "encoding_tolerance"): on the 64 validation pairs of the
+# 1500-step SG-Finetuned (shoe) seed 1, the pooled scores' own bootstrap SE is 6.6 / 4.2 points,
+# its int4-delta file's paired difference -0.7 +- 0.6 / -0.1 +- 0.2 (benchmarks/encoding_noise.py).
 ENCODING_TOLERANCE = 0.01
 # The next release (`--next`, into models/next/): the scale, and its matchers whose recipe differs
 NEXT_SCALE = replace(get_scale("release"), matcher_release=NEXT_RELEASE_MATCHERS)
@@ -214,14 +214,15 @@ def _encoding_scores(model: Matcher, config, val: list[dict], base: models.Base 
     return scores
 
 
-def _smallest_encoding(scores: dict[str, dict], reference: dict | None = None, fallback: str = "float32") -> str:
+def _smallest_encoding(scores: dict[str, dict], reference: dict | None = None, fallback: str = "float32",
+                       tolerance: float | None = None) -> str:
     """The encoding of fewest bytes among `scores` (those with "bytes") whose validation precision
-    and recall are at most ENCODING_TOLERANCE below `reference`'s (default: float32's; NaN
-    precision, nothing predicted, passes only against NaN); `fallback` when none is."""
-    reference = reference or scores["float32"]
+    and recall are at most `tolerance` (default ENCODING_TOLERANCE) below `reference`'s (default:
+    float32's; NaN precision, nothing predicted, passes only against NaN); `fallback` when none is."""
+    reference, tolerance = reference or scores["float32"], ENCODING_TOLERANCE if tolerance is None else tolerance
 
     def kept(a: float, b: float) -> bool:
-        return bool(np.isnan(a) and np.isnan(b)) or (not np.isnan(a) and a >= b - ENCODING_TOLERANCE - 1e-12)
+        return bool(np.isnan(a) and np.isnan(b)) or (not np.isnan(a) and a >= b - tolerance - 1e-12)
     fine = [e for e in models.ENCODINGS if e in scores and "bytes" in scores[e] and all(
         kept(scores[e][k], reference[k]) for k in ("precision", "recall"))]
     return min(fine, key=lambda e: scores[e]["bytes"], default=fallback)
@@ -241,6 +242,8 @@ def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pro
     held = models.tensor_bytes(load_file(str(models.weights_path(name, folder))))
     smaller = [e for e in models.ENCODINGS if (base is not None or not models.is_delta(e))
                and models.tensor_bytes(models.encode_state(model, e, base)) < held]
+    if not smaller:
+        return card
     val = matchers.variant_pairs(S, variant, progress, "val")
     fresh = _encoding_scores(model.eval(), config, val, base, smaller)
     current = {**card["precision"][card["dtype"]], "bytes": held}
@@ -289,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.repack:
         if set(names) - set(MATCHERS):
             p.error(f"--repack rewrites matchers; {sorted(set(names) - set(MATCHERS))} are signal networks")
-        _repack("release", names)
+        _repack("release", MATCHERS, names)
         return 0
     if args.folder and len(names) != 1:
         p.error("--from needs exactly one --only NAME")
@@ -329,16 +332,18 @@ def _main_next(p: argparse.ArgumentParser, args) -> int:
             print(f"{name}: {states[name]}")
         return 0
     stale = [n for n in names if states[n] == "stale"]
-    if stale and not args.retrain_stale:
+    if stale and not args.retrain_stale and not args.repack:
         p.error(f"models/next/ holds {stale}, trained by another recipe or code than this one (their key "
                 "differs) or damaged: retrain them with --retrain-stale, or check out the code that keyed them")
     if args.prepare:
         _prepare(NEXT_SCALE, names)
         return 0
     if args.repack:
-        if args.only and any(states[n] == "not staged" for n in names):
-            p.error(f"--repack rewrites staged matchers; not staged: {[n for n in names if states[n] == 'not staged']}")
-        _repack(NEXT_SCALE, [n for n in names if states[n] == "current"], folder)
+        unfit = [n for n in names if states[n] == "stale" or args.only and states[n] == "not staged"]
+        if unfit:
+            p.error(f"--repack rewrites current staged matchers; {unfit} are "
+                    f"{'/'.join(sorted({states[n] for n in unfit}))}: not repacked")
+        _repack(NEXT_SCALE, NEXT_MATCHERS, [n for n in names if states[n] == "current"], folder)
         return 0
     for name in names:
         t0 = time.time()
@@ -354,10 +359,10 @@ def _prepare(scale: str | Scale, names: list[str]) -> None:
             matchers.variant_pairs(scale, MATCHERS[name][0], True, split)
 
 
-def _repack(scale: str | Scale, names: list[str], folder: Path | None = None) -> None:
+def _repack(scale: str | Scale, of: dict, names: list[str], folder: Path | None = None) -> None:
+    """Repack matchers `names` of `of` (MATCHERS or NEXT_MATCHERS) in `folder`."""
     for name in names:
-        variant, seed = (NEXT_MATCHERS if folder else MATCHERS)[name]
-        card = repack_matcher(scale, variant, seed, folder=folder)
+        card = repack_matcher(scale, *of[name], folder=folder)
         print(f"{name}: {card['dtype']}, {card['bytes'] / 1e6:.1f} MB, validation scores {card['precision']}")
 
 
