@@ -159,7 +159,7 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
     model.load_state_dict(state["model"])
     val = matchers.variant_pairs(S, variant, progress, "val")
     base = lightglue_base(config)
-    scores = _encoding_scores(model, config, val, base, models.ENCODINGS)
+    scores = _encoding_scores(config, val, base, _encoded(model, base))
     history = state["history"]
     name = release_name(variant, seed)
     made = read_json(artefact.folder / "artefact.json", required=("params", "from", "code"))
@@ -200,13 +200,17 @@ def current_card(scale: str | Scale, variant: matchers.Variant, seed: int, folde
     return card if card["data"]["matcher_key"] == key else None
 
 
-def _encoding_scores(model: Matcher, config, val: list[dict], base: models.Base | None, encodings) -> dict[str, dict]:
-    """{encoding: validation precision and recall of `model` as loaded back from it, and the
-    bytes of its tensors} for each of `encodings` it can be written in (the delta ones only
-    with a `base`)."""
+def _encoded(model: Matcher, base: models.Base | None) -> dict[str, dict]:
+    """{encoding: `model`'s tensors in it} for every encoding it can be written in (the delta
+    ones only with a `base`)."""
+    return {e: models.encode_state(model, e, base) for e in models.ENCODINGS if base is not None or not models.is_delta(e)}
+
+
+def _encoding_scores(config, val: list[dict], base: models.Base | None, encoded: dict[str, dict]) -> dict[str, dict]:
+    """{encoding: validation precision and recall of the model as loaded back from its tensors
+    `encoded[encoding]`, and their bytes}."""
     scores = {}
-    for encoding in (e for e in encodings if base is not None or not models.is_delta(e)):
-        tensors = models.encode_state(model, encoding, base)
+    for encoding, tensors in encoded.items():
         copy = Matcher(config, pretrained=False)
         copy.load_state_dict(models.decode_state(tensors, base))     # copied into the module's dtypes
         r = train.validate(copy.eval(), val)
@@ -240,12 +244,10 @@ def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pro
     model, base = Matcher(config, pretrained=False), lightglue_base(config)
     card = models.load_model(name, model, asdict(config), base, folder=folder)
     held = models.tensor_bytes(load_file(str(models.weights_path(name, folder))))
-    smaller = [e for e in models.ENCODINGS if (base is not None or not models.is_delta(e))
-               and models.tensor_bytes(models.encode_state(model, e, base)) < held]
+    smaller = {e: t for e, t in _encoded(model, base).items() if models.tensor_bytes(t) < held}
     if not smaller:
         return card
-    val = matchers.variant_pairs(S, variant, progress, "val")
-    fresh = _encoding_scores(model.eval(), config, val, base, smaller)
+    fresh = _encoding_scores(config, matchers.variant_pairs(S, variant, progress, "val"), base, smaller)
     current = {**card["precision"][card["dtype"]], "bytes": held}
     encoding = _smallest_encoding({**fresh, card["dtype"]: current}, card["precision"]["float32"], card["dtype"])
     if encoding == card["dtype"]:
