@@ -180,12 +180,12 @@ def test_targets_are_read_off_the_records_at_every_seed():
                as_json("table1", ft, "shoe", "acc@15 - 2D matcher (pretrained)", 9.0, 2.0, 15.0)]
     found = {w: (p, o, t, m) for w, p, o, t, m in results.targets(records)}
     assert found["ground-truth matches per shoe pair (median)"] == ("–", "41.0", "≥ 40", "met")
-    assert found["pose from all ground-truth matches, shoe Acc@15 (%)"][3] == "missed"     # 80 < 85
-    # seed 0 meets 25 %, seed 1 does not: missed, both shown
+    assert found["pose from all ground-truth matches, shoe Acc@15 (%)"][3] == "missed (by 5.0)"     # 80 < 85
+    # seed 0 meets 25 %, seed 1 does not: missed by seed 1's shortfall, both shown
     paper, ours, target, met = found[f"{ft} Fig. 4 max recall (%)"]
-    assert (paper, met) == ("44.3", "missed") and "training seed 1: 24.0 [18.0, 29.0]" in ours
+    assert (paper, met) == ("44.3", "missed (by 1.0)") and "training seed 1: 24.0 [18.0, 29.0]" in ours
     assert found[f"{lfm} − {ft}: max-recall gain (points)"][2:] == ("≥ 5, interval above 0", "met")
     acc = found[f"{lfm} − {ft}: Acc@15, paired (points)"]
-    assert acc[0] == "+8.6" and acc[3] == "missed"             # 40.2 - 31.6 in the paper; ours contains 0
+    assert acc[0] == "+8.6" and acc[3] == "missed (lower end -1.0)"   # 40.2 - 31.6 in the paper; ours contains 0
     assert found[f"{ft} − 2D matcher (pretrained): Acc@15 on shoe, paired (points)"][::3] == ("+23.0", "met")
     assert found[f"{ft} Acc@15 (%)"][1:] == ("–", "≥ 15", results.MISSING)

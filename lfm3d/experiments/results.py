@@ -217,11 +217,20 @@ def targets(records: list[dict]) -> list[tuple[str, str, str, str, str]]:
         if not found:
             out.append((what, paper_value, "–", _target_text(minimum, above_zero), MISSING))
             continue
-        met = all((minimum is None or r["value"] >= minimum) and (not above_zero or (r["ci_low"] or 0) > 0)
-                  for _, r in found)
         ours = "; ".join((f"{label}: " if len(found) > 1 else "") + _cell(r) for label, r in found)
-        out.append((what, paper_value, ours, _target_text(minimum, above_zero), "met" if met else "missed"))
+        out.append((what, paper_value, ours, _target_text(minimum, above_zero),
+                    _shortfall([r for _, r in found], minimum, above_zero)))
     return out
+
+
+def _shortfall(found: list[dict], minimum: float | None, above_zero: bool) -> str:
+    """Met when every seed's record meets the target, else missed, and by how much at the worst
+    seed: the value's distance below `minimum`, the interval's lower end (at or below 0)."""
+    short = [f"by {minimum - v:.1f}" for v in [min(r["value"] for r in found)] if minimum is not None and v < minimum]
+    lows = [r["ci_low"] for r in found if above_zero]
+    if above_zero and (None in lows or min(lows) <= 0):
+        short.append("no interval" if None in lows else f"lower end {min(lows):.1f}")
+    return f"missed ({'; '.join(short)})" if short else "met"
 
 
 def _target_text(minimum: float | None, above_zero: bool) -> str:
@@ -246,7 +255,8 @@ def results_markdown(records: list[dict], header: str) -> str:
              "| claim | ours (95% interval) | verdict |", "| --- | --- | --- |"]
     parts += [f"| {c} | {e} | {v} |" for c, e, v in claims(records)]
     parts += ["", "## Targets of the paper-regime issue (rendered 90–120° test pairs)\n",
-              "Where one is missed, the release matchers' cards (`models/`) and "
+              "A missed one says by how much at its worst training seed (the shortfall below the "
+              "minimum, the interval's lower end); the release matchers' cards (`models/`) and "
               "`figures/training_curves.png` show the validation curves it comes from.\n",
               "| what | paper | ours (95% interval) | target | |", "| --- | --- | --- | --- | --- |"]
     parts += [f"| {w} | {p} | {o} | {t} | {m} |" for w, p, o, t, m in targets(records)]
