@@ -1,6 +1,6 @@
 """How finely the validation pairs resolve a release matcher's scores, to set the encoding
 tolerance (`release.ENCODING_TOLERANCE`): the bootstrap SE (2000 resamples of the validation
-pairs) of the pooled precision / recall of a staged matcher's fp32 weights (its checkpoint in
+pairs) of the pooled precision / recall of a release matcher's fp32 weights (its checkpoint in
 runs/release/), and the paired difference (with its SE) of its int4 encodings.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/encoding_noise.py matcher-sg-finetuned-shoe-seed1
@@ -18,13 +18,14 @@ from lfm3d.io import load_checkpoint  # noqa: E402
 from lfm3d.matcher import Matcher  # noqa: E402
 from lfm3d.experiments import matchers, models, release  # noqa: E402
 from lfm3d.experiments.methods import lightglue_base  # noqa: E402
+from lfm3d.experiments.scales import get_scale  # noqa: E402
 
 ap = argparse.ArgumentParser()
-ap.add_argument("name", choices=sorted(release.NEXT_MATCHERS))
+ap.add_argument("name", choices=sorted(release.MATCHERS))
 ap.add_argument("--encodings", nargs="+", default=["int4-delta", "int4-delta-energy90", "int4-delta-energy95"])
 args = ap.parse_args()
-variant, seed = release.NEXT_MATCHERS[args.name]
-S = release.NEXT_SCALE.for_release_matcher(variant.name)
+variant, seed = release.MATCHERS[args.name]
+S = get_scale("release").for_release_matcher(variant.name)
 state = load_checkpoint(matchers.release_artefact(S, variant, seed).folder / "model.pt", required=("model",))
 config, val = matchers.variant_config(S, variant), matchers.variant_pairs(S, variant, False, "val")
 base = lightglue_base(config)

@@ -79,9 +79,16 @@ def test_every_staged_matcher_card_matches_its_weights_and_the_next_recipe(name)
 
 def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage(monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("LFM3D_MODELS", str(tmp_path))
+    now = get_scale("release").matcher_release          # a next release: the shoe 2D matcher longer
+    planted = dataclasses.replace(now, variant_steps=tuple(
+        (n, s) for n, s in now.variant_steps if n != "SG-Finetuned (shoe)") + (("SG-Finetuned (shoe)", 3000),))
+    assert release.next_matchers(now) == {}                 # the release itself: nothing to stage
+    monkeypatch.setattr(release, "NEXT_MATCHERS", release.next_matchers(planted))
+    monkeypatch.setattr(release, "NEXT_SCALE", dataclasses.replace(get_scale("release"), matcher_release=planted))
+    assert sorted(release.NEXT_MATCHERS) == ["matcher-sg-finetuned-shoe-seed0", "matcher-sg-finetuned-shoe-seed1"]
     calls = []
     monkeypatch.setattr(release, "release_matcher", lambda *a, **k: calls.append((a, k)) or {
-        "curve": [{"precision": 0.5, "recall": 0.2}], "steps": 1500, "dtype": "int4-delta", "bytes": 1})
+        "curve": [{"precision": 0.5, "recall": 0.2}], "steps": 3000, "dtype": "int4-delta", "bytes": 1})
     name = "matcher-sg-finetuned-shoe-seed0"
     assert release.main(["--next", "--only", name]) == 0
     (args, kwargs), = calls
@@ -89,7 +96,7 @@ def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage
     assert kwargs == {"folder": tmp_path / "next", "keep_current": True}
     assert "matcher-sg-finetuned-camera-seed0" not in release.NEXT_MATCHERS   # its recipe does not change
     for argv in (["--next", "--only", "matcher-sg-finetuned-camera-seed0"], ["--retrain-stale"],
-                 ["--next", "--repack", "--only", "matcher-sg-nocs-shoe-seed0"]):      # the last: not staged
+                 ["--next", "--repack", "--only", "matcher-sg-finetuned-shoe-seed1"]):   # the last: not staged
         with pytest.raises(SystemExit):
             release.main(argv)
     (tmp_path / "next").mkdir()

@@ -28,7 +28,7 @@ from lfm3d.matcher import Matcher
 from . import estimators, matchers, models
 from .cache import Artefact, artefact_folder, seeded
 from .methods import lightglue_base, release_name
-from .scales import NEXT_RELEASE_MATCHERS, Scale, get_scale
+from .scales import NEXT_RELEASE_MATCHERS, MatcherReleaseScale, Scale, get_scale
 
 # name -> (signal, categories) of the released signal networks
 NETWORKS = {estimators.network_name(signal, cats): (signal, cats)
@@ -41,11 +41,20 @@ MATCHERS = {release_name(v, seed): (v, seed) for v, seed in
 # 1500-step SG-Finetuned (shoe) seed 1, the pooled scores' own bootstrap SE is 6.6 / 4.2 points,
 # its int4-delta file's paired difference -0.7 +- 0.6 / -0.1 +- 0.2 (benchmarks/encoding_noise.py).
 ENCODING_TOLERANCE = 0.01
+
+
+def next_matchers(next_release: MatcherReleaseScale) -> dict[str, tuple[matchers.Variant, int]]:
+    """name -> (variant, training seed) of the matchers of `next_release` whose recipe differs
+    from the release's (none when the next release is the release: nothing to stage)."""
+    now = get_scale("release").matcher_release
+    return {release_name(v, seed): (v, seed) for v, seed in
+            ((matchers.variant_by_name(name), seed) for name, seed in next_release.releases()
+             if next_release.of_variant(name) != now.of_variant(name))}
+
+
 # The next release (`--next`, into models/next/): the scale, and its matchers whose recipe differs
 NEXT_SCALE = replace(get_scale("release"), matcher_release=NEXT_RELEASE_MATCHERS)
-NEXT_MATCHERS = {release_name(v, seed): (v, seed) for v, seed in
-                 ((matchers.variant_by_name(name), seed) for name, seed in NEXT_RELEASE_MATCHERS.releases()
-                  if NEXT_RELEASE_MATCHERS.of_variant(name) != get_scale("release").matcher_release.of_variant(name))}
+NEXT_MATCHERS = next_matchers(NEXT_RELEASE_MATCHERS)
 
 
 def release_network(scale: str | Scale, signal: str, categories: list[str], folder: Path | None = None,

@@ -171,26 +171,26 @@ class MatcherReleaseScale:
 
 # The shoe headline rows of Fig. 4 / Table 1, released with two training seeds; the camera
 # (inverse depth) rows, the generic ones (every seen class's pair set) and the rendered-NOCS
-# reference with one: every variant of Tables 1-4 and Fig. 4.
+# reference with one: every variant of Tables 1-4 and Fig. 4. The shoe ones train 1500 steps,
+# the others 750 (held-out pairs, two training seeds: 1500 steps raised the NOCS matcher's
+# test-regime recall +3.9 / +2.7 points and widened the NOCS gain; README "Which training
+# pairs, how many steps"); each comparison's 2D and 3D rows keep one schedule.
 RELEASE_MATCHERS = MatcherReleaseScale(
     variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
     one_seed_variants=("SG-Finetuned (camera)", "SG + MDE (camera)", "LFM-3D MDE (camera)", "SG-Finetuned (generic)",
                        "LFM-3D MDE (generic)", "LFM-3D NOCS (shoe, rendered NOCS)"),
+    variant_steps=tuple((name, 1500) for name in ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)",
+                                                  "LFM-3D NOCS (shoe, rendered NOCS)")),
     from_models=True)
 
-# The next release of the matchers: the shoe ones at 1500 steps (held-out pairs, two training
-# seeds: the NOCS matcher's test-regime recall +3.9 / +2.7 points, the NOCS gain wider; README
-# "Which training pairs, how many steps"). Each of them takes ~2 h of one core here, so they are
-# trained a few a session into models/next/ (`python -m lfm3d.experiments.release --next`; a
-# model already there with its recipe's key is kept, not retrained; one the code no longer keys
-# so, e.g. after an edit of lfm3d/matcher.py, lfm3d/train.py or experiments/matchers.py, is
-# stale and retrained only with --retrain-stale) and promoted together (their files moved to
-# models/, these variant_steps into RELEASE_MATCHERS) once all are there: every row of a
-# comparison keeps one schedule.
-NEXT_RELEASE_MATCHERS = dataclasses.replace(
-    RELEASE_MATCHERS, variant_steps=RELEASE_MATCHERS.variant_steps + tuple(
-        (name, 1500) for name in ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)",
-                                  "LFM-3D NOCS (shoe, rendered NOCS)")))
+# The next release of the matchers, staged into models/next/ a few a session when its matchers
+# take longer than a session to train (`python -m lfm3d.experiments.release --next`; a model
+# already there with its recipe's key is kept, not retrained; one the code no longer keys so,
+# e.g. after an edit of lfm3d/matcher.py, lfm3d/train.py or experiments/matchers.py, is stale
+# and retrained only with --retrain-stale) and promoted together (their files moved to models/,
+# its variant_steps into RELEASE_MATCHERS) once all are there: every row of a comparison keeps
+# one schedule. None is pending: the 1500-step shoe matchers were promoted.
+NEXT_RELEASE_MATCHERS = RELEASE_MATCHERS
 
 
 @dataclass(frozen=True)
