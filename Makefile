@@ -47,7 +47,8 @@ figures: setup
 # networks side by side, one thread each (measured: 54 min wall on 2 cores, README); then the
 # release matchers' pair sets (shoe: it needs the NOCS network; camera; then mug and bottle for
 # the generic matchers), then the matchers in two queues, one thread each (at 9 layers ~2 h 15 min each
-# for the seven 1500-step shoe matchers, ~65 min for the 750-step others: ~10 h wall).
+# for the seven 1500-step shoe matchers, ~65 min for the 750-step others: ~11 h wall, queue 0's
+# four 1500-step and two 750-step ones).
 SHOE = matcher-sg-finetuned-shoe matcher-lfm-3d-nocs-shoe matcher-sg-nocs-shoe
 QUEUE0 = $(SHOE:=-seed0) matcher-lfm-3d-nocs-shoe-rendered-nocs-seed0 matcher-sg-finetuned-camera-seed0 \
   matcher-sg-finetuned-generic-seed0

@@ -17,7 +17,7 @@ line per model in --out.
     OMP_NUM_THREADS=1 python benchmarks/retrain_on_pair_set.py --instances 256 \
         --only matcher-sg-finetuned-shoe-seed0                  (one process a matcher, side by side)
     ... --instances 64 --angle 90 120 ...                       (the release instances, wide pairs only)
-    ... --instances 64 --steps 1500 ...                         (the release pair set, twice the steps)
+    ... --instances 64 --steps 1500 ...                         (the release pair set, the shoe release's steps)
 """
 import argparse
 import dataclasses

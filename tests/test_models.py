@@ -82,7 +82,10 @@ def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage
     now = get_scale("release").matcher_release          # a next release: the shoe 2D matcher longer
     planted = dataclasses.replace(now, variant_steps=tuple(
         (n, s) for n, s in now.variant_steps if n != "SG-Finetuned (shoe)") + (("SG-Finetuned (shoe)", 3000),))
-    assert release.next_matchers(now) == {}                 # the release itself: nothing to stage
+    assert release.next_matchers(now) == {} == release.NEXT_MATCHERS    # the release itself: nothing to stage
+    assert release.main(["--next", "--list"]) == 0 and "no next release is pending" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        release.main(["--next", "--only", "matcher-sg-finetuned-shoe-seed0"])
     monkeypatch.setattr(release, "NEXT_MATCHERS", release.next_matchers(planted))
     monkeypatch.setattr(release, "NEXT_SCALE", dataclasses.replace(get_scale("release"), matcher_release=planted))
     assert sorted(release.NEXT_MATCHERS) == ["matcher-sg-finetuned-shoe-seed0", "matcher-sg-finetuned-shoe-seed1"]

@@ -332,6 +332,13 @@ def _main_next(p: argparse.ArgumentParser, args) -> int:
     retrained only with --retrain-stale (each is hours of training)."""
     if args.folder:
         p.error("--next trains the next release's matchers; --from acts on models/")
+    if not NEXT_MATCHERS:
+        if args.only or args.retrain_stale:
+            p.error("no next release is pending (scales.NEXT_RELEASE_MATCHERS is the release)")
+        left = sorted(q.stem for q in models.next_dir().glob("*.json"))
+        print("no next release is pending (scales.NEXT_RELEASE_MATCHERS is the release)" +
+              (f"; models/next/ still holds {left}: promote or remove them" if left else ""))
+        return 0
     stray = sorted(set(args.only or ()) - set(NEXT_MATCHERS))
     if stray:
         p.error(f"{stray} are not matchers of the next release (those whose recipe changes): {sorted(NEXT_MATCHERS)}")

@@ -225,7 +225,7 @@ SCALES: dict[str, Scale] = {
                             steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
         # the release recipe at smoke size, trained on first use (tests load it from a temporary LFM3D_MODELS)
         matcher_release=dataclasses.replace(RELEASE_MATCHERS, instances=(100, 102), pairs=4, image_size=128, steps=3,
-                                            from_models=False),
+                                            variant_steps=(), from_models=False),
     ),
     "small": Scale(name="small"),
     # The paper's regime as far as a 2-core CPU allows: the release signal networks and
