@@ -226,8 +226,8 @@ def targets(records: list[dict]) -> list[tuple[str, str, str, str, str]]:
 def _shortfall(found: list[dict], minimum: float | None, above_zero: bool) -> str:
     """Met when every seed's record meets the target, else missed, and by how much at the worst
     seed: the value's distance below `minimum`, the interval's lower end (at or below 0)."""
-    short = [f"by {minimum - v:.1f}" for v in [min(r["value"] for r in found)] if minimum is not None and v < minimum]
-    lows = [r["ci_low"] for r in found if above_zero]
+    worst, lows = min(r["value"] for r in found), [r["ci_low"] for r in found]
+    short = [f"by {minimum - worst:.1f}"] if minimum is not None and worst < minimum else []
     if above_zero and (None in lows or min(lows) <= 0):
         short.append("no interval" if None in lows else f"lower end {min(lows):.1f}")
     return f"missed ({'; '.join(short)})" if short else "met"
