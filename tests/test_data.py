@@ -241,6 +241,24 @@ def test_independent_shard_writers_compose(tmp_path, boxes):
         D.write_pairs(tmp_path / "split", cfg, shard=(2, 2), progress=False)
 
 
+def test_unseen_categories_take_their_own_test_pair_count():
+    """`unseen_test_pairs` sets the test pairs of an unseen category (release: 32), the seen
+    ones keep `test_pairs`; 0 means `test_pairs` for both."""
+    from dataclasses import replace
+
+    from lfm3d.experiments import datasets
+    from lfm3d.experiments.scales import get_scale
+    from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
+
+    smoke = get_scale("smoke")
+    fewer = replace(smoke, data=replace(smoke.data, unseen_test_pairs=1))
+    assert datasets.pair_config(fewer, "test", UNSEEN_CATEGORIES).n_pairs == len(UNSEEN_CATEGORIES)
+    assert datasets.pair_config(fewer, "test", SEEN_CATEGORIES).n_pairs == smoke.data.test_pairs * len(SEEN_CATEGORIES)
+    assert datasets.pair_config(smoke, "test", UNSEEN_CATEGORIES).n_pairs == smoke.data.test_pairs * 4
+    release = get_scale("release").data
+    assert (release.test_pairs, release.unseen_test_pairs, release.test_instances) == (64, 32, 16)
+
+
 def test_ensure_pairs_uses_scale_splits_and_caches(tmp_path, monkeypatch, boxes):
     from lfm3d.experiments import datasets
     from lfm3d.experiments.scales import get_scale

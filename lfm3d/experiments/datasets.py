@@ -36,7 +36,7 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
     and `train_angle`; "test" the held-out [train_instances, train_instances + test_instances)
     and `test_angle`; "bands" the test instances in each of `rows.ANGLE_BANDS` in turn
     (`band_pairs` a category; 5% co-visible pixels suffice). Pairs per category come from
-    `train_pairs` / `test_pairs`. "val": every stage-2 matcher's validation pairs
+    `train_pairs` / `test_pairs` (`unseen_test_pairs` for unseen categories). "val": every stage-2 matcher's validation pairs
     (`TrainScale.val_instances`, 90-120 deg, the training image size); "release-train": the
     release matchers' training pairs (`scales.MatcherReleaseScale`)."""
     S = get_scale(scale)
@@ -52,7 +52,8 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
         instances, angle, per_cat, seed = range(*r.instances), d.train_angle, r.pairs, S.seed + 10
     elif split == "test":
         instances = range(d.train_instances, d.train_instances + d.test_instances)
-        angle, per_cat, seed = d.test_angle, d.test_pairs, S.seed + 1
+        unseen = d.unseen_test_pairs and set(categories) <= set(UNSEEN_CATEGORIES)
+        angle, per_cat, seed = d.test_angle, d.unseen_test_pairs if unseen else d.test_pairs, S.seed + 1
     elif split == "bands":
         instances = range(d.train_instances, d.train_instances + d.test_instances)
         angle, per_cat, seed = (ANGLE_BANDS[0][0], ANGLE_BANDS[-1][1]), d.band_pairs, S.seed + 2

@@ -344,6 +344,7 @@ def results_header(scale, seed: int) -> str:
         release_matchers += f" The other variants ({', '.join(unreleased)}) train{small_recipe}."
     small_recipe = small_recipe if unreleased else ""
     train_size = d.train_image_size or d.image_size
+    unseen_pairs = f" and {d.unseen_test_pairs} per unseen one" if d.unseen_test_pairs else ""
     # Where every matcher is released, the scale's own training split is only drawn (01_data).
     train_split = (f"{d.train_instances} training instances each, {d.train_pairs} training pairs at "
                    f"{d.train_angle[0]:g}–{d.train_angle[1]:g}°" + ("" if unreleased else
@@ -369,7 +370,7 @@ evaluates on Objectron and GSO renders; our numbers are on different data, so co
 
 **Data.** Procedural textured objects rendered with pyrender (EGL, longer side {d.image_size} px
 for the test pairs, {train_size} px for the training pairs): seen categories {", ".join(SEEN_CATEGORIES)} ({train_split}), unseen
-categories {", ".join(UNSEEN_CATEGORIES)}; test pairs are {d.test_pairs} per category of
+categories {", ".join(UNSEEN_CATEGORIES)}; test pairs are {d.test_pairs} per seen category{unseen_pairs} of
 {d.test_instances} held-out instances at {d.test_angle[0]:g}–{d.test_angle[1]:g}° between the
 optical axes. Real photographs: the Middlebury temple ring (`data/templeSparseRing`).
 

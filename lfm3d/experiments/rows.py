@@ -111,5 +111,6 @@ ANGLE_BANDS = tuple((float(a), float(a + 30)) for a in range(0, 150, 30))
 ANGLE_BAND_ROWS = (PRETRAINED_2D, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", REFERENCE_3D)
 
 
-# the signal-noise curve (beyond the paper): std of the Gaussian noise added to the rendered NOCS
-NOISE_SIGMAS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
+# the signal-noise curve (beyond the paper): std of the Gaussian noise added to the rendered NOCS.
+# Not beyond 0.05 (2.4 cm): at 0.1 and 0.2 the match precision was at the floor (0.2 %, 7612a91).
+NOISE_SIGMAS = (0.0, 0.01, 0.02, 0.05)

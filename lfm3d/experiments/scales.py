@@ -19,6 +19,7 @@ class DataScale:
     test_instances: int = 4          # held-out instances per category
     train_pairs: int = 256           # training pairs per category
     test_pairs: int = 64             # evaluation pairs per category (90-120 deg)
+    unseen_test_pairs: int = 0       # evaluation pairs per unseen category (0: test_pairs)
     pairs_per_shard: int = 32
     train_angle: tuple[float, float] = (10.0, 120.0)  # optical-axis band for training pairs
     test_angle: tuple[float, float] = (90.0, 120.0)   # the paper's evaluation band
@@ -240,7 +241,10 @@ SCALES: dict[str, Scale] = {
     # pairs) it gave the highest mean of the families' mean Acc@15 (12.38 %, a tie with 0.01's
     # 12.31; 9.7 at 0.1): at 0.1 the finetuned 2D shoe matcher returned no match on 38 of the 64 shoe pairs.
     # It applies to every trained matcher and the pretrained 2D one.
-    "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16),
+    # Per unseen category 32 test pairs (2 an instance; the four pooled: 128 of 64 instances) and
+    # 16 shoe pairs an angle band (1 a test instance) keep `make figures` within its hour.
+    "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16,
+                                                    unseen_test_pairs=32, band_pairs=80),
                      features=FeatureScale(max_keypoints=1024), matcher=MatcherScale(layers=9), signals=RELEASE_SIGNALS,
                      matcher_release=RELEASE_MATCHERS, match_threshold=0.005),
     "paper": Scale(
