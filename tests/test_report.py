@@ -1,5 +1,6 @@
 import json
 from dataclasses import asdict
+from pathlib import Path
 
 import pytest
 
@@ -147,6 +148,21 @@ def test_results_header_comes_from_the_records_not_the_command_line(tmp_path):
     update_results(tmp_path / "results.json", [Record("table1", "x", "shoe", "acc@5", 1.0, 0.0, 2.0, "small", 0)])
     with pytest.raises(SystemExit, match="2 \\(scale, seed\\) combinations"):
         nbrun.main(["--results", "--output-dir", str(tmp_path)])
+
+
+def test_a_full_run_writes_results_json_anew_and_a_partial_one_merges(tmp_path, monkeypatch):
+    """Records of a row no notebook makes any more (e.g. a dropped noise level) do not survive a
+    run of every notebook; `--only` keeps the other notebooks' records."""
+    from lfm3d.experiments import nbrun
+
+    path = tmp_path / "results.json"
+    update_results(path, [rec("stale row", 1.0)])
+    monkeypatch.setattr(nbrun, "execute", lambda py, scale, out, seed, timeout: update_results(
+        Path(out) / "results.json", [rec(py.stem, 2.0)]))
+    assert nbrun.main(["--scale", "smoke", "--output-dir", str(tmp_path), "--only", "01"]) == 0
+    assert {r["row"] for r in report.load_results(path)} == {"stale row", "01_data"}
+    assert nbrun.main(["--scale", "smoke", "--output-dir", str(tmp_path)]) == 0
+    assert {r["row"] for r in report.load_results(path)} == {py.stem for py in nbrun.discover()}
 
 
 def test_a_run_drops_the_records_of_other_runs_before_writing(tmp_path):

@@ -102,7 +102,11 @@ def main(argv: list[str] | None = None) -> int:
         notebooks = [p for p in notebooks if any(p.stem == w or p.stem.startswith(w) for w in wanted)]
         if not notebooks:
             raise SystemExit(f"no notebook matches {args.only!r}")
-    dropped = report.drop_other_runs(Path(args.output_dir) / "results.json", get_scale(args.scale).name, args.seed)
+    results = Path(args.output_dir) / "results.json"
+    if not args.only and results.exists():
+        results.unlink()   # every notebook writes its records anew: a row no notebook makes now does not linger
+        print(f"[nbrun] every notebook runs: {args.output_dir}/results.json starts empty")
+    dropped = report.drop_other_runs(results, get_scale(args.scale).name, args.seed)
     if dropped:
         print(f"[nbrun] dropped {dropped} records of another scale or seed from {args.output_dir}/results.json")
     total = time.perf_counter()
