@@ -255,6 +255,8 @@ def test_unseen_categories_take_their_own_test_pair_count():
     assert datasets.pair_config(fewer, "test", UNSEEN_CATEGORIES).n_pairs == len(UNSEEN_CATEGORIES)
     assert datasets.pair_config(fewer, "test", SEEN_CATEGORIES).n_pairs == smoke.data.test_pairs * len(SEEN_CATEGORIES)
     assert datasets.pair_config(smoke, "test", UNSEEN_CATEGORIES).n_pairs == smoke.data.test_pairs * 4
+    with pytest.raises(ValueError, match="apart"):
+        datasets.pair_config(fewer, "test", ("shoe", "chair"))
     release = get_scale("release").data
     assert (release.test_pairs, release.unseen_test_pairs, release.test_instances) == (64, 32, 16)
 

@@ -163,6 +163,7 @@ def test_a_full_run_writes_results_json_anew_and_a_partial_one_merges(tmp_path, 
     assert {r["row"] for r in report.load_results(path)} == {"stale row", "01_data"}
     assert nbrun.main(["--scale", "smoke", "--output-dir", str(tmp_path)]) == 0
     assert {r["row"] for r in report.load_results(path)} == {py.stem for py in nbrun.discover()}
+    assert not (tmp_path / "results.previous.json").exists()
 
 
 def test_a_run_drops_the_records_of_other_runs_before_writing(tmp_path):

@@ -90,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="only rewrite RESULTS.md from results.json (headed by the records' own scale and seed)")
     args = ap.parse_args(argv)
     get_scale(args.scale)
+    if not Path(args.output_dir).is_absolute():     # as the notebooks take it (notebook_setup)
+        args.output_dir = str(REPO_ROOT / args.output_dir)
     if args.results:
         return write_results_md(args)
     notebooks = discover()
@@ -103,9 +105,12 @@ def main(argv: list[str] | None = None) -> int:
         if not notebooks:
             raise SystemExit(f"no notebook matches {args.only!r}")
     results = Path(args.output_dir) / "results.json"
-    if not args.only and results.exists():
-        results.unlink()   # every notebook writes its records anew: a row no notebook makes now does not linger
-        print(f"[nbrun] every notebook runs: {args.output_dir}/results.json starts empty")
+    previous = results.with_name("results.previous.json")
+    if len(notebooks) == len(discover()) and results.exists():
+        # every notebook writes its records anew: a row no notebook makes now does not linger;
+        # the old records stay aside until the run has finished
+        results.replace(previous)
+        print(f"[nbrun] every notebook runs: {results} starts empty (the old one: {previous.name} until the end)")
     dropped = report.drop_other_runs(results, get_scale(args.scale).name, args.seed)
     if dropped:
         print(f"[nbrun] dropped {dropped} records of another scale or seed from {args.output_dir}/results.json")
@@ -116,6 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         execute(py, args.scale, args.output_dir, args.seed, timeout=args.timeout)
         print(f"[nbrun] {py.name} done in {time.perf_counter() - t:.0f} s", flush=True)
     print(f"[nbrun] {len(notebooks)} notebooks in {time.perf_counter() - total:.0f} s")
+    previous.unlink(missing_ok=True)
     return write_results_md(args) if (Path(args.output_dir) / "results.json").exists() else 0
 
 

@@ -242,7 +242,8 @@ SCALES: dict[str, Scale] = {
     # 12.31; 9.7 at 0.1): at 0.1 the finetuned 2D shoe matcher returned no match on 38 of the 64 shoe pairs.
     # It applies to every trained matcher and the pretrained 2D one.
     # Per unseen category 32 test pairs (2 an instance; the four pooled: 128 of 64 instances) and
-    # 16 shoe pairs an angle band (1 a test instance) keep `make figures` within its hour.
+    # 16 shoe pairs an angle band (1 a test instance) shorten `make figures` (65 min on a fresh
+    # clone here, README).
     "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16,
                                                     unseen_test_pairs=32, band_pairs=80),
                      features=FeatureScale(max_keypoints=1024), matcher=MatcherScale(layers=9), signals=RELEASE_SIGNALS,
