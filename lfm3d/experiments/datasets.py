@@ -52,8 +52,8 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
         instances, angle, per_cat, seed = range(*r.instances), d.train_angle, r.pairs, S.seed + 10
     elif split == "test":
         instances = range(d.train_instances, d.train_instances + d.test_instances)
-        unseen = bool(d.unseen_test_pairs) and set(categories) <= set(UNSEEN_CATEGORIES)
-        if d.unseen_test_pairs and not unseen and set(categories) & set(UNSEEN_CATEGORIES):
+        unseen = d.unseen_test_pairs and set(categories) & set(UNSEEN_CATEGORIES)
+        if unseen and unseen != set(categories):
             raise ValueError(f"scale {S.name!r} renders {d.test_pairs} test pairs a seen category and "
                              f"{d.unseen_test_pairs} an unseen one: give seen and unseen categories apart, "
                              f"got {list(categories)}")

@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[nbrun] {py.name} done in {time.perf_counter() - t:.0f} s", flush=True)
     print(f"[nbrun] {len(notebooks)} notebooks in {time.perf_counter() - total:.0f} s")
     previous.unlink(missing_ok=True)
-    return write_results_md(args) if (Path(args.output_dir) / "results.json").exists() else 0
+    return write_results_md(args) if results.exists() else 0
 
 
 def write_results_md(args) -> int:
