@@ -2,6 +2,8 @@
 matplotlib Figure; `save_figure` writes it reproducibly."""
 from __future__ import annotations
 
+import io
+import sys
 from pathlib import Path
 
 import matplotlib
@@ -11,13 +13,28 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np
 
 
-def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
-    """Write a PNG with fixed metadata (no software/version stamp), so reruns do not churn."""
+def save_figure(fig, path: str | Path, dpi: int = 110, display_dpi: int = 72) -> Path:
+    """Write a PNG with fixed metadata (no software/version stamp), so reruns do not churn; inside
+    a notebook kernel also show it inline, as a PNG at `display_dpi` (moderate: an executed
+    notebook stays small; the same figure gives the same bytes)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi, bbox_inches="tight", metadata={"Software": None})
+    if _in_kernel():
+        from IPython.display import Image, display
+
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=display_dpi, bbox_inches="tight", metadata={"Software": None})
+        display(Image(data=buffer.getvalue(), format="png"))
     plt.close(fig)
     return path
+
+
+def _in_kernel() -> bool:
+    """True inside a Jupyter kernel (papermill, JupyterLab), not in a terminal IPython or a script."""
+    ipython = sys.modules.get("IPython")
+    shell = ipython.get_ipython() if ipython is not None else None
+    return shell is not None and hasattr(shell, "kernel")
 
 
 def signal_examples_figure(examples: list[dict], rows: list[tuple[str, str]], error_label: str = "error",

@@ -23,5 +23,5 @@ def notebook_setup(scale: str, output_dir: str | Path, seed: int = 0) -> tuple[S
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
-    print(f"scale={S.name} seed={seed} output_dir={out}")
+    print(f"scale={S.name} seed={seed} output_dir={output_dir}")   # as given: no machine's path in an executed notebook
     return S, out
