@@ -34,6 +34,7 @@ assert S.name == scale
 # %%
 from lfm3d import data, plots, shapes
 from lfm3d.experiments import datasets
+from lfm3d.experiments.cache import runs_root
 
 print("seen (training) categories:", shapes.SEEN_CATEGORIES)
 print("unseen categories:", shapes.UNSEEN_CATEGORIES)
@@ -65,5 +66,6 @@ bands = {"train": S.data.train_angle, "test": S.data.test_angle}
 for name, a in angles.items():
     lo, hi = bands[name]
     assert ((a >= lo) & (a <= hi)).all(), f"{name} pairs outside their band"
-    print(f"{name}: {len(a)} pairs, angle {a.min():.1f}-{a.max():.1f} deg (band {lo}-{hi}), in {train.root if name == 'train' else test.root}")
+    root = (train if name == "train" else test).root
+    print(f"{name}: {len(a)} pairs, angle {a.min():.1f}-{a.max():.1f} deg (band {lo}-{hi}), in runs/{root.relative_to(runs_root())}")
 plots.save_figure(plots.angle_histogram(angles, bands), out / "01_pair_angles.png")

@@ -42,6 +42,8 @@ S, out = notebook_setup(scale, output_dir, seed)
 assert S.name == scale
 
 # %%
+from IPython.display import Markdown, display
+
 from lfm3d import plots, report, signalnet, signals
 from lfm3d.experiments import datasets, estimators
 from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
@@ -49,7 +51,7 @@ from lfm3d.shapes import SEEN_CATEGORIES, UNSEEN_CATEGORIES
 source = estimators.ensure_depth_net(S, retrain=retrain)
 log = estimators.network_log(S, "inverse_depth", list(SEEN_CATEGORIES), retrained=retrain)   # the card of a released model
 print("network:", source.net.cfg, f"{signalnet.count_parameters(source.net) / 1e6:.2f}M parameters")
-print("training:", {k: v for k, v in log.items() if k not in ("curve", "code", "recipe", "architecture")})
+print("training:", {k: v for k, v in log.items() if k not in ("curve", "code", "recipe", "architecture", "commit")})
 fig = plots.validation_curve_figure({f"depth_net ({S.name})": log["curve"]}, "depth RMSE, validation (cm)")
 plots.save_figure(fig, out / f"03_depth_curve_{S.name}.png")
 print(" | ".join(f"{c['step']}: {c['val_cm']:.2f} cm" for c in log["curve"]))
@@ -65,7 +67,7 @@ table = estimators.metrics_markdown(rows, {"rmse_cm": "RMSE (cm)", "const_rmse_c
                                            "const_delta1": "constant δ<1.25", "views": "views"})
 table += f"\nScale `{S.name}`: procedural renders; the paper used DPT (no depth metrics reported).\n"
 (out / f"03_depth_metrics_{S.name}.md").write_text(table)
-print(table)
+display(Markdown(table))
 report.update_results(out / "results.json", [
     report.Record("depth", name, "synthetic", metric, m[metric], None, None, S.name, seed)
     for name, m in rows.items() for metric in ("rmse_cm", "rel_rmse", "absrel", "delta1")])

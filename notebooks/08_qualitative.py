@@ -12,7 +12,13 @@
 # %% [markdown]
 # # 08 · Qualitative matches — paper Figs. 1 and 5
 #
-# Matches on held-out 90–120° pairs for the pretrained 2D matcher, the 2D finetuned one and
+# **What the paper shows.** Matches at confidence 0.2 on wide-baseline pairs: SG-MegaDepth
+# finds few, low-confidence matches; finetuning raises their confidence; LFM-3D adds correct
+# matches spread over more of the object, which helps the essential-matrix estimate. Its
+# failures: feature-less objects and out-of-distribution shapes, where the local features and
+# the 3D estimate both go wrong.
+#
+# **Here.** Matches on held-out 90–120° pairs for the pretrained 2D matcher, the 2D finetuned one and
 # LFM-3D (on shoes also the LFM-3D trained and fed with the rendered NOCS): green where the
 # match agrees with the ground truth (reprojection within the threshold of
 # `lfm3d.groundtruth`), red where not. Then LFM-3D's failure cases (its largest

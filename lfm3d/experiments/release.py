@@ -27,7 +27,7 @@ from lfm3d.matcher import Matcher
 
 from . import estimators, matchers, models
 from .cache import Artefact, artefact_folder, seeded
-from .methods import lightglue_base, release_name
+from .methods import is_released, lightglue_base, release_name
 from .scales import NEXT_RELEASE_MATCHERS, MatcherReleaseScale, Scale, get_scale
 
 # name -> (signal, categories) of the released signal networks
@@ -393,3 +393,44 @@ def _report(name: str, card: dict, t0: float, how: str = "trained", path: Path |
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+def matcher_histories(scale: str | Scale, retrain: bool = False) -> tuple[dict[str, dict], list[str]]:
+    """Every matcher of `scale` for 04_train_matchers: stage 1 (where the backbone has one), each
+    stage-2 variant that is not a release matcher (trained on first use, cached in runs/), and the
+    release matchers: read from their cards in models/ (`retrain`: trained again by their recipe
+    and written there), or trained here where the scale has no release models. Returns
+    ({name: {"train": [{step, loss}], "val": [{step, loss, precision, recall}]}}, lines saying
+    where each came from)."""
+    S = get_scale(scale)
+    stage1 = matchers.ensure_stage1(S)
+    lines = [f"stage 1: {stage1 or f'pretrained {S.matcher.backbone} weights (no stage-1 training)'}"]
+    checkpoints = {v.name: matchers.ensure_variant(S, v) for v in matchers.all_variants() if not is_released(S, v.name)}
+    lines += [f"{name:28s} {path.relative_to(path.parents[2])}" for name, path in checkpoints.items()]
+    cards = {}
+    for name, s in S.matcher_release.releases():
+        variant, label = matchers.variant_by_name(name), f"{name} (release, seed {s})"
+        if not S.matcher_release.from_models:
+            checkpoints[label] = matchers.train_release_variant(S.for_release_matcher(name), variant, s)
+        elif retrain:   # the recipe's runs/ folder (reused when already trained), written to models/
+            cards[label] = release_matcher(S, variant, s)
+        else:
+            cards[label] = models.read_card(release_name(variant, s))
+    lines += [f"{name:40s} {card['name']}: {card['steps']} steps, {card['train_cpu_s'] / 3600:.1f} CPU-h, "
+              f"{card['machine']}, sha256 {card['sha256'][:12]}" for name, card in cards.items()]
+    histories = {"stage 1": load_checkpoint(stage1)["history"]} if stage1 is not None else {}
+    histories.update({name: load_checkpoint(path)["history"] for name, path in checkpoints.items()})
+    histories.update({name: {"train": card["train_loss"], "val": card["curve"]} for name, card in cards.items()})
+    return histories, lines
+
+
+def training_summary(histories: dict[str, dict]) -> str:
+    """A markdown table of `matcher_histories`: steps and the last validation loss, precision and
+    recall (%) of each matcher."""
+    rows = ["| model | steps | final val. loss | val. precision | val. recall |", "| --- | --- | --- | --- | --- |"]
+    for name, h in histories.items():
+        last = h["val"][-1] if h.get("val") else {}
+        steps = h["train"][-1]["step"] + 1 if h.get("train") else 0
+        rows.append(f"| {name} | {steps} | {last.get('loss', float('nan')):.3f} | "
+                    f"{100 * last.get('precision', float('nan')):.1f} | {100 * last.get('recall', float('nan')):.1f} |")
+    return "\n".join(rows) + "\n"
