@@ -24,7 +24,7 @@
 #
 # **What this notebook computes** (`lfm3d.statistics`). On the rendered held-out 90–120° test
 # pairs, for each method, with $C_k(\tau)$ the correct and $N_k(\tau)$ the predicted matches of
-# pair $k$ with confidence $\ge \tau$ (keypoints without ground truth either way are ignored) and
+# pair $k$ with confidence $\ge \tau$ (keypoints the ground truth marks as ignored left out) and
 # $G_k$ its ground-truth matches, the pooled curve over the pairs, at
 # $\tau \in \{0, 0.01, \dots, 1\}$:
 #
