@@ -115,7 +115,10 @@ plots.save_figure(fig, out / f"02_nocs_examples_{S.name}.png")
 # %% [markdown]
 # ## Against the paper
 #
-# Read from the records this notebook wrote (`figures/results.json`).
+# Read from the records this notebook wrote (`figures/results.json`). Where the error stays above
+# the paper's, the network is the likely reason: far smaller than the paper's 28M U-Net and
+# trained on procedural shoes, not 327 scanned ones (its size and steps are printed above);
+# `09_signal_noise` measures what an error of this size costs LFM-3D.
 
 # %%
 Markdown(sections.against_the_paper(out / "results.json", "02"))

@@ -159,6 +159,12 @@ report.update_results(out / "results.json", [
 
 # %% [markdown]
 # ## Against the paper
+#
+# Read from the records above. A pose claim holds when the paired difference's interval lies
+# above 0; the release shoe matchers must agree at every training seed. The upper-bound rows
+# (all ground-truth matches, LFM-3D with the rendered NOCS) separate what this regime can resolve
+# from what the estimated signals give: `09_signal_noise` shows how fast LFM-3D's gain falls with
+# the NOCS error.
 
 # %%
 Markdown(sections.against_the_paper(out / "results.json", "06"))

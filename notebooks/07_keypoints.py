@@ -53,6 +53,10 @@ display(Markdown((out / "table4.md").read_text()))
 
 # %% [markdown]
 # ## Against the paper
+#
+# Read from the records above (unpaired intervals: Table 4 has no paired differences, so a
+# claim holds only when the two intervals do not overlap). A count above what the detector finds
+# on the object changes nothing: the table's note gives the median detected at each count.
 
 # %%
 Markdown(sections.against_the_paper(out / "results.json", "07"))

@@ -60,6 +60,9 @@ report.update_results(out / "results.json", records)
 
 # %% [markdown]
 # ## Against the paper
+#
+# Read from the records above: the match precision of the rendered-NOCS LFM-3D as its input's
+# error grows, and where the NOCS network of `02_nocs` puts it on that curve.
 
 # %%
 Markdown(sections.against_the_paper(out / "results.json", "09"))
