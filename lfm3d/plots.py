@@ -13,10 +13,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np
 
 
-def save_figure(fig, path: str | Path, dpi: int = 110, display_dpi: int = 72) -> Path:
+def save_figure(fig, path: str | Path, dpi: int = 110, display_dpi: int = 72) -> None:
     """Write a PNG with fixed metadata (no software/version stamp), so reruns do not churn; inside
     a notebook kernel also show it inline, as a PNG at `display_dpi` (moderate: an executed
-    notebook stays small; the same figure gives the same bytes)."""
+    notebook stays small; the same figure gives the same bytes). Returns nothing, so that a cell
+    ending in it shows no path of this machine."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=dpi, bbox_inches="tight", metadata={"Software": None})
@@ -27,7 +28,6 @@ def save_figure(fig, path: str | Path, dpi: int = 110, display_dpi: int = 72) ->
         fig.savefig(buffer, format="png", dpi=display_dpi, bbox_inches="tight", metadata={"Software": None})
         display(Image(data=buffer.getvalue(), format="png"))
     plt.close(fig)
-    return path
 
 
 def _in_kernel() -> bool:

@@ -93,13 +93,13 @@ table = estimators.metrics_markdown(rows, {"nocs_cm": "NOCS error (cm)", "nocs_c
 table += (f"\nPaper (28M U-Net, GSO shoes, unseen models): {paper.NOCS_ERROR_CM:g} cm. Scale `{S.name}`: procedural {category} "
           f"renders; keypoints: {S.features.extractor}, {S.features.max_keypoints} a view.\n")
 (out / f"02_nocs_error_{S.name}.md").write_text(table)
-display(Markdown(table))
 report.update_results(out / "results.json", [
     report.Record("nocs", name, "synthetic", metric, m[metric], m["nocs_cm_lo"] if metric == "nocs_cm" else None,
                   m["nocs_cm_hi"] if metric == "nocs_cm" else None, S.name, seed)
     for name, m in rows.items() for metric in ("nocs_cm", "x_cm", "y_cm", "z_cm")]
     + [report.Record("nocs", "nocs_net, validation (training-range instances)", "synthetic", "nocs_cm",
                      log["curve"][-1]["val_cm"], None, None, S.name, seed)])
+display(Markdown(table))
 
 # %% [markdown]
 # ## Input / mask / predicted NOCS / error (like Fig. 3)

@@ -67,10 +67,10 @@ table = estimators.metrics_markdown(rows, {"rmse_cm": "RMSE (cm)", "const_rmse_c
                                            "const_delta1": "constant δ<1.25", "views": "views"})
 table += f"\nScale `{S.name}`: procedural renders; the paper used DPT (no depth metrics reported).\n"
 (out / f"03_depth_metrics_{S.name}.md").write_text(table)
-display(Markdown(table))
 report.update_results(out / "results.json", [
     report.Record("depth", name, "synthetic", metric, m[metric], None, None, S.name, seed)
     for name, m in rows.items() for metric in ("rmse_cm", "rel_rmse", "absrel", "delta1")])
+display(Markdown(table))
 
 # %% [markdown]
 # ## Rendered views: input / predicted / rendered inverse depth / error (like Fig. 6)

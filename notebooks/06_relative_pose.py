@@ -152,10 +152,10 @@ band_rows = tables.angle_band_experiment(S, seed=seed)
 plots.save_figure(plots.angle_band_figure(band_rows), out / "angle_bands.png")
 table = tables.angle_band_markdown(band_rows, S, seed)
 (out / "angle_bands.md").write_text(table)
-display(Markdown(table))
 report.update_results(out / "results.json", [
     report.Record("angle_bands", r["method"], r["band"], "acc@15", r["Acc@15"], report.finite_or_none(r["Acc@15_lo"]),
                   report.finite_or_none(r["Acc@15_hi"]), S.name, seed) for r in band_rows])
+display(Markdown(table))
 
 # %% [markdown]
 # ## Against the paper

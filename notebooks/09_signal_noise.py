@@ -54,9 +54,9 @@ plots.save_figure(plots.noise_curve_figure(rows, baseline=baseline), out / "sign
 # %%
 table = tables.signal_noise_markdown(rows, baseline)
 (out / "signal_noise.md").write_text(table)
-display(Markdown(table))
 records = tables.signal_noise_records(rows, S.name, seed)
 report.update_results(out / "results.json", records)
+display(Markdown(table))
 
 # %% [markdown]
 # ## Against the paper

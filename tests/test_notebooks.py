@@ -39,6 +39,8 @@ def test_notebook_runs_at_smoke_scale(py, tmp_path):
     assert not any("id" in c or "papermill" in c["metadata"] or "execution" in c["metadata"] for c in raw["cells"])
     assert str(nbrun.REPO_ROOT) not in executed.read_text(), "an absolute path of this machine in the outputs"
     assert nbrun._cells(jupytext.read(executed)) == nbrun._cells(jupytext.read(py))
+    results = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "execute_result"]
+    assert all("text/markdown" in o.data for o in results), "a cell ends in a value (a path, records) shown raw"
     saved = list((tmp_path / "figures").glob("*.png"))
     assert bool(saved) == bool(_images(nb)), "a saved figure is not shown inline (or one is shown but not saved)"
 
