@@ -76,7 +76,7 @@ display(Markdown(table))
 # Read from the records above. The paper gives no intervals; here a gain holds only when its 95%
 # interval, from the bootstrap over the test instances of one class, lies above 0, and for the
 # release matchers trained at several seeds only when every seed agrees. The reference differs
-# too: every finetuned matcher here starts from the pretrained ALIKED LightGlue (a later matcher
+# too: every finetuned matcher here (at every scale but `paper`) starts from the pretrained ALIKED LightGlue (a later matcher
 # than SG-MegaDepth), so finetuning and the 3D term have a stronger 2D model to improve on.
 
 # %%
