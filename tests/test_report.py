@@ -68,7 +68,8 @@ def test_claims_read_paired_differences_and_separated_intervals():
     assert found["Fig. 4: LFM-3D raises the match recall over the finetuned 2D model (camera)"][1] == results.REVERSED
     # the paper's +6.2 recall gain lies above [-0.1, 0.8]
     shoe_gain = next(v for c, v in found.items() if c.startswith("Fig. 4: LFM-3D raises the match recall") and "(shoe)" in c)
-    assert shoe_gain[1] == results.UNRESOLVED + "; smaller than the paper's (+6.2 lies above the interval)"
+    assert shoe_gain == ("max-recall gain 0.3 [-0.1, 0.8] points; smaller than the paper's (+6.2 lies above the "
+                         "interval)", results.UNRESOLVED)
     # finetuned 10 [5, 15] vs pretrained 6 [2, 11]: the intervals overlap, the paired difference decides
     assert found["Table 1: finetuning on object renders beats the pretrained 2D matcher (shoe)"] == (
         "Acc@15 10.0 [5.0, 15.0] vs 6.0 [2.0, 11.0]; paired difference 4.0 [1.0, 7.0]", results.SIGNIFICANT)
@@ -92,17 +93,19 @@ def test_claims_need_every_training_seed_to_agree():
         found = {c: (e, v) for c, e, v in results.claims(records)}
         return found[f"Table 1: {lfm} beats {ft} on shoe 90–120° pairs (Acc@15)"]
 
-    evidence, verdict = claim((1.0, 9.0))          # both seeds' intervals above 0
-    assert verdict == results.SIGNIFICANT + " (each of 2 training seeds)"
-    assert evidence.startswith("first training seed: ") and "; training seed 1: " in evidence and "5.0 [1.0, 9.0]" in evidence
-    _, verdict = claim((-2.0, 9.0))                # seed 1 contains 0: the claim does not stand
-    assert verdict.startswith("not resolved here (the training seeds disagree")
+    evidence, verdict = claim((1.0, 9.0))          # both seeds' intervals above 0: one flat verdict
+    assert verdict == results.SIGNIFICANT
+    assert evidence.startswith("first training seed: ") and "→ holds; training seed 1: " in evidence
+    assert evidence.endswith("5.0 [1.0, 9.0] → holds")
+    evidence, verdict = claim((-2.0, 9.0))         # seed 1 contains 0: the claim does not stand
+    assert verdict == results.DISAGREE and evidence.endswith("5.0 [-2.0, 9.0] → not resolved")
+    assert all(v.count("(") <= 1 for _, _, v in results.claims([]))
     # both seeds hold but only one interval lies below the paper's gain: still agreeing seeds
     fig4 = [as_json("fig4", lfm, "shoe", "recall_gain", 3.0, 1.0, 5.0),
             as_json("fig4", lfm1, "shoe", "recall_gain", 5.0, 2.0, 9.0)]
     fig4 += [as_json("fig4", n, "shoe", "max_recall", 9.0, 8.0, 10.0) for n in ("SG + NOCS (shoe)", seed_row("SG + NOCS (shoe)", 1))]
     (gain,) = [(e, v) for c, e, v in results.claims(fig4) if c.startswith("Fig. 4: LFM-3D raises") and "(shoe)" in c]
-    assert gain[1] == results.SIGNIFICANT + " (each of 2 training seeds)"
+    assert gain[1] == results.SIGNIFICANT
     assert "1.0, 5.0] points; smaller than the paper's" in gain[0] and "9.0] points;" not in gain[0]
 
 
@@ -132,7 +135,9 @@ def test_nbrun_results_rewrites_results_md(tmp_path):
     with pytest.raises(SystemExit, match="no results.json"):
         nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)])
     update_results(tmp_path / "results.json", [rec("SIFT + MNN", 3.0)])
+    readme = (nbrun.REPO_ROOT / "README.md").read_text()
     assert nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)]) == 0
+    assert (nbrun.REPO_ROOT / "README.md").read_text() == readme      # only figures/ writes the README block
     text = (tmp_path / "RESULTS.md").read_text()
     assert text.startswith("# Results at scale `smoke`, seed 0") and "| SIFT + MNN | – | – | 3.0 [2.0, 4.0] |" in text
 

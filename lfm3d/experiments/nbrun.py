@@ -18,7 +18,7 @@ import papermill as pm
 from lfm3d import report
 
 from .cache import REPO_ROOT, run_dir
-from .results import write_results_markdown
+from .results import write_readme_summary, write_results_markdown
 from .scales import get_scale
 
 NOTEBOOK_DIR = REPO_ROOT / "notebooks"
@@ -126,11 +126,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def write_results_md(args) -> int:
-    """RESULTS.md in the output folder from its results.json (lfm3d.experiments.results)."""
+    """RESULTS.md in the output folder from its results.json (lfm3d.experiments.results), and
+    README.md's results block when that folder is the repository's figures/."""
     if not (Path(args.output_dir) / "results.json").exists():
         raise SystemExit(f"no results.json in {args.output_dir}: run the notebooks first")
     try:
         print("[nbrun] wrote", write_results_markdown(args.output_dir))
+        if Path(args.output_dir).resolve() == (REPO_ROOT / "figures").resolve():
+            print("[nbrun] wrote", write_readme_summary(REPO_ROOT / "README.md", args.output_dir))
     except ValueError as e:
         raise SystemExit(f"nbrun --results: {e}")
     return 0

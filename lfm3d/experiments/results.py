@@ -16,11 +16,14 @@ from .rows import (FIG4_SPLITS, FINETUNED_SPLITS, LEARNED_PAPER_ROWS, LFM3D_REFE
 from .scales import get_scale
 
 SPLIT_ORDER = ("shoe", "camera", "unseen")
-SIGNIFICANT = "holds here"
-REVERSED = "reversed here"
-UNRESOLVED = "not resolved here (the interval contains 0)"
+# one flat verdict a claim; a multi-seed claim's evidence carries each seed's reading
+SIGNIFICANT = "holds"
+REVERSED = "reversed"
+UNRESOLVED = "not resolved (the interval contains 0)"
+OVERLAP = "not resolved (the intervals overlap)"
+DISAGREE = "not resolved (the training seeds disagree)"
 MISSING = "not measured"
-FLOOR = "not measurable here (both at 0)"
+FLOOR = "not measurable (both at 0)"
 
 
 def verdict(low: float | None, high: float | None) -> str:
@@ -53,7 +56,7 @@ def _separated(a: dict | None, b: dict | None) -> str:
         return SIGNIFICANT
     if a["ci_high"] < b["ci_low"]:
         return REVERSED
-    return "not resolved here (the intervals overlap)"
+    return OVERLAP
 
 
 def _below_paper(r: dict | None, paper_value: float | None) -> str:
@@ -78,16 +81,15 @@ def _seeds(records: list[dict], *rows: str) -> list[tuple[str, tuple[str, ...]]]
 
 
 def _over_seeds(parts: list[tuple[str, str, str, str]]) -> tuple[str, str]:
-    """(evidence, verdict) from one (seed label, evidence, verdict, note) a training seed: a
+    """(evidence, verdict) from one (seed label, evidence, verdict, note) a training seed: the
     verdict stands only when every seed's instance-bootstrap verdict is the same (the seed
-    spread counts); `note` (the paper's number beside ours) is added to each seed's evidence."""
+    spread counts), else DISAGREE; the evidence gives each seed's numbers, `note` (the paper's
+    number beside ours) and, with several seeds, that seed's reading."""
     if len(parts) == 1:
-        return parts[0][1], parts[0][2] + parts[0][3]
-    evidence = "; ".join(f"{label}: {e}{note}" for label, e, _, note in parts)
-    verdicts = list(dict.fromkeys(v for _, _, v, _ in parts))
-    if len(verdicts) == 1:
-        return evidence, f"{verdicts[0]} (each of {len(parts)} training seeds)"
-    return evidence, "not resolved here (the training seeds disagree: " + " / ".join(v for _, _, v, _ in parts) + ")"
+        return parts[0][1] + parts[0][3], parts[0][2]
+    evidence = "; ".join(f"{label}: {e}{note} → {v.split(' (')[0]}" for label, e, v, note in parts)
+    verdicts = {v for _, _, v, _ in parts}
+    return evidence, verdicts.pop() if len(verdicts) == 1 else DISAGREE
 
 
 def _paired_acc15(records: list[dict], label: str, split: str, row: str, ref: str) -> tuple[str, str, str, str]:
@@ -100,7 +102,14 @@ def _paired_acc15(records: list[dict], label: str, split: str, row: str, ref: st
 
 
 def claims(records: list[dict]) -> list[tuple[str, str, str]]:
-    """The paper's claims checked against our records: (claim, our evidence, verdict). LFM-3D
+    """The paper's claims checked against our records: (claim, our evidence, verdict)."""
+    return [c[1:] for c in keyed_claims(records)]
+
+
+def keyed_claims(records: list[dict]) -> list[tuple[str, str, str, str]]:
+    """(key, claim, our evidence, verdict) for each claim checked; the key ("acc15 <row>",
+    "recall <split>", "precision <split>", "pe <split>", "recall rendered", "finetune <split>",
+    "noise", "sift", "nocs") names it for the README's summary. LFM-3D
     against the finetuned 2D matcher and the finetuned against the pretrained one use the
     paired-bootstrap differences of Table 1 and Fig. 4 (same pairs); other comparisons need
     non-overlapping intervals. Where the release matchers have several training seeds, each seed
@@ -111,13 +120,13 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
         parts = [_paired_acc15(records, label, split, *pair) for label, pair in _seeds(records, lfm, ref)]
         what = ("beyond the paper: LFM-3D with the rendered (exact) NOCS beats" if lfm == REFERENCE_3D
                 else f"Table 1: {lfm} beats") + f" {ref} on {split} 90–120° pairs (Acc@15)"
-        out.append((what, *_over_seeds(parts)))
+        out.append((f"acc15 {lfm}", what, *_over_seeds(parts)))
     for split, lfm, raw in (("shoe", "LFM-3D NOCS (shoe)", "SG + NOCS (shoe)"),
                             ("camera", "LFM-3D MDE (camera)", "SG + MDE (camera)"),
                             ("shoe", REFERENCE_3D, None)):
         if raw is None:     # beyond the paper: the upper bound's recall gain only
             gain = _find(records, "fig4", lfm, split, "recall_gain")
-            out.append(("beyond the paper: LFM-3D with the rendered NOCS raises the match recall (shoe, Fig. 4)",
+            out.append(("recall rendered", "beyond the paper: LFM-3D with the rendered NOCS raises the match recall (shoe, Fig. 4)",
                         f"max-recall gain {_cell(gain)} points", verdict(gain and gain["ci_low"], gain and gain["ci_high"])))
             continue
         ref = paper.FIG4.get(split, {})
@@ -135,15 +144,15 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
                               _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
             a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm_s, raw_s))
             pe.append((label, f"max recall {_cell(a)} vs {_cell(b)}", _separated(a, b), ""))
-        out.append((f"Fig. 4: LFM-3D raises the match recall over the finetuned 2D model ({split}){paper_txt}",
+        out.append((f"recall {split}", f"Fig. 4: LFM-3D raises the match recall over the finetuned 2D model ({split}){paper_txt}",
                     *_over_seeds(recall)))
-        out.append((f"Fig. 4: LFM-3D is more precise at the finetuned model's maximum recall ({split})",
+        out.append((f"precision {split}", f"Fig. 4: LFM-3D is more precise at the finetuned model's maximum recall ({split})",
                     *_over_seeds(precision)))
-        out.append((f"Fig. 4: the positional encoding helps: LFM-3D above +3D without PE ({split})",
+        out.append((f"pe {split}", f"Fig. 4: the positional encoding helps: LFM-3D above +3D without PE ({split})",
                     *_over_seeds(pe)))
     for ft, split in FINETUNED_SPLITS.items():
         parts = [_paired_acc15(records, label, split, *pair) for label, pair in _seeds(records, ft, PRETRAINED_2D)]
-        out.append((f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
+        out.append((f"finetune {split}", f"Table 1: finetuning on object renders beats the pretrained 2D matcher ({split})",
                     *_over_seeds(parts)))
     noisy = [r for r in records if r["table"] == "signal_noise" and r["metric"] == "precision"
              and r["row"].startswith(f"{REFERENCE_3D}, fed rendered NOCS")]
@@ -153,14 +162,14 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
             r = _find(records, "signal_noise", row, "shoe", "nocs_cm")
             return f"{r['value']:.1f} cm" if r else "?"
         curve = ", ".join(f"{cm(r['row'])}: {r['value']:.1f}" for r in noisy)
-        out.append(("beyond the paper: LFM-3D's gain needs an accurate NOCS (match precision of the rendered-NOCS "
+        out.append(("noise", "beyond the paper: LFM-3D's gain needs an accurate NOCS (match precision of the rendered-NOCS "
                     "model as its input's NOCS error grows)",
                     f"precision by input error {curve}; with the NOCS network ({cm(net['row'])}): {_cell(net)}",
                     _separated(noisy[0], net)))
     sift = [_find(records, "table1", "SIFT + MNN", s, "acc@15") for s in ("shoe", "camera", "unseen")]
     if all(sift):
         low = all(r["value"] < 15 for r in sift)
-        out.append(("Table 1: classical matching fails at 90–120° (SIFT + MNN Acc@15 ≤ 13.2 %)",
+        out.append(("sift", "Table 1: classical matching fails at 90–120° (SIFT + MNN Acc@15 ≤ 13.2 %)",
                     "SIFT + MNN Acc@15 " + ", ".join(_cell(r) for r in sift) + " (shoe, camera, unseen)",
                     SIGNIFICANT if low else REVERSED))
     nocs = _find(records, "nocs", "nocs_net, unseen instances", "synthetic", "nocs_cm")
@@ -170,7 +179,7 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
         nocs_verdict = (SIGNIFICANT if reached else
                         f"close, not reached (the interval lies above {target:g} cm, within 1.5 ×)"
                         if nocs["value"] <= 1.5 * target else "not reproduced at this scale")
-        out.append((f"Sec. 4.2: the NOCS network reaches {target} cm on unseen shoes",
+        out.append(("nocs", f"Sec. 4.2: the NOCS network reaches {target} cm on unseen shoes",
                     f"{_cell(nocs, 2)} cm on unseen shoe instances", nocs_verdict))
     return out
 
@@ -254,7 +263,7 @@ def results_markdown(records: list[dict], header: str) -> str:
     parts = [header.rstrip() + "\n", "## Which of the paper's claims hold here\n",
              "| claim | ours (95% interval) | verdict |", "| --- | --- | --- |"]
     parts += [f"| {c} | {e} | {v} |" for c, e, v in claims(records)]
-    parts += ["", "## Targets of the paper-regime issue (rendered 90–120° test pairs)\n",
+    parts += ["", "## Targets (rendered 90–120° test pairs)\n",
               "A missed one says by how much at its worst training seed (the shortfall below the "
               "minimum, the interval's lower end); the release matchers' cards (`models/`) and "
               "`figures/training_curves.png` show the validation curves it comes from.\n",
@@ -292,6 +301,80 @@ def results_markdown(records: list[dict], header: str) -> str:
                   f"{verdict(r.ci_low, r.ci_high)} |" for r in diffs]
         parts.append("")
     return "\n".join(parts)
+
+
+README_BEGIN, README_END = "<!-- results:begin -->", "<!-- results:end -->"
+
+
+def _seed_cells(records: list[dict], table: str, split: str, metric: str, row: str, ref: str | None = None,
+                digits: int = 1) -> str:
+    """`row`'s record at each training seed ('a; seed 1: b'); with `ref`, 'row vs ref (paired d)'
+    where the metric's paired difference is `metric - ref`."""
+    cells = []
+    for label, rows in _seeds(records, row, *([ref] if ref else [])):
+        text = _cell(_find(records, table, rows[0], split, metric), digits)
+        if ref:
+            b = _find(records, table, rows[1], split, metric)
+            d = _find(records, table, rows[0], split, f"{metric} - {rows[1]}")
+            text = f"{_cell(_find(records, table, rows[0], split, metric))} vs {_cell(b)} (paired {_cell(d)})"
+        cells.append(text if label == "first training seed" else f"{label.replace('training ', '')}: {text}")
+    return "; ".join(cells)
+
+
+def readme_summary(records: list[dict]) -> str:
+    """The README's 'paper vs here' table (<= 10 rows), every number from `records` or
+    lfm3d.experiments.paper, each claim's verdict from `keyed_claims`."""
+    verdicts = {key: v for key, _, _, v in keyed_claims(records)}
+    t1, ft, lfm, pre = paper.TABLE1, "SG-Finetuned (shoe)", "LFM-3D NOCS (shoe)", PRETRAINED_2D
+    gen, gen_ft = "LFM-3D MDE (generic)", "SG-Finetuned (generic)"
+    fig4 = paper.FIG4["shoe"]
+
+    def p15(row, split="shoe"):
+        return f"{t1[row][split]['acc@15']:g}"
+
+    rows = [  # what, the paper's, ours, verdict key
+        ("Table 1: classical matching fails (SIFT + MNN, shoe Acc@15 %)", p15("SIFT + MNN"),
+         _cell(_find(records, "table1", "SIFT + MNN", "shoe", "acc@15")), "sift"),
+        ("Table 1: finetuning beats the pretrained 2D matcher (shoe Acc@15 %)",
+         f"{p15(LEARNED_PAPER_ROWS[ft])} vs {p15(LEARNED_PAPER_ROWS[pre])}",
+         _seed_cells(records, "table1", "shoe", "acc@15", ft, pre), "finetune shoe"),
+        ("Table 1: LFM-3D (NOCS) beats the finetuned 2D matcher (shoe Acc@15 %)",
+         f"{p15(LEARNED_PAPER_ROWS[lfm])} vs {p15(LEARNED_PAPER_ROWS[ft])}",
+         _seed_cells(records, "table1", "shoe", "acc@15", lfm, ft), f"acc15 {lfm}"),
+        ("Fig. 4: LFM-3D (NOCS) raises the max recall (gain, points)", f"+{fig4['recall_gain_over_finetuned']:g}",
+         _seed_cells(records, "fig4", "shoe", "recall_gain", lfm), "recall shoe"),
+        ("Fig. 4: precision at the finetuned model's max recall (gain, points)",
+         f"+{fig4['precision_gain_at_finetuned_max_recall']:g}",
+         _seed_cells(records, "fig4", "shoe", "precision_gain@baseline_max_recall", lfm), "precision shoe"),
+        ("Table 1: LFM-3D (MDE, generic) beats the finetuned 2D matcher (unseen Acc@15 %)",
+         f"{p15(LEARNED_PAPER_ROWS[gen], 'unseen')} vs {p15(LEARNED_PAPER_ROWS[gen_ft], 'unseen')}",
+         _seed_cells(records, "table1", "unseen", "acc@15", gen, gen_ft), f"acc15 {gen}"),
+        ("Sec. 4.2: NOCS network error on unseen shoes (cm)", f"{paper.NOCS_ERROR_CM:g}",
+         _cell(_find(records, "nocs", "nocs_net, unseen instances", "synthetic", "nocs_cm"), 2), "nocs"),
+        ("Bound: LFM-3D fed the exact (rendered) NOCS (shoe Acc@15 %)", "–",
+         _seed_cells(records, "table1", "shoe", "acc@15", REFERENCE_3D, ft), f"acc15 {REFERENCE_3D}"),
+        ("Bound: all ground-truth matches (shoe Acc@15 %)", "–",
+         _cell(_find(records, "table1", GROUND_TRUTH_ROW, "shoe", "acc@15")), None)]
+    made_at = sorted({(r["scale"], r["seed"]) for r in records})
+    at = ", ".join(f"scale `{s}`, seed {seed}" for s, seed in made_at)
+    lines = [f"Here: {at}; 95% intervals over the test instances; `seed 1:` is the second training seed. "
+             "Written by `nbrun` from `figures/results.json` (all of it: `figures/RESULTS.md`).", "",
+             "| claim or bound | paper | here | verdict |", "| --- | --- | --- | --- |"]
+    lines += [f"| {w} | {p} | {o} | {verdicts.get(k, MISSING) if k else '–'} |" for w, p, o, k in rows]
+    return "\n".join(lines)
+
+
+def write_readme_summary(readme: str | Path, figures_dir: str | Path) -> Path:
+    """Rewrite the block between README_BEGIN and README_END of `readme` with `readme_summary`
+    of `figures_dir/results.json`."""
+    readme = Path(readme)
+    text = readme.read_text()
+    if text.count(README_BEGIN) != 1 or text.count(README_END) != 1 or text.index(README_BEGIN) > text.index(README_END):
+        raise ValueError(f"{readme}: needs one {README_BEGIN} line before one {README_END} line")
+    head, rest = text.split(README_BEGIN)
+    block = readme_summary(load_results(Path(figures_dir) / "results.json"))
+    atomic_write_bytes(readme, f"{head}{README_BEGIN}\n{block}\n{README_END}{rest.split(README_END, 1)[1]}".encode())
+    return readme
 
 
 def _table4_counts(recs: list[Record]) -> list[tuple[int, int]]:
