@@ -1,5 +1,6 @@
-"""The numbers the paper reports, transcribed from `paper/lfm3d-paper.tex`, so RESULTS.md can
-print ours beside them. Accuracies are percentages; splits are the paper's column groups.
+"""The numbers the paper reports, transcribed from `paper/lfm3d-paper.tex` (tests/test_paper.py
+reads them back from the LaTeX), so RESULTS.md can print ours beside them. Accuracies are
+percentages; splits are the paper's column groups.
 
 The paper evaluates on Objectron; here the same rows run on held-out renders and the
 temple photographs (see RESULTS.md for which stand-in each row uses).
@@ -40,7 +41,10 @@ SuperPoint + LFM-3D (class specific, MDE) | 7.4 16.3 24.2 | 11.8 22.4 30.7 | - -
 SuperPoint + LFM-3D (generic, MDE) | 6.3 15.1 22.8 | 13.0 25.7 34.3 | 19.1 28.9 34.5
 """, ("shoe", "camera", "unseen"))
 
-# Table 2 (appendix): NOCS filtering of finetuned SP+SG matches, shoe.
+# Table 2 (appendix), shoe. The first two rows are MegaDepth SP+SG models without finetuning:
+# the official release and the paper's own (its appendix: "roughly equivalent"; Table 1's
+# SG-MegaDepth); the filtering rows keep the finetuned SP+SG's candidates whose NOCS lie within
+# d; the last row is Table 1's LFM-3D (NOCS). rows.TABLE2_PAPER_ROWS places ours beside them.
 TABLE2 = _rows("""
 Official SP+SG release | 2.3 4.8 7.2
 SuperPoint + SuperGlue (ours) | 2.6 5.6 8.6

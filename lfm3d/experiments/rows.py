@@ -42,8 +42,11 @@ LEARNED_PAPER_ROWS = {PRETRAINED_2D: "SuperPoint + SG-MegaDepth",
                       "LFM-3D MDE (generic)": "SuperPoint + LFM-3D (generic, MDE)"}
 
 
-# our Table 2 rows -> the paper's
-TABLE2_PAPER_ROWS = {"SG-Finetuned (shoe)": "SuperPoint + SuperGlue (ours)", "LFM-3D NOCS (shoe)": "SP + LFM-3D",
+# our Table 2 rows -> the paper's: its "SuperPoint + SuperGlue (ours)" is its MegaDepth model, not
+# finetuned (the appendix; Table 1's SG-MegaDepth), so the pretrained 2D matcher; its filtering rows
+# filter the finetuned model's candidates. Our unfiltered SG-Finetuned (shoe) has no Table 2 row
+# (the paper's is Table 1's).
+TABLE2_PAPER_ROWS = {PRETRAINED_2D: "SuperPoint + SuperGlue (ours)", "LFM-3D NOCS (shoe)": "SP + LFM-3D",
                      **{f"SG-Finetuned (shoe) w/ NOCS filtering (d = {d:g})": f"SP+SG w/ NOCS filtering (d = {d:g})"
                         for d in NOCS_FILTER_DISTANCES}}
 

@@ -204,12 +204,14 @@ def learned_tables(scale, out_dir: str | Path, seed: int = 0, n_boot: int = 1000
                         "(paired bootstrap over instances)\n\n"
                         + differences_markdown(out["differences"])).encode())
 
-    # Table 2: NOCS filtering of the finetuned shoe matcher (network NOCS), LFM-3D beside
+    # Table 2: the pretrained 2D matcher (the paper's MegaDepth SP+SG rows), the finetuned shoe
+    # matcher's matches filtered by the network NOCS (the paper filters the finetuned model's), LFM-3D
     nocs_maps = source_nocs(ensure_nocs_net(S, "shoe", progress=progress))
     finetuned = method("SG-Finetuned (shoe)")
     filtered = [Method(f"SG-Finetuned (shoe) w/ NOCS filtering (d = {d:g})", finetuned.extractor, finetuned.matcher,
                        d, nocs_maps) for d in NOCS_FILTER_DISTANCES]
-    t2 = evaluate_split(S, "shoe", [finetuned, *filtered, method("LFM-3D NOCS (shoe)")], progress=progress)
+    t2 = evaluate_split(S, "shoe", [method(PRETRAINED_2D), finetuned, *filtered, method("LFM-3D NOCS (shoe)")],
+                        progress=progress)
     out["table2"] = write_results({"shoe": t2}, out_dir, "table2", "Table 2: NOCS filtering of the finetuned 2D "
                                   "matcher (shoe)", reference=finetuned.name, n_boot=n_boot, seed=seed,
                                   notes=note + " NOCS from the shoe NOCS network.")
