@@ -44,7 +44,7 @@ figures: setup
 	$(PY) -m lfm3d.experiments.nbrun --scale $(SCALE)
 
 # The release models, from scratch (resumable), into models/ with their cards: the two signal
-# networks side by side, one thread each (measured: 54 min wall on 2 cores, README); then the
+# networks side by side, one thread each (measured: 54 min wall on 2 cores, models/README.md); then the
 # release matchers' pair sets (shoe: it needs the NOCS network; camera; then mug and bottle for
 # the generic matchers), then the matchers in two queues, one thread each (at 9 layers ~2 h 15 min each
 # for the seven 1500-step shoe matchers, ~65 min for the 750-step others: ~11 h wall, queue 0's

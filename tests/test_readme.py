@@ -54,7 +54,7 @@ def test_the_block_is_rewritten_in_place(tmp_path):
     readme.write_text("intro\n")
     with pytest.raises(ValueError, match="needs one"):
         results.write_readme_summary(readme, REPO_ROOT / "figures")
-    readme.write_text(f"intro\n{results.README_BEGIN}\nold\n{results.README_END}\nrest\n")
+    readme.write_text(f"intro\n{results.README_BEGIN}\nOLD BLOCK\n{results.README_END}\nrest\n")
     text = results.write_readme_summary(readme, REPO_ROOT / "figures").read_text()
     assert text.startswith(f"intro\n{results.README_BEGIN}\n") and text.endswith(f"{results.README_END}\nrest\n")
-    assert "old" not in text and "| Sec. 4.2: NOCS network error on unseen shoes (cm) | 1.4 | 1.68" in text
+    assert "OLD BLOCK" not in text and "| Sec. 4.2: NOCS network error on unseen shoes (cm) | 1.4 | 1.68" in text

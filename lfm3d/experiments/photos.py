@@ -22,7 +22,7 @@ MODELS = {"pretrained": (ALIKED_LIGHTGLUE.name, "ALIKED + the pretrained LightGl
 # the default: on the real temple pairs at 60-120 deg (43 pairs, figures/table1_temple_learned.md)
 # it led at 3 layers (11.6 % Acc@15 against 4.7, b0402d9); at 9 layers it is 1 pair behind the
 # finetuned and pretrained ones (2.3 against 4.7 %, d1751f1); kept for its validation precision
-# (cards); not resolved (README)
+# (cards); not resolved (docs/studies.md)
 DEFAULT_MODEL = "lfm3d-depth"
 
 

@@ -39,7 +39,7 @@ MATCHERS = {release_name(v, seed): (v, seed) for v, seed in
 # An encoding is kept when its validation precision and recall are at most this below fp32's
 # (1 point; 0.5 for cards without "encoding_tolerance"): on the 64 validation pairs of the
 # 1500-step SG-Finetuned (shoe) seed 1, the pooled scores' own bootstrap SE is 6.6 / 4.2 points,
-# its int4-delta file's paired difference -0.7 +- 0.6 / -0.1 +- 0.2 (benchmarks/encoding_noise.py).
+# its int4-delta file's paired difference -0.7 +- 0.6 / -0.1 +- 0.2 (studies/encoding_noise.py).
 ENCODING_TOLERANCE = 0.01
 
 

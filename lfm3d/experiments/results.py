@@ -436,7 +436,7 @@ def results_header(scale, seed: int) -> str:
     threshold = (f" The trained matchers and \"{PRETRAINED_2D}\" take their mutual matches above probability "
                  f"{S.match_threshold:g}, the wheel's ALIKED + LightGlue baseline LightGlue's default 0.1 (at 0.1 the "
                  "finetuned 2D shoe matcher returned no match on most held-out training-range 90–120° pairs: "
-                 "benchmarks/sweep_match_threshold.py, which chose the value).") if S.match_threshold is not None else ""
+                 "studies/sweep_match_threshold.py, which chose the value).") if S.match_threshold is not None else ""
     layers = f"all {m.layers} of its layers" if m.layers == 9 else f"its first {m.layers} layers"
     reference = (f"; it is not a release matcher (trained here{small_recipe}): its gains over "
                  "the release SG-Finetuned (shoe) mix the recipe with the signal") if r.names and \

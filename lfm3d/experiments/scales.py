@@ -82,7 +82,7 @@ class TrainScale:
 @dataclass(frozen=True)
 class SignalScale:
     # Defaults = `small`: NOCS and depth nets each ~10 CPU-minutes (rendering 8192 crops ~1.5,
-    # 4500 steps at 0.105 s ~8; one thread), chosen by `benchmarks/sweep_signalnet.py` (README).
+    # 4500 steps at 0.105 s ~8; one thread), chosen by `studies/sweep_signalnet.py` (docs/studies.md).
     nocs_width: int = 16             # U-Net base channels
     depth_width: int = 16
     # Training data (lfm3d.signaldata): `train_crops` single rendered crops of
@@ -174,7 +174,7 @@ class MatcherReleaseScale:
 # (inverse depth) rows, the generic ones (every seen class's pair set) and the rendered-NOCS
 # reference with one: every variant of Tables 1-4 and Fig. 4. The shoe ones train 1500 steps,
 # the others 750 (held-out pairs, two training seeds: 1500 steps raised the NOCS matcher's
-# test-regime recall +3.9 / +2.7 points and widened the NOCS gain; README "Which training
+# test-regime recall +3.9 / +2.7 points and widened the NOCS gain; docs/studies.md "Which training
 # pairs, how many steps"); each comparison's 2D and 3D rows keep one schedule.
 RELEASE_MATCHERS = MatcherReleaseScale(
     variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
@@ -233,17 +233,17 @@ SCALES: dict[str, Scale] = {
     # matchers (loaded from models/, `make train` trains them), test renders at 512 px with 1024 keypoints per view, 16 test
     # instances per category (the same number of test pairs) for the bootstrap over instances.
     # The matchers keep all 9 of the pretrained LightGlue's layers: on the held-out training-range
-    # pairs (benchmarks/sweep_matcher_layers.py, same recipe) 9 layers reached by step 300 the
+    # pairs (studies/sweep_matcher_layers.py, same recipe) 9 layers reached by step 300 the
     # recall 3 layers end with at step 750, at higher precision.
     # The tables take matches at probability 0.005, not the training's 0.1: on the held-out
-    # training-range pairs in the test regime (benchmarks/sweep_match_threshold.py: the shoe,
+    # training-range pairs in the test regime (studies/sweep_match_threshold.py: the shoe,
     # camera and generic release matchers and the pretrained 2D one, each family on its classes'
     # pairs) it gave the highest mean of the families' mean Acc@15 (12.38 %, a tie with 0.01's
     # 12.31; 9.7 at 0.1): at 0.1 the finetuned 2D shoe matcher returned no match on 38 of the 64 shoe pairs.
     # It applies to every trained matcher and the pretrained 2D one.
     # Per unseen category 32 test pairs (2 an instance; the four pooled: 128 of 64 instances) and
     # 16 shoe pairs an angle band (1 a test instance) shorten `make figures` (65 min on a fresh
-    # clone here, README).
+    # clone here, docs/timing.md).
     "release": Scale(name="release", data=DataScale(image_size=512, train_image_size=256, test_instances=16,
                                                     unseen_test_pairs=32, band_pairs=80),
                      features=FeatureScale(max_keypoints=1024), matcher=MatcherScale(layers=9), signals=RELEASE_SIGNALS,

@@ -4,7 +4,7 @@ LightGlue's 9 layers they keep (paper-regime issue): a release variant trained w
 `MatcherScale.layers` changed, validated on the 90-120 deg pairs of held-out training-range
 instances. Nothing is written to models/; one JSON line per run in --out.
 
-    OMP_NUM_THREADS=1 python benchmarks/sweep_matcher_layers.py --variant "SG-Finetuned (shoe)" --layers 9
+    OMP_NUM_THREADS=1 python studies/sweep_matcher_layers.py --variant "SG-Finetuned (shoe)" --layers 9
 """
 import argparse
 import dataclasses
@@ -14,6 +14,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import train  # noqa: E402
 from lfm3d.experiments import matchers  # noqa: E402
 from lfm3d.experiments.cache import seeded  # noqa: E402
@@ -31,6 +33,7 @@ def main():
     p.add_argument("--cache", default="/tmp/lfm3d-sweep-layers")
     p.add_argument("--out", default="sweep_layers.jsonl")
     args = p.parse_args()
+    tee(__file__)
     S = get_scale("release")
     variant = matchers.variant_by_name(args.variant)
     config = dataclasses.replace(matchers.variant_config(S, variant), layers=args.layers)

@@ -4,7 +4,7 @@ N rendered shoe pairs (10-120 deg) of I instances for S steps, validated every `
 on 90-120 deg pairs of held-out *training-range* instances (900 and up: no test instance, no
 signal-network instance). One JSON line per setting in --out.
 
-    OMP_NUM_THREADS=2 python benchmarks/sweep_matcher_data.py --instances 16 --pairs 256 --steps 600
+    OMP_NUM_THREADS=2 python studies/sweep_matcher_data.py --instances 16 --pairs 256 --steps 600
 """
 import argparse
 import json
@@ -16,6 +16,8 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import featurepairs, train  # noqa: E402
 from lfm3d.data import PairDataset, PairSetConfig, write_pairs  # noqa: E402
 from lfm3d.experiments import matchers  # noqa: E402
@@ -44,6 +46,7 @@ def main():
     p.add_argument("--cache", default="/tmp/lfm3d-sweep-matcher")
     p.add_argument("--out", default="sweep_matcher.jsonl")
     args = p.parse_args()
+    tee(__file__)
     S = get_scale("release")
     cache = Path(args.cache)
     size, ex, kp = S.data.image_size, S.features.extractor, S.train.max_keypoints

@@ -12,9 +12,9 @@ keypoints) at the release match threshold (`sweep_match_threshold.sweep`: recall
 Acc@15). No test pair is used. Resumable (runs/release/, keyed like every artefact); one JSON
 line per model in --out.
 
-    python benchmarks/retrain_on_pair_set.py --instances 256 --prepare --shard 0/2  (and 1/2)
-    python benchmarks/retrain_on_pair_set.py --instances 256 --prepare --only M ...  (features)
-    OMP_NUM_THREADS=1 python benchmarks/retrain_on_pair_set.py --instances 256 \
+    python studies/retrain_on_pair_set.py --instances 256 --prepare --shard 0/2  (and 1/2)
+    python studies/retrain_on_pair_set.py --instances 256 --prepare --only M ...  (features)
+    OMP_NUM_THREADS=1 python studies/retrain_on_pair_set.py --instances 256 \
         --only matcher-sg-finetuned-shoe-seed0                  (one process a matcher, side by side)
     ... --instances 64 --angle 90 120 ...                       (the release instances, wide pairs only)
     ... --instances 64 --steps 1500 ...                         (the release pair set, the shoe release's steps)
@@ -28,6 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import train  # noqa: E402
 from lfm3d.experiments import datasets, matchers, methods, models, release  # noqa: E402
 from lfm3d.experiments.release import MATCHERS  # noqa: E402
@@ -69,6 +70,7 @@ def main():
     p.add_argument("--categories", nargs="+", default=["shoe"], help="with --prepare: the classes to render")
     p.add_argument("--out", default="retrain_on_pair_set.jsonl")
     args = p.parse_args()
+    tee(__file__)
     pair_set = pair_set_scale(args.instances, args.pairs, args.angle, args.steps)
     if args.prepare:
         shard = tuple(int(x) for x in args.shard.split("/")) if args.shard else None

@@ -3,7 +3,7 @@
 held-out training-range instances (`EVAL_CROPS`, never test instances) every `--eval-every`
 steps, with the CPU time. Crops are cached in --cache (rendering is deterministic).
 
-    OMP_NUM_THREADS=1 python benchmarks/sweep_signalnet.py --instances 256 --views 16 --steps 1000
+    OMP_NUM_THREADS=1 python studies/sweep_signalnet.py --instances 256 --views 16 --steps 1000
 """
 import argparse
 import json
@@ -14,6 +14,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import io, signaldata, signalnet, signals  # noqa: E402
 from lfm3d.shapes import SEEN_CATEGORIES  # noqa: E402
 
@@ -50,6 +52,7 @@ def main():
     ap.add_argument("--cache", default="/tmp/lfm3d-crops")
     ap.add_argument("--out", default=None)
     a = ap.parse_args()
+    tee(__file__)
     torch.set_num_threads(1)
     cache = Path(a.cache)
     cache.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """Does training at the test keypoint density move the release matchers (paper-regime issue)?
 The matchers learn at 256 px / 256 keypoints and are tested at 512 px / 1024 keypoints, where the
-NOCS gain halves (benchmarks/matcher_regime_shift.py). Each --only release matcher continues
+NOCS gain halves (studies/matcher_regime_shift.py). Each --only release matcher continues
 from its committed weights for --steps steps of the release recipe (its lr schedule restarted,
 batch, seed, trainable layers; `--at-final-lr`: no restart, the schedule's final lr held),
 on --pairs release-train pairs (instances 100-163, 10-120 deg)
@@ -13,7 +13,7 @@ scale's match threshold on those held-out pairs (`sweep_match_threshold.sweep`).
 is used. Resumable (one folder per model, regime, pairs and steps under --cache); one JSON line
 per model in --out.
 
-    OMP_NUM_THREADS=1 python benchmarks/train_at_test_density.py --only matcher-sg-finetuned-shoe-seed0 \
+    OMP_NUM_THREADS=1 python studies/train_at_test_density.py --only matcher-sg-finetuned-shoe-seed0 \
         --regime 512/1024 --pairs 512 --steps 80 --every 40 [--at-final-lr]     (the README's runs)
 """
 import argparse
@@ -25,6 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import train  # noqa: E402
 from lfm3d.experiments import matchers, methods  # noqa: E402
 from lfm3d.experiments.release import MATCHERS  # noqa: E402
@@ -46,6 +47,7 @@ def main():
     p.add_argument("--cache", default="runs/train-at-test-density")
     p.add_argument("--out", default="train_at_test_density.jsonl")
     args = p.parse_args()
+    tee(__file__)
     S = get_scale("release")
     size, keypoints = (int(x) for x in args.regime.split("/"))
     fit_scale = regime_scale(S, args.regime)

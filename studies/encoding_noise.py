@@ -3,7 +3,7 @@ tolerance (`release.ENCODING_TOLERANCE`): the bootstrap SE (2000 resamples of th
 pairs) of the pooled precision / recall of a release matcher's fp32 weights (its checkpoint in
 runs/release/), and the paired difference (with its SE) of its int4 encodings.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/encoding_noise.py matcher-sg-finetuned-shoe-seed1
+    OMP_NUM_THREADS=1 .venv/bin/python studies/encoding_noise.py matcher-sg-finetuned-shoe-seed1
 """
 import argparse
 import sys
@@ -13,6 +13,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import train  # noqa: E402
 from lfm3d.io import load_checkpoint  # noqa: E402
 from lfm3d.matcher import Matcher  # noqa: E402
@@ -24,6 +26,7 @@ ap = argparse.ArgumentParser()
 ap.add_argument("name", choices=sorted(release.MATCHERS))
 ap.add_argument("--encodings", nargs="+", default=["int4-delta", "int4-delta-energy90", "int4-delta-energy95"])
 args = ap.parse_args()
+tee(__file__)
 variant, seed = release.MATCHERS[args.name]
 S = get_scale("release").for_release_matcher(variant.name)
 state = load_checkpoint(matchers.release_artefact(S, variant, seed).folder / "model.pt", required=("model",))

@@ -5,7 +5,7 @@ Extracts the first --pairs release test shoe pairs' views (512 px, 1024 keypoint
 more than 0.01 px or in number (a second pass at the first count checks that one count is
 reproducible).
 
-    python benchmarks/features_across_threads.py --pairs 12 --threads 2 1
+    python studies/features_across_threads.py --pairs 12 --threads 2 1
 """
 import argparse
 import sys
@@ -15,6 +15,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import features  # noqa: E402
 from lfm3d.experiments import datasets  # noqa: E402
 from lfm3d.experiments.scales import get_scale  # noqa: E402
@@ -32,6 +34,7 @@ def main():
     p.add_argument("--pairs", type=int, default=12)
     p.add_argument("--threads", type=int, nargs="+", default=[2, 1])
     args = p.parse_args()
+    tee(__file__)
     S = get_scale("release")
     pairs = datasets.ensure_pairs(S, "test", ["shoe"], progress=False)
     views = [(pairs[i][f"rgb{s}"], pairs[i][f"mask{s}"]) for i in range(args.pairs) for s in "01"]

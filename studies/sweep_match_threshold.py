@@ -14,7 +14,7 @@ matchers); the rule over every family, the highest mean of the family means (eac
 counts once), confirmed it. The rendered-NOCS shoe matcher is left out (its signal is not an
 estimate).
 
-    OMP_NUM_THREADS=2 python benchmarks/sweep_match_threshold.py [--families shoe camera generic]
+    OMP_NUM_THREADS=2 python studies/sweep_match_threshold.py [--families shoe camera generic]
 """
 import argparse
 import json
@@ -26,6 +26,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import metrics  # noqa: E402
 from lfm3d.evaluation import Method, evaluate_pair  # noqa: E402
 from lfm3d.featurepairs import collate_pairs  # noqa: E402
@@ -90,6 +91,7 @@ def main():
     p.add_argument("--thresholds", nargs="+", type=float, default=list(THRESHOLDS))
     p.add_argument("--regime", default=None, metavar="PX/KP", help="default: the test regime")
     args = p.parse_args()
+    tee(__file__)
     S = get_scale("release")
     scale = regime_scale(S, args.regime or f"{S.data.image_size}/{S.features.max_keypoints}")
     pretrained = matchers.stage1_or_pretrained(S, progress=False)

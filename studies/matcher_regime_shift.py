@@ -6,7 +6,7 @@ training-range instances (900-915, 90-120 deg pairs) rendered at the training re
 resolution at the training keypoint count) to tell resolution from keypoint count apart. No
 test pair is used. One JSON line per model on stdout.
 
-    OMP_NUM_THREADS=2 python benchmarks/matcher_regime_shift.py [--regimes 256/256 512/1024 512/256 256/1024]
+    OMP_NUM_THREADS=2 python studies/matcher_regime_shift.py [--regimes 256/256 512/1024 512/256 256/1024]
 """
 import argparse
 import dataclasses
@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
 from lfm3d import train  # noqa: E402
 from lfm3d.experiments import matchers, methods  # noqa: E402
 from lfm3d.experiments.release import MATCHERS  # noqa: E402
@@ -36,6 +38,7 @@ def main():
                    help="image size / keypoints per view of the validation renders (default: the training "
                         "regime and the test regime)")
     args = p.parse_args()
+    tee(__file__)
     S = get_scale("release")
     regimes = args.regimes or [f"{S.data.train_image_size}/{S.train.max_keypoints}",
                                f"{S.data.image_size}/{S.features.max_keypoints}"]
