@@ -184,15 +184,18 @@ def _gl_pose_from_cv(cam_from_world: np.ndarray) -> np.ndarray:
     return geometry.invert(cam_from_world) @ geometry.GL_FROM_CV
 
 
-def _pyrender_mesh(pyrender, part):
-    """pyrender mesh of a trimesh part. pyrender's PBR materials default to fully metallic,
-    which renders dark without an environment map: parts whose material does not say
-    otherwise (plain / textured trimesh materials) are made dielectric."""
-    mesh = pyrender.Mesh.from_trimesh(part, smooth=False)
-    material = getattr(part.visual, "material", None)
-    explicit = isinstance(material, trimesh.visual.material.PBRMaterial) and material.metallicFactor is not None
-    if not explicit:
-        for primitive in mesh.primitives:
+def _pyrender_mesh(pyrender, parts):
+    """One pyrender mesh of trimesh parts, a primitive each in the parts' order. One mesh, not
+    a node per part: pyrender draws its mesh nodes in the order of a set (memory addresses),
+    and parts with coplanar faces (a paperback's pages and covers) would then show whichever
+    came first, a different image in each process; primitives are drawn in list order.
+    pyrender's PBR materials default to fully metallic, which renders dark without an
+    environment map: parts whose material does not say otherwise (plain / textured trimesh
+    materials) are made dielectric."""
+    mesh = pyrender.Mesh.from_trimesh(list(parts), smooth=False)
+    for part, primitive in zip(parts, mesh.primitives, strict=True):
+        material = getattr(part.visual, "material", None)
+        if not (isinstance(material, trimesh.visual.material.PBRMaterial) and material.metallicFactor is not None):
             primitive.material.metallicFactor = 0.0
     return mesh
 
@@ -287,7 +290,7 @@ class Renderer:
             return
         for node in self._mesh_nodes:
             self._scene.remove_node(node)
-        self._mesh_nodes = [self._scene.add(_pyrender_mesh(self._pyrender, p)) for p in obj.parts]
+        self._mesh_nodes = [self._scene.add(_pyrender_mesh(self._pyrender, obj.parts))]
         self._object = obj
         self._sphere = bounding_sphere(obj)
 

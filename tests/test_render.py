@@ -193,3 +193,47 @@ def test_closing_or_dropping_one_renderer_keeps_the_others_working(box):
     keep.close()  # idempotent
     with R.Renderer() as fresh:  # and a new one starts after all were closed
         assert np.array_equal(fresh.render(box, cam).depth, reference.depth)
+
+
+def test_coplanar_parts_are_drawn_in_part_order(renderer):
+    """Two parts with the same geometry (coplanar faces everywhere) in different plain colours:
+    the first part listed wins every pixel, whichever order the parts come in (pyrender's own
+    node order is a set's, which changed between processes)."""
+    def plain_box(colour):
+        m = trimesh.creation.box(extents=BOX)
+        image = PIL.Image.fromarray(np.full((2, 2, 3), colour, np.uint8))
+        m.visual = trimesh.visual.TextureVisuals(uv=np.full((len(m.vertices), 2), 0.5), image=image)
+        return m
+
+    red, blue = plain_box((255, 0, 0)), plain_box((0, 0, 255))
+    for first, parts in (("red", [red, blue]), ("blue", [blue, red])):
+        normalized, world_from_nocs = shapes.normalize_parts(parts)
+        view = renderer.render(shapes.ObjectMesh(normalized, world_from_nocs, "box", 0, first), frontal_camera())
+        colours = view.rgb[view.mask]
+        assert view.mask.sum() > 1000
+        red_wins = colours[:, 0].astype(int) > colours[:, 2].astype(int) + 100
+        assert (red_wins if first == "red" else ~red_wins).all(), first
+
+
+RENDER_BOOKS = """
+import hashlib, numpy as np
+from lfm3d import data
+obj = [data.cached_object("book", i) for i in range(3)]
+pairs = [data.sample_pair(o, np.random.default_rng(i), image_size=96) for i, o in enumerate(obj)]
+views = data.gallery_views(["book"], [0, 1, 2], image_size=96)["book"]
+arrays = [p[k] for p in pairs for k in ("rgb0", "rgb1", "depth0", "depth1")] + views
+print(hashlib.sha256(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays)).hexdigest())
+"""
+
+
+def test_book_renders_are_byte_identical_in_two_processes():
+    """The book category (paperbacks have coplanar cover and page faces) renders the same bytes
+    in two separate processes: `data.sample_pair` and `data.gallery_views` of three instances."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl")
+    digests = [subprocess.run([sys.executable, "-c", RENDER_BOOKS], capture_output=True, text=True, check=True,
+                              env=env).stdout.split()[-1] for _ in range(2)]
+    assert digests[0] == digests[1]
