@@ -21,7 +21,7 @@ from kornia.feature import LightGlue
 
 from . import geometry
 from .matcher import LIGHTGLUE_WEIGHTS, pretrained_lightglue_state
-from .metrics import check_intrinsics
+from .metrics import check_intrinsics, seed_solver_rng
 
 NOCS_FILTER_DISTANCES = (0.03, 0.05, 0.1, 0.2, 0.5)
 
@@ -108,6 +108,7 @@ def pnp_pose(pixels: np.ndarray, nocs: np.ndarray, K: np.ndarray, cfg: PnPConfig
     pixels, nocs = pixels[ok], nocs[ok]
     if len(pixels) < cfg.min_points:
         return None
+    seed_solver_rng(pixels, nocs, K, [cfg.iterations, cfg.reprojection_px, cfg.confidence])
     try:
         found, rvec, tvec, inliers = cv2.solvePnPRansac(
             nocs, pixels, K, None, iterationsCount=cfg.iterations, reprojectionError=cfg.reprojection_px,

@@ -5,6 +5,7 @@ convention) and 95% bootstrap intervals, including paired differences between tw
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Callable
 
@@ -86,6 +87,17 @@ def inlier_spread(points: np.ndarray) -> float:
     return float(np.linalg.svd(points - points.mean(0), compute_uv=False)[-1] / np.sqrt(len(points)))
 
 
+def seed_solver_rng(*arrays: np.ndarray) -> None:
+    """Seed OpenCV's process-wide random generator (which its robust estimators may draw from)
+    with a hash of the bytes of a solve's inputs `arrays` (as float64), right before the solve:
+    its answer then depends on its inputs alone, never on what ran before it in the process
+    (the order of evaluation, the other methods, a resumed run). OpenCV 5.1's USAC_MAGSAC and
+    RANSAC PnP were measured to be deterministic in their inputs already; this keeps them so
+    where a version or a method does use that generator."""
+    digest = hashlib.sha256(b"".join(np.ascontiguousarray(a, np.float64).tobytes() for a in arrays)).digest()
+    cv2.setRNGSeed(int.from_bytes(digest[:4], "little") & 0x7FFFFFFF)
+
+
 def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
                            cfg: PoseConfig = PoseConfig()) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """cam1_from_cam0 rotation R (3,3), unit translation t (3,) and inlier mask (N,) from
@@ -93,7 +105,8 @@ def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K
     coordinates, then the cheirality check of recoverPose. None (a pose failure) when fewer than
     `min_matches`, no estimate, fewer than `min_inliers` inliers, or inliers spread less than
     `min_spread` in either image (see `PoseConfig`). Points that are not finite (N,2) arrays
-    are a ValueError."""
+    are a ValueError. The same inputs give the same answer (`seed_solver_rng`); note that
+    RANSAC's sampling does depend on the order of the matches."""
     K0, K1 = check_intrinsics(K0, "K0"), check_intrinsics(K1, "K1")
     pts0, pts1 = geometry.check_points(pts0, "pts0"), geometry.check_points(pts1, "pts1")
     if len(pts0) != len(pts1):
@@ -102,6 +115,7 @@ def estimate_relative_pose(pts0: np.ndarray, pts1: np.ndarray, K0: np.ndarray, K
         return None
     n0, n1 = normalize_points(pts0, K0), normalize_points(pts1, K1)
     f = np.mean([K0[0, 0], K0[1, 1], K1[0, 0], K1[1, 1]])
+    seed_solver_rng(n0, n1, [cfg.threshold_px / f, cfg.confidence, cfg.max_iters])
     try:
         E, mask = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.USAC_MAGSAC, prob=cfg.confidence,
                                        threshold=cfg.threshold_px / f, maxIters=cfg.max_iters)

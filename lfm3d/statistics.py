@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import metrics
+from .textures import stable_seed
 
 ACC_COLUMNS = tuple(f"Acc@{t:g}" for t in metrics.ACC_THRESHOLDS)
 
@@ -163,12 +164,15 @@ def precision_at_recall(precision: np.ndarray, recall: np.ndarray, target: float
 def fig4_statistics(precision: np.ndarray, recall: np.ndarray, ref_precision: np.ndarray,
                     ref_recall: np.ndarray) -> dict[str, float]:
     """The two numbers of the paper's Fig. 4 text for one curve against the reference (the 2D
-    finetuned model), in percent: max recall, its gain over the reference's max recall, the
-    precision at the reference's max recall, and its gain over the reference's precision there."""
-    r_ref = max_recall(ref_recall)
-    p = precision_at_recall(precision, recall, r_ref)
-    p_ref = precision_at_recall(ref_precision, ref_recall, r_ref)
-    r = max_recall(recall)
+    finetuned model), in percent: max recall, its gain over the reference's max recall, and
+    both curves' precision at the reference's max recall with the gain there. Rule: the
+    precision is read at the highest recall both curves reach, min(max recall, reference's max
+    recall): the reference's max recall itself unless this curve stops short of it, so that it
+    is defined for every curve that has a recall and never turns undefined by one match."""
+    r_ref, r = max_recall(ref_recall), max_recall(recall)
+    target = float(np.minimum(r, r_ref))        # NaN when either curve has no recall
+    p = precision_at_recall(precision, recall, target)
+    p_ref = precision_at_recall(ref_precision, ref_recall, target)
     return {"max_recall": 100 * r, "recall_gain": 100 * (r - r_ref),
             "precision@baseline_max_recall": 100 * p, "precision_gain@baseline_max_recall": 100 * (p - p_ref)}
 
@@ -177,7 +181,8 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
                thresholds: np.ndarray | None = None) -> dict:
     """Pooled PR curves per method (records from `evaluation.evaluate_pairs(..., keep_matches=True)`) and the Fig. 4
     statistics of each against `reference`, with 95% bootstrap intervals over instances (the same
-    resampled instances for a method and the reference). Returns {"curves": {method: {thresholds,
+    resampled instances for a method and the reference; each method's resamples seeded by
+    (seed, its name), whatever the other methods). Returns {"curves": {method: {thresholds,
     precision, recall}}, "rows": [{method, <stat>, <stat>_lo, <stat>_hi, ...}]}."""
     t = np.linspace(0.0, 1.0, 101) if thresholds is None else np.asarray(thresholds, float)
     names = list(dict.fromkeys(r["method"] for r in records))
@@ -188,7 +193,6 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
     curves = {n: pr_curve(rs, t) for n, rs in by_method.items()}
     ref = counts[reference]
     cluster = _cluster_by_pair(records)
-    rng = np.random.default_rng(seed)             # one stream: each method its own resamples
     rows = []
     for n in names:
         c = counts[n]
@@ -198,7 +202,8 @@ def pr_summary(records: list[dict], reference: str, n_boot: int = 1000, seed: in
         row = {"method": n, "pairs": len(common)}
         point = fig4_statistics(*_curve(c, ia), *_curve(ref, ib))
         boots = [fig4_statistics(*_curve(c, ia[k]), *_curve(ref, ib[k]))
-                 for k in metrics.bootstrap_indices(len(common), n_boot, rng, np.array([cluster[p] for p in common]))]
+                 for k in metrics.bootstrap_indices(len(common), n_boot, stable_seed("fig4", seed, n),
+                                                    np.array([cluster[p] for p in common]))]
         for stat, v in point.items():
             lo, hi = metrics.percentile_interval([b[stat] for b in boots])
             row[stat], row[f"{stat}_lo"], row[f"{stat}_hi"] = v, lo, hi

@@ -150,3 +150,17 @@ def test_points_of_another_shape_are_rejected():
     g = {"keypoints": np.zeros((5, 2), np.float32), "descriptors": np.zeros((5, 128), np.float32)}
     with pytest.raises(ValueError, match=r"feats0\['keypoints'\] must be .*\(5, 3\)"):
         baselines.lightglue_match(f, g, (64, 64), (64, 64), model=object())
+
+
+def test_pnp_ignores_prior_draws_of_the_process_rngs():
+    from test_metrics import _disturb_process_rngs
+
+    rng = np.random.default_rng(5)
+    nocs, S, K, cams, (uv0, _) = object_scene(rng)
+    bad = nocs.copy()
+    bad[:120] = rng.uniform(0, 1, (120, 3))                  # 60 % wrong NOCS values
+    poses = []
+    for seed in (1, 2, 12345):
+        _disturb_process_rngs(seed)
+        poses.append(baselines.pnp_pose(uv0, bad, K).tobytes())
+    assert poses[0] == poses[1] == poses[2]

@@ -56,6 +56,36 @@ def test_fig4_statistics_on_a_hand_built_case():
     assert set(out["curves"]) == {"finetuned", "lfm3d"}
 
 
+def test_fig4_precision_of_a_curve_short_of_the_reference_recall_is_read_at_its_own_max():
+    """A variant whose curve stops below the reference's max recall: precision is read at the
+    highest recall both reach (here the variant's 1/3), not left undefined."""
+    recs = [_record(m, p, *x) for p in (0, 1) for m, x in (("finetuned", OTHER), ("short", REF))]
+    short = {r["method"]: r for r in statistics.pr_summary(recs, "finetuned", n_boot=20)["rows"]}["short"]
+    # recall >= 1/3: the short curve's best precision is 1 (threshold in (0.7, 0.8]); the
+    # reference's is 1/3 at thresholds in (0.3, 0.5] and 2/4 at <= 0.3: 1/2
+    assert short["max_recall"] == pytest.approx(100 / 3) and short["recall_gain"] == pytest.approx(-100 / 3)
+    assert short["precision@baseline_max_recall"] == pytest.approx(100.0)
+    assert short["precision_gain@baseline_max_recall"] == pytest.approx(50.0)
+    nothing = statistics.fig4_statistics(np.full(3, np.nan), np.zeros(3), np.ones(3), np.full(3, 0.5))
+    assert np.isnan(nothing["precision@baseline_max_recall"])      # no correct match at all: 0 recall
+    none = statistics.fig4_statistics(np.ones(3), np.full(3, 0.5), np.ones(3), np.full(3, np.nan))
+    assert np.isnan(none["precision@baseline_max_recall"])          # a reference without recall
+
+
+def test_fig4_intervals_of_a_method_do_not_depend_on_the_other_methods():
+    rng = np.random.default_rng(1)
+    recs = []
+    for p in range(12):
+        gt = np.arange(20)
+        for m, p_correct in (("extra", 0.5), ("ref", 0.3), ("new", 0.6)):
+            matches = np.where(rng.random(20) < p_correct, gt, (gt + 1) % 20)
+            recs.append(_record(m, p, matches, rng.random(20), gt) | {"instance": f"shoe/{p % 4}"})
+    with_extra = {r["method"]: r for r in statistics.pr_summary(recs, "ref", n_boot=100)["rows"]}["new"]
+    alone = [r for r in recs if r["method"] != "extra"][::-1]         # and in another order
+    without = {r["method"]: r for r in statistics.pr_summary(alone, "ref", n_boot=100)["rows"]}["new"]
+    assert with_extra == without
+
+
 def test_bootstrap_interval_over_pairs_brackets_the_pooled_value():
     rng = np.random.default_rng(0)
     recs = []
@@ -170,3 +200,73 @@ def test_seed_references_pair_every_seed_with_the_unseeded_pretrained_matcher():
     assert refs[rows.seed_row("SG-Finetuned (shoe)", 1)] == rows.PRETRAINED_2D
     assert refs[rows.seed_row("LFM-3D NOCS (shoe)", 1)] == rows.seed_row("SG-Finetuned (shoe)", 1)
     assert len(refs) == 4                     # the release matchers of the shoe rows have seeds 0 and 1
+
+
+# Synthetic pairs whose matchers leave RANSAC a real choice (noisy descriptors, noisy points).
+# Run both in this process and in fresh ones, so it is code, not a function.
+SCENARIO = '''
+import json
+import numpy as np
+from lfm3d import evaluation, geometry
+
+
+def noisy_planted(pair, f0, f1):
+    rng = np.random.default_rng(int(pair["name"][1:]))           # from the pair's identity
+    m = np.argsort(pair["perm"])
+    m = np.where(rng.random(len(m)) < 0.55, rng.integers(0, len(m), len(m)), m)
+    return m, rng.random(len(m)).astype(np.float32)
+
+
+def scenario():
+    pairs, feats = [], {}
+    for j in range(4):
+        rng = np.random.default_rng(j)
+        X = rng.uniform(-0.2, 0.2, (90, 3))
+        K = geometry.intrinsics(300.0, 300.0, 128.0, 120.0)
+        a = np.radians(30 + 10 * j)
+        cams = [geometry.look_at(e, np.zeros(3), np.array([0, 0, 1.0]))
+                for e in (np.array([0.8, 0, 0.2]), 0.8 * np.array([np.cos(a), np.sin(a), 0.25]))]
+        uv0, uv1 = (geometry.project(K, c, X)[0] for c in cams)
+        uv1 = uv1 + rng.normal(0, 1.5, uv1.shape)
+        desc = rng.normal(size=(90, 16))
+        noisy = desc + rng.normal(0, 0.8, desc.shape)
+        unit = lambda d: d / np.linalg.norm(d, axis=1, keepdims=True)
+        perm = rng.permutation(90)
+        pairs.append({"name": f"p{j}", "category": "synthetic", "K0": K, "K1": K, "perm": perm,
+                      "cam_from_world0": cams[0], "cam_from_world1": cams[1]})
+        feats[f"p{j}"] = ({"keypoints": uv0, "descriptors": unit(desc)},
+                          {"keypoints": uv1[perm], "descriptors": unit(noisy)[perm]}, None)
+    methods = [evaluation.Method("MNN", "synthetic", "mnn"), evaluation.Method("ratio", "synthetic", "ratio"),
+               evaluation.Method("planted, 55 % outliers", "synthetic", noisy_planted)]
+    return pairs, methods, lambda k, pair, extractor: feats[pair["name"]]
+
+
+def records(order, method_order):
+    pairs, methods, features_of = scenario()
+    recs = evaluation.evaluate_pairs([pairs[k] for k in order], [methods[m] for m in method_order], 0,
+                                     features_of=features_of)
+    drop = ("pair", "seconds")
+    return {f"{r['method']} | {r['name']}": {k: v for k, v in r.items() if k not in drop} for r in recs}
+'''
+
+
+def test_records_do_not_depend_on_order_other_methods_or_process():
+    """The same pairs and methods evaluated in two orders (a method left out of one, the
+    process generators disturbed between) and in two fresh processes: identical records."""
+    import json
+    import subprocess
+    import sys
+
+    from test_metrics import _disturb_process_rngs
+
+    env: dict = {}
+    exec(SCENARIO, env)
+    first = env["records"]([0, 1, 2, 3], [0, 1, 2])
+    assert len(first) == 12 and len({r["rot_err"] for r in first.values()}) > 6   # real, varied solves
+    _disturb_process_rngs(7)
+    second = env["records"]([3, 1, 0, 2], [2, 0])
+    assert second == {k: first[k] for k in second} and len(second) == 8
+    code = SCENARIO + "\nprint(json.dumps(records([0, 1, 2, 3], [0, 1, 2])))"
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+            for _ in range(2)]
+    assert runs[0] == runs[1] == json.dumps(first) + "\n"

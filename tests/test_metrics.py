@@ -311,3 +311,40 @@ def test_the_ground_truth_row_is_skipped_on_real_pairs_and_real_pairs_are_their_
                                      features_of=lambda k, pair, extractor: (*feats, None))
     assert [r["method"] for r in recs] == ["mnn", "mnn"]
     assert [r["instance"] for r in recs] == ["", ""] and statistics.summarize(recs)[0]["instances"] == 2
+
+
+def _disturb_process_rngs(seed: int) -> None:
+    """Draw from, and reseed, every process-wide generator an evaluation could meet."""
+    import random
+
+    import cv2
+    import torch
+
+    cv2.setRNGSeed(seed)
+    cv2.randu(np.zeros((50, 50)), 0, 1)
+    np.random.seed(seed)
+    np.random.rand(7)
+    random.seed(seed)
+    torch.manual_seed(seed)
+    torch.rand(5)
+
+
+def hard_matches(seed: int, n: int = 93, outliers: int = 60):
+    """Matches where RANSAC has a real choice: two thirds outliers, 1.5 px noise on the rest."""
+    rng = np.random.default_rng(seed)
+    K, cams, (uv0, uv1) = synthetic_scene(rng, n)
+    uv1 = uv1 + rng.normal(0, 1.5, uv1.shape)
+    uv1[:outliers] = rng.uniform(0, 256, (outliers, 2))
+    return uv0, uv1, K
+
+
+def test_pose_solver_ignores_prior_draws_of_the_process_rngs():
+    """The same matches give bit-identical poses and inliers whatever was drawn before."""
+    for scene in range(4):
+        uv0, uv1, K = hard_matches(scene)
+        answers = []
+        for seed in (1, 2, 12345):
+            _disturb_process_rngs(seed)
+            est = metrics.estimate_relative_pose(uv0, uv1, K, K)
+            answers.append(None if est is None else tuple(np.asarray(a).tobytes() for a in est))
+        assert answers[0] == answers[1] == answers[2], scene

@@ -130,7 +130,7 @@ def claims(records: list[dict]) -> list[tuple[str, str, str]]:
             recall.append((label, f"max-recall gain {_cell(gain)} points",
                            verdict(gain and gain["ci_low"], gain and gain["ci_high"]),
                            _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
-            precision.append((label, f"precision gain {_cell(prec)} points",
+            precision.append((label, f"precision gain {_cell(prec)} points (at the highest recall both curves reach)",
                               verdict(prec and prec["ci_low"], prec and prec["ci_high"]),
                               _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
             a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm_s, raw_s))

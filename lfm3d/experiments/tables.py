@@ -346,7 +346,8 @@ def angle_band_markdown(rows: list[dict], scale, seed: int = 0) -> str:
 def pr_markdown(rows_by_split: dict[str, list[dict]], reference: str) -> str:
     """Markdown of the Fig. 4 statistics per split, the paper's (lfm3d.experiments.paper.FIG4) beside."""
     lines = [f"Reference: {reference} (a row `(training seed k)`: the reference of training seed k). Percent; "
-             "95% bootstrap intervals over instances.\n",
+             "95% bootstrap intervals over instances. Precision is read at the highest recall both curves reach: the "
+             "reference's max recall, or the method's own where its curve stops short of it.\n",
              "| split | method | pairs | max recall | recall gain | precision @ ref. max recall | precision gain |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for split, rows in rows_by_split.items():
