@@ -17,6 +17,7 @@ import papermill as pm
 
 from lfm3d import report
 
+from . import compare
 from .cache import REPO_ROOT, run_dir
 from .results import write_results_markdown
 from .scales import get_scale
@@ -88,7 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pair", action="store_true", help="only rewrite each .ipynb from its .py")
     ap.add_argument("--results", action="store_true",
                     help="only rewrite RESULTS.md from results.json (headed by the records' own scale and seed)")
+    ap.add_argument("--compare", nargs="+", metavar="JSON",
+                    help="only compare two results files: A.json B.json [SUMMARY.json] (lfm3d.experiments.compare)")
     args = ap.parse_args(argv)
+    if args.compare:
+        return compare.cli(args.compare)
     get_scale(args.scale)
     if not Path(args.output_dir).is_absolute():     # as the notebooks take it (notebook_setup)
         args.output_dir = str(REPO_ROOT / args.output_dir)

@@ -302,7 +302,8 @@ def _table4_counts(recs: list[Record]) -> list[tuple[int, int]]:
 
 def write_results_markdown(figures_dir: str | Path) -> Path:
     """Write `figures_dir/RESULTS.md` from `figures_dir/results.json`, headed by the scale and
-    seed the records were made at (records of several scales or seeds are refused)."""
+    seed the records were made at (records of several scales or seeds are refused) and by the
+    agreement of the last measured rerun where `figures_dir/rerun.json` says it."""
     records = load_results(Path(figures_dir) / "results.json")
     made_at = sorted({(r["scale"], r["seed"]) for r in records})
     if len(made_at) != 1:
@@ -310,7 +311,9 @@ def write_results_markdown(figures_dir: str | Path) -> Path:
                          f"combinations {made_at}: one RESULTS.md describes one")
     scale, seed = made_at[0]
     path = Path(figures_dir) / "RESULTS.md"
-    atomic_write_bytes(path, results_markdown(records, results_header(scale, seed)).encode())
+    from .compare import rerun_note     # here: compare imports this module
+    header = results_header(scale, seed) + rerun_note(Path(figures_dir) / "rerun.json")
+    atomic_write_bytes(path, results_markdown(records, header).encode())
     return path
 
 
