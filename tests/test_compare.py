@@ -74,3 +74,32 @@ def test_compare_refuses_a_file_that_is_not_a_results_json(tmp_path, capsys, con
     (tmp_path / "rerun.json").write_text(content)
     with pytest.raises(ValueError, match="rerun.json"):
         results.write_results_markdown(tmp_path)
+
+
+@pytest.mark.notebooks
+def test_two_fresh_smoke_runs_give_identical_results(tmp_path):
+    """`nbrun --scale smoke --only 09` twice, each as on a fresh clone (its own empty runs/ cache
+    and models/), in two processes at once: results.json byte-identical (no timing records
+    there; they would be left out), hence RESULTS.md too. 09 renders, trains the smoke NOCS
+    networks and matchers, and evaluates poses and matches: the cheapest notebook that does."""
+    import os
+    import subprocess
+    import sys
+
+    procs = []
+    for run in ("a", "b"):
+        env = dict(os.environ, LFM3D_RUNS=str(tmp_path / run / "runs"), LFM3D_MODELS=str(tmp_path / run / "models"),
+                   PYOPENGL_PLATFORM="egl", OMP_NUM_THREADS="1")
+        procs.append(subprocess.Popen([sys.executable, "-m", "lfm3d.experiments.nbrun", "--scale", "smoke", "--only", "09",
+                                       "--output-dir", str(tmp_path / run / "figures")], env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    for p in procs:
+        out, _ = p.communicate(timeout=900)
+        assert p.returncode == 0, out[-2000:]
+    a, b = (json.loads((tmp_path / run / "figures" / "results.json").read_text()) for run in ("a", "b"))
+    assert len(a) > 10 and [r for r in a if not compare.is_timing(r)] == [r for r in b if not compare.is_timing(r)]
+    assert compare.agrees(compare.compare_results(a, b))
+    if not any(map(compare.is_timing, a + b)):
+        assert (tmp_path / "a" / "figures" / "results.json").read_bytes() == \
+            (tmp_path / "b" / "figures" / "results.json").read_bytes()
+    assert (tmp_path / "a" / "figures" / "RESULTS.md").read_text() == (tmp_path / "b" / "figures" / "RESULTS.md").read_text()
