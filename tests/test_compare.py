@@ -90,16 +90,20 @@ def test_two_fresh_smoke_runs_give_identical_results(tmp_path):
     for run in ("a", "b"):
         env = dict(os.environ, LFM3D_RUNS=str(tmp_path / run / "runs"), LFM3D_MODELS=str(tmp_path / run / "models"),
                    PYOPENGL_PLATFORM="egl", OMP_NUM_THREADS="1")
-        procs.append(subprocess.Popen([sys.executable, "-m", "lfm3d.experiments.nbrun", "--scale", "smoke", "--only", "09",
-                                       "--output-dir", str(tmp_path / run / "figures")], env=env,
-                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
-    for p in procs:
-        out, _ = p.communicate(timeout=900)
-        assert p.returncode == 0, out[-2000:]
+        command = [sys.executable, "-m", "lfm3d.experiments.nbrun", "--scale", "smoke", "--only", "09",
+                   "--output-dir", str(tmp_path / run / "figures")]
+        (tmp_path / run).mkdir()
+        log = open(tmp_path / run / "log", "w")        # a file, not a pipe: neither run waits on a reader
+        procs.append((subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT), log))
+    for p, log in procs:
+        p.wait(timeout=900)
+        log.close()
+        assert p.returncode == 0, open(log.name).read()[-2000:]
     a, b = (json.loads((tmp_path / run / "figures" / "results.json").read_text()) for run in ("a", "b"))
     assert len(a) > 10 and [r for r in a if not compare.is_timing(r)] == [r for r in b if not compare.is_timing(r)]
     assert compare.agrees(compare.compare_results(a, b))
     if not any(map(compare.is_timing, a + b)):
         assert (tmp_path / "a" / "figures" / "results.json").read_bytes() == \
             (tmp_path / "b" / "figures" / "results.json").read_bytes()
-    assert (tmp_path / "a" / "figures" / "RESULTS.md").read_text() == (tmp_path / "b" / "figures" / "RESULTS.md").read_text()
+    md_a, md_b = ((tmp_path / run / "figures" / "RESULTS.md").read_text() for run in ("a", "b"))
+    assert md_a == md_b

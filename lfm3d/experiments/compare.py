@@ -35,17 +35,20 @@ def _by_key(records: list[dict]) -> dict[tuple, dict]:
 
 
 def _move(a: dict, b: dict) -> float:
-    """The largest absolute change of value / ci_low / ci_high (inf where one is None or NaN
-    and the other is not)."""
+    """The largest absolute change of value / ci_low / ci_high (inf where only one of the two
+    is None or NaN)."""
     out = 0.0
     for f in FIELDS:
         x, y = a.get(f), b.get(f)
-        if x is None or y is None or math.isnan(x) or math.isnan(y):
-            same = (x is None and y is None) or (x is not None and y is not None and math.isnan(x) and math.isnan(y))
-            out = max(out, 0.0 if same else math.inf)
-        else:
-            out = max(out, abs(x - y))
+        missing = [v is None or math.isnan(v) for v in (x, y)]
+        if all(missing) or x == y:
+            continue
+        out = max(out, math.inf if any(missing) else abs(x - y))
     return out
+
+
+def _sorted(keys) -> list[tuple]:
+    return sorted(keys, key=lambda k: tuple(map(str, k)))
 
 
 def _verdicts(records: list[dict]) -> dict[str, str]:
@@ -58,11 +61,11 @@ def _verdicts(records: list[dict]) -> dict[str, str]:
 def compare_results(a: list[dict], b: list[dict], tolerance: float = TOLERANCE, top: int = 10) -> dict:
     """The comparison of records `a` and `b` (results.json lists; timing records left out):
     {common, identical, within_tolerance, moved, tolerance, largest_moves: the `top` moves, largest
-    first, each {table, row, split, metric, a, b ([value, ci_low, ci_high]), move}, appeared / vanished: keys
-    (table | row | split | metric) only in b / only in a, verdicts: {compared, changed: [{what,
-    a, b}]}}."""
+    first, each {table, row, split, metric, a, b ([value, ci_low, ci_high]), move}, appeared /
+    vanished: keys (table | row | split | metric) only in b / only in a, verdicts: {compared,
+    changed: [{what, a, b}]}}."""
     ka, kb = _by_key(a), _by_key(b)
-    common = sorted(set(ka) & set(kb), key=lambda k: tuple(map(str, k)))
+    common = _sorted(set(ka) & set(kb))
     moves = [(k, _move(ka[k], kb[k])) for k in common]
     identical = sum(m == 0 for _, m in moves)
     moved = sorted(((k, m) for k, m in moves if m > tolerance), key=lambda km: -km[1])
@@ -73,8 +76,8 @@ def compare_results(a: list[dict], b: list[dict], tolerance: float = TOLERANCE, 
         "moved": len(moved), "tolerance": tolerance,
         "largest_moves": [dict(zip(KEY[:4], k[:4]), a=[ka[k].get(f) for f in FIELDS], b=[kb[k].get(f) for f in FIELDS],
                                move=m) for k, m in moved[:top]],
-        "appeared": [label(k) for k in sorted(set(kb) - set(ka), key=lambda k: tuple(map(str, k)))],
-        "vanished": [label(k) for k in sorted(set(ka) - set(kb), key=lambda k: tuple(map(str, k)))],
+        "appeared": [label(k) for k in _sorted(set(kb) - set(ka))],
+        "vanished": [label(k) for k in _sorted(set(ka) - set(kb))],
         "verdicts": {"compared": len(set(va) | set(vb)),
                      "changed": [{"what": w, "a": va.get(w, "absent"), "b": vb.get(w, "absent")}
                                  for w in dict.fromkeys([*va, *vb]) if va.get(w) != vb.get(w)]},
