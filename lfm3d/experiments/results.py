@@ -139,7 +139,7 @@ def keyed_claims(records: list[dict]) -> list[tuple[str, str, str, str]]:
             recall.append((label, f"max-recall gain {_cell(gain)} points",
                            verdict(gain and gain["ci_low"], gain and gain["ci_high"]),
                            _below_paper(gain, ref.get("recall_gain_over_finetuned"))))
-            precision.append((label, f"precision gain {_cell(prec)} points",
+            precision.append((label, f"precision gain {_cell(prec)} points (at the highest recall both curves reach)",
                               verdict(prec and prec["ci_low"], prec and prec["ci_high"]),
                               _below_paper(prec, ref.get("precision_gain_at_finetuned_max_recall"))))
             a, b = (_find(records, "fig4", n, split, "max_recall") for n in (lfm_s, raw_s))
@@ -385,7 +385,8 @@ def _table4_counts(recs: list[Record]) -> list[tuple[int, int]]:
 
 def write_results_markdown(figures_dir: str | Path) -> Path:
     """Write `figures_dir/RESULTS.md` from `figures_dir/results.json`, headed by the scale and
-    seed the records were made at (records of several scales or seeds are refused)."""
+    seed the records were made at (records of several scales or seeds are refused) and by the
+    agreement of the last measured rerun where `figures_dir/rerun.json` says it."""
     records = load_results(Path(figures_dir) / "results.json")
     made_at = sorted({(r["scale"], r["seed"]) for r in records})
     if len(made_at) != 1:
@@ -393,7 +394,9 @@ def write_results_markdown(figures_dir: str | Path) -> Path:
                          f"combinations {made_at}: one RESULTS.md describes one")
     scale, seed = made_at[0]
     path = Path(figures_dir) / "RESULTS.md"
-    atomic_write_bytes(path, results_markdown(records, results_header(scale, seed)).encode())
+    from .compare import rerun_note     # here: compare imports this module
+    header = results_header(scale, seed) + rerun_note(Path(figures_dir) / "rerun.json")
+    atomic_write_bytes(path, results_markdown(records, header).encode())
     return path
 
 
