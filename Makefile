@@ -40,8 +40,10 @@ unit: setup
 notebooks: setup
 	$(PY) -m pytest tests -m notebooks
 
+# Two threads whatever the environment says: torch's results differ in the last bits with the
+# thread count, and the committed figures are to be rerun bit for bit.
 figures: setup
-	$(PY) -m lfm3d.experiments.nbrun --scale $(SCALE)
+	OMP_NUM_THREADS=2 $(PY) -m lfm3d.experiments.nbrun --scale $(SCALE)
 
 # The release models, from scratch (resumable), into models/ with their cards: the two signal
 # networks side by side, one thread each (measured: 54 min wall on 2 cores, models/README.md); then the

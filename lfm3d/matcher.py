@@ -152,8 +152,9 @@ class SignalEncoder(nn.Module):
             self.gate = nn.Parameter(torch.zeros(config.dim))
 
     def forward(self, signal: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        if self.encoding == "pe":
-            signal = positional_encoding(signal, self.frequencies)
+        if self.encoding == "pe":   # float32: the top frequency's angles reach 2^9 pi
+            with _float32(signal.device.type):
+                signal = positional_encoding(signal.float(), self.frequencies)
         out = self.mlp(signal, mask)
         return self.gate * self.norm(out) if hasattr(self, "gate") else out
 
@@ -249,12 +250,49 @@ def superglue_normalize_keypoints(keypoints: torch.Tensor, image_size: torch.Ten
     return (keypoints - size[:, None] / 2) / (0.7 * size.max(-1).values[:, None, None])
 
 
+def autocast(device: str | torch.device, bf16: bool):
+    """Mixed precision for the matcher's forward: bfloat16 for the matrix products (linear
+    layers, attention), float32 for the rest (`torch.autocast`'s policy), and the parts that are
+    precision-sensitive kept in float32 or float64 by the matcher itself: the positional encoding
+    of the 3D signal, the attention softmax, the final projection and similarity, the double
+    softmax / Sinkhorn and so the log-assignment and the loss. A no-op with `bf16=False`."""
+    device_type = torch.device(device).type
+    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16)
+
+
+def _float32(device_type: str):
+    """A region of an autocast forward that runs in float32 (inputs cast by the caller)."""
+    return torch.autocast(device_type, enabled=False)
+
+
 def attention_mask(valid_q: torch.Tensor, valid_k: torch.Tensor) -> torch.Tensor:
     """Boolean SDPA mask (B, 1, Nq, Nk): real queries see real keys. Padded queries see the same
     keys (their output is discarded) and a side without real keys is seen whole, so that no
     row is fully masked (which would give NaN)."""
     keys = valid_k | ~valid_k.any(-1, keepdim=True)
     return keys[:, None, None, :].expand(-1, 1, valid_q.shape[1], -1)
+
+
+class LightGlueAttention(nn.Module):
+    """The inner attention of kornia's LightGlue layers (no weights), with a bfloat16 path for
+    the CPU: there the fused `scaled_dot_product_attention` kernel's bfloat16 backward is slower
+    than its float32 one (`make bench`), so bfloat16 inputs take the explicit product
+    softmax(q k^T / sqrt(d)) v with the softmax in float32. Other inputs (float32, CUDA) keep
+    `scaled_dot_product_attention`, as kornia. q: (B, H, N, d), k, v: (B, H, S, d), mask:
+    bool broadcastable to (B, H, N, S) (True: attend) -> (B, H, N, d); a fully masked row gives 0."""
+
+    def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None):
+        if q.dtype == torch.bfloat16 and q.device.type == "cpu":
+            logits = (q @ k.transpose(-1, -2)) * q.shape[-1] ** -0.5
+            with _float32("cpu"):
+                logits = logits.float()
+                if mask is not None:   # finite: a fully masked row stays finite (and its gradient)
+                    logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
+                weights = torch.softmax(logits, -1).to(v.dtype)
+            out = weights @ v
+            return out if mask is None else out.masked_fill(~mask.any(-1, keepdim=True), 0.0)
+        out = F.scaled_dot_product_attention(q.contiguous(), k.contiguous(), v.contiguous(), attn_mask=mask)
+        return out if mask is None else out.nan_to_num()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -351,6 +389,9 @@ class Matcher(nn.Module):
             head_dim = c.dim // c.heads
             self.posenc = LearnableFourierPositionalEncoding(2, head_dim, head_dim)
             self.transformers = nn.ModuleList([TransformerLayer(c.dim, c.heads, False) for _ in range(c.layers)])
+            for layer in self.transformers:
+                layer.self_attn.inner_attn = LightGlueAttention()
+                layer.cross_attn.inner_attn = LightGlueAttention()
             self.assignment = MatchAssignment(c.dim)
             if pretrained:
                 load_lightglue_weights(self)
@@ -392,7 +433,7 @@ class Matcher(nn.Module):
             kp = superglue_normalize_keypoints(data["keypoints" + side], data["image_size" + side])
             x = x + self.kenc(kp, data["scores" + side].to(x), valid)
         if self.config.uses_signal:
-            x = x + self.signal_encoder(data["signal" + side].to(x), valid)
+            x = x + self.signal_encoder(data["signal" + side].to(x.device, torch.float32), valid)
         return x
 
     def forward(self, data: dict) -> dict:
@@ -417,9 +458,10 @@ class Matcher(nn.Module):
 
     def _superglue_head(self, desc0, desc1, valid0, valid1, padded):
         desc0, desc1 = self.gnn(desc0, desc1, valid0, valid1) if padded else self.gnn(desc0, desc1)
-        mdesc0, mdesc1 = self.final_proj(desc0), self.final_proj(desc1)
-        scores = torch.einsum("bmd,bnd->bmn", mdesc0, mdesc1) / self.config.dim ** 0.5
-        return log_optimal_transport(scores, self.bin_score, self.config.sinkhorn_iterations, valid0, valid1)
+        with _float32(desc0.device.type):     # the assignment in float32 / float64 (autocast or not)
+            mdesc0, mdesc1 = self.final_proj(desc0.float()), self.final_proj(desc1.float())
+            scores = torch.einsum("bmd,bnd->bmn", mdesc0, mdesc1) / self.config.dim ** 0.5
+            return log_optimal_transport(scores, self.bin_score, self.config.sinkhorn_iterations, valid0, valid1)
 
     def _lightglue_head(self, desc0, desc1, data, valid0, valid1, padded):
         enc0 = self.posenc(normalize_keypoints(data["keypoints0"], data["image_size0"]).to(desc0))
@@ -429,10 +471,12 @@ class Matcher(nn.Module):
         for layer in self.transformers:
             desc0, desc1 = layer(desc0, desc1, enc0, enc1, mask0=mask0, mask1=mask1)
         head = self.assignment
-        mdesc0, mdesc1 = head.final_proj(desc0), head.final_proj(desc1)
-        d = mdesc0.shape[-1]
-        sim = torch.einsum("bmd,bnd->bmn", mdesc0 / d ** 0.25, mdesc1 / d ** 0.25)
-        return log_double_softmax(sim, head.matchability(desc0), head.matchability(desc1), valid0, valid1)
+        with _float32(desc0.device.type):     # the assignment in float32 (autocast or not)
+            desc0, desc1 = desc0.float(), desc1.float()
+            mdesc0, mdesc1 = head.final_proj(desc0), head.final_proj(desc1)
+            d = mdesc0.shape[-1]
+            sim = torch.einsum("bmd,bnd->bmn", mdesc0 / d ** 0.25, mdesc1 / d ** 0.25)
+            return log_double_softmax(sim, head.matchability(desc0), head.matchability(desc1), valid0, valid1)
 
     def _empty(self, b, m, n, like):
         """No keypoint on a side: nothing matches (LightGlue / SuperGlue convention)."""

@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 
 from . import io, metrics
 from .featurepairs import collate_pairs, keypoint_signal, load_feature_pairs, pair_views
-from .matcher import MaskedBatchNorm1d, Matcher, MatcherConfig, config_from_dict, load_matcher_state
+from .matcher import MaskedBatchNorm1d, Matcher, MatcherConfig, autocast, config_from_dict, load_matcher_state
 
 TRAINABLE = ("all", "3d_top")
 CHECKPOINT = "checkpoint.pt"
@@ -47,6 +47,7 @@ class TrainConfig:
     val_every: int = 100
     checkpoint_every: int = 100
     seed: int = 0
+    bf16: bool = False              # forward in bfloat16 autocast (`matcher.autocast`; the loss in float32)
 
     def __post_init__(self):
         if self.trainable not in TRAINABLE:
@@ -165,16 +166,18 @@ def batch_indices(step: int, count: int, batch_size: int, seed: int) -> np.ndarr
 
 @torch.no_grad()
 def validate(model: Matcher, pairs: list[dict], batch_size: int = 8,
-             device: str | torch.device | None = None) -> dict[str, float]:
+             device: str | torch.device | None = None, bf16: bool = False) -> dict[str, float]:
     """Mean loss, match precision and recall pooled over `pairs` (`metrics.pooled_precision_recall`
-    of the pooled counts: precision NaN when nothing is predicted)."""
+    of the pooled counts: precision NaN when nothing is predicted); `bf16`: the forward in
+    bfloat16 autocast."""
     device = device or next(model.parameters()).device
     was_training = model.training
     model.eval()
     losses, counts = [], {"predicted": 0, "correct": 0, "gt": 0}
     for start in range(0, len(pairs), batch_size):
         batch = collate_pairs(pairs[start:start + batch_size], device)
-        out = model(batch)
+        with autocast(device, bf16):
+            out = model(batch)
         losses.append(assignment_nll(out["log_assignment"], batch["gt_matches0"], batch["gt_matches1"]))
         c = metrics.match_counts(out["matches0"].cpu().numpy().ravel(), batch["gt_matches0"].cpu().numpy().ravel())
         for key, value in c.items():     # padded keypoints are labelled -2: not counted
@@ -262,12 +265,13 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
     end = config.steps if stop_at is None else min(stop_at, config.steps)
     bar = tqdm(total=config.steps, initial=step, disable=not progress or rank != 0, desc="train", leave=False)
     if val_pairs and rank == 0 and step == 0 and not history["val"]:   # the starting point of the curves
-        history["val"].append({"step": 0, **validate(model, val_pairs, config.batch_size, device)})
+        history["val"].append({"step": 0, **validate(model, val_pairs, config.batch_size, device, config.bf16)})
     train_mode(model)
     while step < end:
         picked = batch_indices(step, len(train_pairs), config.batch_size, config.seed)[rank::world]
         batch = collate_pairs([train_pairs[i] for i in picked], device)
-        out = net(batch)
+        with autocast(device, config.bf16):
+            out = net(batch)
         loss = assignment_nll(out["log_assignment"], batch["gt_matches0"], batch["gt_matches1"]).mean()
         if not torch.isfinite(loss):
             raise FloatingPointError(f"non-finite loss {float(loss)} at step {step} (pairs {picked.tolist()})")
@@ -282,7 +286,7 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
         bar.update(1)
         bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         if val_pairs and rank == 0 and (step % config.val_every == 0 or step == config.steps):
-            history["val"].append({"step": step, **validate(model, val_pairs, config.batch_size, device)})
+            history["val"].append({"step": step, **validate(model, val_pairs, config.batch_size, device, config.bf16)})
             train_mode(model)
         if step % config.checkpoint_every == 0 or step == end:
             save()
@@ -313,10 +317,11 @@ def load_matcher_checkpoint(model: Matcher, path: str | Path, allow_2d_into_3d: 
     return state
 
 
-def pair_matcher(model: Matcher, source=None, device: str | torch.device = "cpu"):
+def pair_matcher(model: Matcher, source=None, device: str | torch.device = "cpu", bf16: bool = False):
     """The matcher as `lfm3d.evaluation`'s callable `match(pair, feats0, feats1) -> (matches0,
     matching_scores0)` (numpy); `source` is the 3D signal source of a 3D model
-    (`lfm3d.signals`, view -> (map, valid)), looked up at the keypoints like in training."""
+    (`lfm3d.signals`, view -> (map, valid)), looked up at the keypoints like in training;
+    `bf16`: the forward in bfloat16 autocast."""
     model = model.eval().to(device)
     if model.config.uses_signal and source is None:
         raise ValueError(f"the matcher uses a {model.config.signal_encoding!r} 3D signal: give its source")
@@ -331,7 +336,8 @@ def pair_matcher(model: Matcher, source=None, device: str | torch.device = "cpu"
             item[f"image_size{side}"] = np.array([w, h], np.float32)
             if model.config.uses_signal:
                 item[f"signal{side}"] = keypoint_signal(*source(view), feats["keypoints"])
-        out = model(collate_pairs([item], device))
+        with autocast(device, bf16):
+            out = model(collate_pairs([item], device))
         return out["matches0"][0].cpu().numpy(), out["matching_scores0"][0].cpu().numpy()
 
     return match

@@ -5,7 +5,9 @@ import torch
 
 from lfm3d.featurepairs import collate_pairs, synthetic_pairs
 from lfm3d.io import wheel_file
-from lfm3d.matcher import (LIGHTGLUE_WEIGHTS, CheckpointMismatchError, Matcher, MatcherConfig, lightglue_config,
+from lfm3d.train import assignment_nll
+from lfm3d.matcher import (LIGHTGLUE_WEIGHTS, CheckpointMismatchError, LightGlueAttention, Matcher, MatcherConfig,
+                           autocast, lightglue_config,
                            load_matcher_state, load_superglue_weights, log_optimal_transport, positional_encoding)
 
 torch.set_num_threads(1)
@@ -346,3 +348,55 @@ def test_missing_or_misshaped_inputs_are_errors():
     del b["signal0"]
     with pytest.raises(KeyError, match="signal0"):
         model(b)
+
+
+def test_bf16_attention_equals_float32_attention_and_keeps_masked_rows_finite():
+    """The CPU bfloat16 path of LightGlueAttention computes softmax(q k^T / sqrt(d)) v like the
+    float32 kernel (to bfloat16's ~3 significant digits); a fully masked query row (a padded
+    keypoint) gives 0 and a finite gradient."""
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(2, 4, 16, 8) for _ in range(3))
+    mask = torch.ones(2, 1, 16, 16, dtype=torch.bool)
+    mask[0, :, 12:, :] = False          # padded queries of pair 0: fully masked rows
+    mask[0, :, :, 12:] = False          # and its padded keys
+    attn = LightGlueAttention()
+    reference = attn(q, k, v, mask)     # float32: scaled_dot_product_attention
+    assert torch.equal(reference[0, :, 12:], torch.zeros_like(reference[0, :, 12:]))
+    q16, k16, v16 = (t.bfloat16().requires_grad_() for t in (q, k, v))
+    out = attn(q16, k16, v16, mask)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out.float(), reference, atol=2e-2, rtol=2e-2)
+    assert torch.equal(out[0, :, 12:].float(), torch.zeros_like(reference[0, :, 12:]))
+    out.float().sum().backward()
+    assert all(torch.isfinite(t.grad.float()).all() for t in (q16, k16, v16))
+
+
+@pytest.mark.parametrize("backbone", ["superglue", "lightglue"])
+def test_bf16_autocast_keeps_the_assignment_in_float32_and_finds_the_planted_matches(backbone):
+    """Under `autocast(bf16=True)` the log-assignment stays float32, every gradient is finite with
+    padding, and on planted pairs the matches agree with float32's almost everywhere."""
+    torch.manual_seed(0)
+    config = (lightglue_config(3, signal_encoding="pe", signal_gate=True) if backbone == "lightglue"
+              else MatcherConfig(layers=2, descriptor_dim=32, signal_encoding="pe"))
+    model = Matcher(config)
+    with torch.no_grad():
+        model.signal_encoder.mlp[-1].weight.normal_(0, 0.05)
+        if config.signal_gate:
+            model.signal_encoder.gate.fill_(0.5)
+    batch = collate_pairs(synthetic_pairs(4, 96, config.descriptor_dim, count_jitter=0.2), "cpu")
+    assert (~batch["keypoint_mask0"]).any()           # padded
+    model.eval()
+    with torch.no_grad():
+        full = model(batch)
+        with autocast("cpu", bf16=True):
+            half = model(batch)
+    assert half["log_assignment"].dtype == torch.float32
+    real = batch["keypoint_mask0"]
+    agreement = (full["matches0"] == half["matches0"])[real].float().mean()
+    assert agreement > 0.95, float(agreement)
+    model.train()
+    with autocast("cpu", bf16=True):
+        out = model(batch)
+    assignment_nll(out["log_assignment"], batch["gt_matches0"], batch["gt_matches1"]).mean().backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)

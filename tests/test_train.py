@@ -111,6 +111,21 @@ def test_tiny_model_overfits_a_handful_of_pairs(tmp_path):
     assert len(saved["train"]) == 80 and saved["val"][-1]["recall"] == final["recall"]
 
 
+def test_bf16_training_overfits_like_float32_and_records_its_flag(tmp_path):
+    """The same overfitting run with the forward in bfloat16 autocast reaches the same
+    validation; the flag is part of the checkpoint's config (a float32 resume is refused)."""
+    pairs = synthetic_pairs(4, 32, 32, seed=0, noise=1.2)
+    cfg = TrainConfig(steps=80, batch_size=4, lr=3e-3, val_every=80, checkpoint_every=80, bf16=True)
+    model = tiny()
+    history = train_matcher(model, pairs, tmp_path, cfg, val_pairs=pairs, device="cpu", progress=False)
+    final = validate(model, pairs, bf16=True)
+    assert final["precision"] >= 0.95 and final["recall"] >= 0.95, final
+    assert history["val"][-1]["recall"] == final["recall"]
+    assert io.load_checkpoint(tmp_path / CHECKPOINT)["train_config"]["bf16"] is True
+    with pytest.raises(ValueError, match="bf16"):
+        train_matcher(tiny(), pairs, tmp_path, replace(cfg, bf16=False), device="cpu", progress=False)
+
+
 def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
     pairs, val = synthetic_pairs(6, 24, 32, seed=3), synthetic_pairs(2, 24, 32, seed=4)
     cfg = TrainConfig(steps=6, batch_size=2, lr=1e-3, val_every=2, checkpoint_every=2)

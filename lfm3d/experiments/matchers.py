@@ -106,7 +106,8 @@ def train_config_from_scale(scale: str | Scale, stage: str, **overrides) -> trai
     base = dict(steps=steps[stage], batch_size=t.batch_size, lr=t.lr if stage == "stage2" else t.stage1_lr,
                 signal_lr_factor=t.signal_lr_factor, grad_clip=t.grad_clip,
                 trainable=t.stage2_trainable if stage == "stage2" else "all", top_layers=t.top_layers,
-                val_every=t.val_every, checkpoint_every=t.val_every, seed=S.seed)
+                val_every=t.val_every, checkpoint_every=t.val_every, seed=S.seed,
+                bf16=t.bf16 and stage == "stage2")
     return train.TrainConfig(**{**base, **overrides})
 
 

@@ -72,6 +72,7 @@ class TrainScale:
     top_layers: int = 1              # layer pairs trained with "3d_top"
     val_every: int = 100
     max_keypoints: int = 256         # per image in the training feature pairs (paper: 1024)
+    bf16: bool = False               # stage-2 forward in bfloat16 autocast (`matcher.autocast`)
     # Every stage-2 matcher's validation set (pair split "val"): `val_pairs` 90-120 deg pairs per
     # category of the held-out training-range instances [val_instances), at the training pairs'
     # image size; no test instance, no instance of the signal networks (SignalScale.instance_start on).
