@@ -14,13 +14,15 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from lfm3d import data, io, matching, plots, shapes
+from lfm3d import cli, data, io, matching, plots, shapes
 from lfm3d.experiments import datasets, photos
+from lfm3d.experiments.models import ModelMismatchError
 
 
 def _shard(text: str) -> tuple[int, int]:
@@ -41,9 +43,9 @@ def _categories(args) -> int:
 
 def _render_pair_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--category", required=True)
-    p.add_argument("--instance", type=int, default=0)
-    p.add_argument("--seed", type=int, default=0, help="seed of the cameras, lights and backgrounds")
-    p.add_argument("--object-seed", type=int, default=0, help="seed of the procedural object family")
+    p.add_argument("--instance", type=cli.seed, default=0)
+    p.add_argument("--seed", type=cli.seed, default=0, help="seed of the cameras, lights and backgrounds")
+    p.add_argument("--object-seed", type=cli.seed, default=0, help="seed of the procedural object family")
     p.add_argument("--min-angle", type=float, default=90.0)
     p.add_argument("--max-angle", type=float, default=120.0)
     p.add_argument("--image-size", type=int, default=256)
@@ -55,9 +57,6 @@ MIN_IMAGE_SIZE = 16
 
 def _render_pair_problem(args) -> str | None:
     """What is wrong with render-pair's arguments (one line), checked before rendering."""
-    for name, value in (("--seed", args.seed), ("--object-seed", args.object_seed)):
-        if value < 0:
-            return f"{name} must be >= 0, got {value}"
     if args.image_size < MIN_IMAGE_SIZE:
         return f"--image-size must be >= {MIN_IMAGE_SIZE} pixels, got {args.image_size}"
     for name, value in (("--min-angle", args.min_angle), ("--max-angle", args.max_angle)):
@@ -69,15 +68,20 @@ def _render_pair_problem(args) -> str | None:
 
 
 def _unwritable(path: str, option: str, example: str) -> str | None:
-    """Why `path` cannot be written as a new file (one line), or None."""
+    """Why `path` cannot be written (atomically: a new file beside it, then renamed) (one line),
+    or None; tried by creating a file there, which a permission check alone does not tell."""
     out = Path(path)
     parent = out.parent
     if out.is_dir():
         return f"{option} {out} is a directory; give a file name (e.g. {out / example})"
+    if out.exists() and not out.is_file():
+        return f"{option} {out} exists and is not a regular file"
     if not parent.is_dir():
         return f"{option} {out}: the folder {parent} does not exist (or is not a folder)"
-    if not os.access(parent, os.W_OK | os.X_OK):
-        return f"{option} {out}: the folder {parent} is not writable"
+    try:
+        tempfile.TemporaryFile(dir=parent).close()
+    except OSError as e:
+        return f"{option} {out}: cannot write in the folder {parent} ({e.strerror or e})"
     return None
 
 
@@ -87,27 +91,42 @@ def _check_writable(path: str, option: str, example: str = "out.png") -> None:
         raise ValueError(problem)
 
 
+def _check_not_inputs(outputs: list[tuple[str, str | None]], inputs: list[tuple[str, str | None]]) -> None:
+    """An output (option, path) that is an input or an earlier output would be overwritten: ValueError."""
+    seen = {os.path.realpath(p): (name, p) for name, p in inputs if p}
+    for name, p in outputs:
+        if p:
+            other = seen.get(os.path.realpath(p))
+            if other:
+                raise ValueError(f"{name} {p} is the same file as {other[0]} {other[1]}: it would be overwritten")
+            seen[os.path.realpath(p)] = (name, p)
+
+
 def _render_pair(args) -> int:
     if args.category not in shapes.CATEGORIES:
-        print(f"unknown category {args.category!r}; choose one of: {', '.join(shapes.CATEGORIES)}", file=sys.stderr)
-        return 2
+        return cli.fail("render-pair", f"unknown category {args.category!r}; choose one of: "
+                        f"{', '.join(shapes.CATEGORIES)}")
     problem = _render_pair_problem(args)
     if problem:
-        print(f"render-pair: {problem}", file=sys.stderr)
-        return 2
+        return cli.fail("render-pair", problem)
     obj = data.cached_object(args.category, args.instance, args.object_seed)
     rng = np.random.default_rng(args.seed)
-    pair = data.sample_pair(obj, rng, (args.min_angle, args.max_angle), image_size=args.image_size,
-                            photos=list(data.background_images()))
+    try:
+        pair = data.sample_pair(obj, rng, (args.min_angle, args.max_angle), image_size=args.image_size,
+                                photos=list(data.background_images()))
+    except RuntimeError as e:      # no draw in the band saw enough of the object twice
+        return cli.fail("render-pair", f"--min-angle {args.min_angle:g} / --max-angle {args.max_angle:g}: {e}; "
+                        "try a wider or lower band")
     io.save_npz(args.out, pair)
     print(f"wrote {args.out}: {args.category} #{args.instance}, optical axes {pair['angle']:.1f} deg apart")
     return 0
 
 
 def _write_pairs_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scale", default="small")
+    p.add_argument("--scale", type=cli.scale, default="small")
     p.add_argument("--split", choices=("train", "test"), default="train")
-    p.add_argument("--categories", nargs="+", default=None, help="default: the seen categories")
+    p.add_argument("--categories", nargs="+", choices=shapes.CATEGORIES, default=None,
+                   help="default: the seen categories")
     p.add_argument("--shard", type=_shard, default=None, help="write only shards K, K+N, ... (array jobs)")
 
 
@@ -119,7 +138,7 @@ def _write_pairs(args) -> int:
 
 
 def _write_homographies_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scale", default="small")
+    p.add_argument("--scale", type=cli.scale, default="small")
     p.add_argument("--shard", type=_shard, default=None)
 
 
@@ -136,7 +155,7 @@ def _match_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, help="also write keypoints, matches, scores and the pose here")
     p.add_argument("--model", default=photos.DEFAULT_MODEL, choices=tuple(photos.MODELS),
                    help=f"default {photos.DEFAULT_MODEL!r}: " + "; ".join(f"{k}: {v[1]}" for k, v in photos.MODELS.items()))
-    p.add_argument("--scale", default="release", help="whose models: release (the committed signal networks and "
+    p.add_argument("--scale", type=cli.scale, default="release", help="whose models: release (the committed signal networks and "
                    "matchers, models/), small (trained on first use), smoke (tests)")
     for i in "01":
         p.add_argument(f"--mask{i}", default=None, help=f"PNG, non-zero = object, the size of image{i}")
@@ -145,29 +164,52 @@ def _match_args(p: argparse.ArgumentParser) -> None:
         p.add_argument(f"--K{i}", type=float, nargs="+", default=None,
                        help=f"intrinsics of image{i}: 9 numbers (row-major) or a focal length in pixels")
     p.add_argument("--max-keypoints", type=int, default=1024)
-    p.add_argument("--resize", type=int, default=None, help="longer side in pixels (intrinsics follow)")
+    p.add_argument("--resize", type=int, default=None,
+                   help=f"match at this longer side in pixels (intrinsics follow; default: {matching.MATCH_LONGER_SIDE} "
+                   "for a longer photo, else as it is); the figure and JSON stay in the photos' pixels")
+
+
+def _match_output(path: str) -> str:
+    """The figure's file name: a PNG (`.png` added to a name without a suffix)."""
+    suffix = Path(path).suffix.lower()
+    if suffix == "":
+        return path + ".png"
+    if suffix != ".png":
+        raise ValueError(f"--out {path}: the figure is written as PNG; give a name ending in .png")
+    return path
 
 
 def _match(args) -> int:
     try:
         if args.max_keypoints < 1:
             raise ValueError(f"--max-keypoints must be >= 1, got {args.max_keypoints}")
+        if (args.K0 is None) != (args.K1 is None):
+            given, absent = ("--K0", "--K1") if args.K1 is None else ("--K1", "--K0")
+            raise ValueError(f"{given} given without {absent}: the relative pose needs both intrinsics (or neither)")
+        args.out = _match_output(args.out)
+        _check_not_inputs([("--out", args.out), ("--json", args.json)],
+                          [("image0", args.image0), ("image1", args.image1), ("--mask0", args.mask0),
+                           ("--mask1", args.mask1)])
         _check_writable(args.out, "--out")
         if args.json:
             _check_writable(args.json, "--json", "out.json")
-        views = [matching.load_view(path, getattr(args, f"mask{i}"), getattr(args, f"box{i}"), getattr(args, f"K{i}"),
-                                    args.resize, (f"--mask{i}", f"--box{i}", f"--K{i}"))
-                 for i, path in enumerate((args.image0, args.image1))]
-    except ValueError as e:
-        print(f"lfm3d match: {e}", file=sys.stderr)
-        return 2
-    if views[0][1] is None or views[1][1] is None:
+        loaded = [matching.load_view(path, getattr(args, f"mask{i}"), getattr(args, f"box{i}"), getattr(args, f"K{i}"),
+                                     args.resize, (f"--mask{i}", f"--box{i}", f"--K{i}", "--resize"))
+                  for i, path in enumerate((args.image0, args.image1))]
+        match, source = photos.photo_matcher(args.model, args.scale)
+    except (ValueError, io.CorruptFileError, ModelMismatchError, FileNotFoundError) as e:
+        return cli.fail("lfm3d match", str(e))
+    (rgb0, view0), (rgb1, view1) = loaded
+    if view0[1] is None or view1[1] is None:
         print("lfm3d match: warning: no --mask/--box for an image: features from the whole image (the paper "
               "restricts them to the object)", file=sys.stderr)
-    match, source = photos.photo_matcher(args.model, args.scale)
-    (rgb0, m0, K0), (rgb1, m1, K1) = views
-    out = matching.match_images(rgb0, rgb1, match, mask0=m0, mask1=m1, K0=K0, K1=K1,
+    if view0[0].shape != rgb0.shape or view1[0].shape != rgb1.shape:
+        print(f"lfm3d match: note: matched at {view0[0].shape[1]}x{view0[0].shape[0]} and {view1[0].shape[1]}x"
+              f"{view1[0].shape[0]} (photos {rgb0.shape[1]}x{rgb0.shape[0]}, {rgb1.shape[1]}x{rgb1.shape[0]}; "
+              "--resize to change); the figure and JSON are in the photos' pixels", file=sys.stderr)
+    out = matching.match_images(view0[0], view1[0], match, mask0=view0[1], mask1=view1[1], K0=view0[2], K1=view1[2],
                                 max_keypoints=args.max_keypoints, source=source)
+    out = matching.in_original_pixels(out, [rgb0.shape, rgb1.shape])
     plots.save_figure(plots.photo_matches_figure(rgb0, rgb1, out, args.model), args.out)
     print(f"{args.model}: {out['message']}")
     if out["R"] is not None:
@@ -192,7 +234,7 @@ COMMANDS: list[tuple[str, str, Callable, Callable]] = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="lfm3d", description="LFM-3D reference implementation")
+    parser = cli.Parser(prog="lfm3d", description="LFM-3D reference implementation")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, help_text, add_arguments, run in COMMANDS:
         p = sub.add_parser(name, help=help_text)

@@ -20,24 +20,29 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from . import features, geometry, metrics
+from . import features, geometry, metrics, realdata
 from .metrics import PoseConfig
 
 
+MIN_IMAGE_SIDE = 16          # smaller images hold no features worth matching
+MATCH_LONGER_SIDE = 1024     # photos are matched at most this long (the models' regime), unless told
+MAX_MATCH_PIXELS = 4_200_000 # above this (e.g. 2400 x 1800) matching needs many GB: refused
+
+
 def read_image(path: str | Path) -> np.ndarray:
-    """(H,W,3) uint8 RGB of an image file, or ValueError naming it."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"cannot read image {path}: missing, unreadable or not an image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    """(H,W,3) uint8 RGB of a whole image file at least MIN_IMAGE_SIDE pixels a side (EXIF
+    orientation applied), or ValueError naming it."""
+    rgb = cv2.cvtColor(realdata.imread(path), cv2.COLOR_BGR2RGB)
+    if min(rgb.shape[:2]) < MIN_IMAGE_SIDE:
+        raise ValueError(f"image {path} is {rgb.shape[1]}x{rgb.shape[0]} pixels: at least {MIN_IMAGE_SIDE} a side "
+                         "are needed")
+    return rgb
 
 
 def read_mask(path: str | Path, shape: tuple[int, ...], name: str = "mask") -> np.ndarray:
     """(H,W) bool of a mask image (non-zero = object) that must match the image `shape` and
     hold some object, or ValueError naming it."""
-    mask = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if mask is None:
-        raise ValueError(f"cannot read {name} {path}: missing, unreadable or not an image")
+    mask = realdata.imread(path, cv2.IMREAD_GRAYSCALE, name)
     return check_mask(mask > 0, shape, f"{name} {path}")
 
 
@@ -46,10 +51,20 @@ def check_mask(mask: np.ndarray, shape: tuple[int, ...], name: str = "mask") -> 
     mask = np.asarray(mask)
     if mask.shape != tuple(shape[:2]):
         raise ValueError(f"{name} is {mask.shape[1::-1] if mask.ndim >= 2 else mask.shape} (width, height), "
-                         f"its image {tuple(shape[1::-1][-2:])}: they must be the same size")
+                         f"its image {tuple(shape[1::-1])}: they must be the same size")
     if not mask.any():
         raise ValueError(f"{name} is empty: no object pixel")
     return mask.astype(bool)
+
+
+def check_box(box, shape: tuple[int, ...], name: str = "box") -> tuple[float, float, float, float]:
+    """(x0, y0, x1, y1) of a box inside an image of `shape` (H,W,...), else ValueError naming it."""
+    h, w = shape[:2]
+    x0, y0, x1, y1 = (float(v) for v in box)
+    if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+        raise ValueError(f"{name} {tuple(box)} does not fit the image ({w} x {h}): need 0 <= x0 < x1 <= width, "
+                         "0 <= y0 < y1 <= height")
+    return x0, y0, x1, y1
 
 
 def mask_from_box(rgb: np.ndarray, box: tuple[float, float, float, float], iterations: int = 5,
@@ -57,15 +72,15 @@ def mask_from_box(rgb: np.ndarray, box: tuple[float, float, float, float], itera
     """An object mask (H,W) bool from a box (x0, y0, x1, y1) in pixels by OpenCV's GrabCut
     (the box's outside is background); the whole box if GrabCut finds nothing in it."""
     h, w = rgb.shape[:2]
-    x0, y0, x1, y1 = (float(v) for v in box)
-    if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
-        raise ValueError(f"{name} {box} does not fit the image ({w} x {h}): need 0 <= x0 < x1 <= width, "
-                         "0 <= y0 < y1 <= height")
+    x0, y0, x1, y1 = check_box(box, rgb.shape, name)
     rect = (int(x0), int(y0), max(1, int(round(x1 - x0))), max(1, int(round(y1 - y0))))
     mask = np.zeros((h, w), np.uint8)
     bgd, fgd = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
-    cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR), mask, rect, bgd, fgd, iterations,
-                cv2.GC_INIT_WITH_RECT)
+    try:
+        cv2.grabCut(cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR), mask, rect, bgd, fgd, iterations,
+                    cv2.GC_INIT_WITH_RECT)
+    except cv2.error:       # too little outside the box to learn the background from
+        mask[:] = cv2.GC_BGD
     out = (mask == cv2.GC_FGD) | (mask == cv2.GC_PR_FGD)
     if not out.any():
         out[rect[1]:rect[1] + rect[3], rect[0]:rect[0] + rect[2]] = True
@@ -74,35 +89,76 @@ def mask_from_box(rgb: np.ndarray, box: tuple[float, float, float, float], itera
 
 def intrinsics(values, shape: tuple[int, ...], name: str = "K") -> np.ndarray:
     """K (3,3) from 9 numbers (row-major) or one focal length in pixels (principal point at the
-    image centre) for an image of `shape` (H,W,...); ValueError naming `name` otherwise."""
+    image centre) for an image of `shape` (H,W,...), plausible for it (`realdata.check_fits`);
+    ValueError naming `name` otherwise."""
     v = np.asarray(values, np.float64).ravel()
     if v.size == 1:
         h, w = shape[:2]
         v = np.array([v[0], 0, (w - 1) / 2, 0, v[0], (h - 1) / 2, 0, 0, 1])
     if v.size != 9:
         raise ValueError(f"{name} needs 9 numbers (row-major 3x3) or one focal length in pixels, got {v.size}")
-    return metrics.check_intrinsics(v.reshape(3, 3), name)
+    return realdata.check_fits(metrics.check_intrinsics(v.reshape(3, 3), name), shape, name)
 
 
 def load_view(image: str | Path, mask: str | Path | None = None, box=None, K=None, resize: int | None = None,
-              names: tuple[str, str, str] = ("mask", "box", "K")) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """(rgb, mask or None, K or None) of one photo: the object from a mask file or a box (GrabCut),
-    not both; K from 9 numbers or a focal length; optionally resized (`resize_view`). `names`
-    are the inputs' names in the errors (e.g. the CLI's "--mask0")."""
+              names: tuple[str, ...] = ("mask", "box", "K", "resize")) -> tuple[np.ndarray, tuple]:
+    """(rgb, view) of one photo: the image (H,W,3) as read and the view to match, (rgb, mask or
+    None, K or None) at the `matching_side` of `resize` (`resize_view`): the object from a mask
+    file or a box (GrabCut on the view to match), not both; K from 9 numbers or a focal length.
+    `names` are the inputs' names in the errors (e.g. the CLI's "--mask0")."""
     if mask and box:
         raise ValueError(f"give {names[0]} or {names[1]}, not both")
     rgb = read_image(image)
-    m = read_mask(mask, rgb.shape, names[0]) if mask else mask_from_box(rgb, box, name=names[1]) if box else None
     K = None if K is None else intrinsics(K, rgb.shape, names[2])
-    return resize_view(rgb, m, K, resize) if resize else (rgb, m, K)
+    side = matching_side(rgb.shape, resize, names[3])
+    m = None
+    if mask:
+        try:
+            m = read_mask(mask, rgb.shape, names[0])
+        except ValueError as e:
+            raise ValueError(f"{e} (the image is turned by its EXIF orientation, the mask must be turned too)"
+                             if "same size" in str(e) and realdata.exif_rotated(image) else str(e)) from None
+    view = (rgb, m, K) if side is None else resize_view(rgb, m, K, side)
+    if box:
+        scale = np.tile(np.array(view[0].shape[1::-1], np.float64) / rgb.shape[1::-1], 2)   # (sx, sy, sx, sy)
+        view = (view[0], mask_from_box(view[0], np.array(check_box(box, rgb.shape, names[1])) * scale,
+                                       name=names[1]), view[2])
+    return rgb, view
+
+
+def in_original_pixels(out: dict, shapes: list[tuple[int, ...]]) -> dict:
+    """`match_images`' result on resized views with its keypoints and image sizes in the pixels
+    of the images of `shapes` ((H,W,...) each; pixel centres at integers, as `resize_view`);
+    signal maps stay at the matched size."""
+    out = dict(out)
+    for i, shape in enumerate(shapes):
+        scale = np.asarray(out[f"image_size{i}"], np.float64) / shape[1::-1]     # (sx, sy)
+        out[f"keypoints{i}"] = ((out[f"keypoints{i}"] + 0.5) / scale - 0.5).astype(out[f"keypoints{i}"].dtype)
+        out[f"image_size{i}"] = np.array(shape[1::-1])
+    return out
+
+
+def matching_side(shape: tuple[int, ...], resize: int | None = None, name: str = "resize") -> int | None:
+    """The longer side (pixels) to match an image of `shape` (H,W,...) at: `resize` when given,
+    else MATCH_LONGER_SIDE for a longer image; None to match it as it is. ValueError naming
+    `name` for a side under MIN_IMAGE_SIDE or one giving more than MAX_MATCH_PIXELS."""
+    h, w = shape[:2]
+    if resize is None:
+        return MATCH_LONGER_SIDE if max(h, w) > MATCH_LONGER_SIDE else None
+    if resize < MIN_IMAGE_SIDE:
+        raise ValueError(f"{name} must be at least {MIN_IMAGE_SIDE} pixels, got {resize}")
+    pixels = resize * resize * min(h, w) / max(h, w)
+    if pixels > MAX_MATCH_PIXELS:
+        raise ValueError(f"{name} {resize} makes the {w}x{h} image {pixels / 1e6:.1f} megapixels; at most "
+                         f"{MAX_MATCH_PIXELS / 1e6:.1f} are matched (more needs many GB of memory)")
+    return resize
 
 
 def resize_view(rgb: np.ndarray, mask: np.ndarray | None, K: np.ndarray | None, longer_side: int
                 ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """The view scaled so that its longer side is `longer_side` pixels, the mask (nearest) and
     the intrinsics with it (pixel centres at integer coordinates, as OpenCV)."""
-    if longer_side < 16:
-        raise ValueError(f"resize must be at least 16 pixels, got {longer_side}")
+    matching_side(rgb.shape, longer_side)
     h, w = rgb.shape[:2]
     s = longer_side / max(h, w)
     size = (max(1, int(round(w * s))), max(1, int(round(h * s))))
@@ -157,6 +213,11 @@ def match_images(image0: np.ndarray, image1: np.ndarray, match: Callable, *, mas
     if len(ok) < pose_config.min_inliers:                      # no pose could be trusted
         out["message"] += f"; fewer than {pose_config.min_inliers}: no relative pose"
         return out
+    shift = np.linalg.norm(f0["keypoints"][ok] - f1["keypoints"][matches0[ok]], axis=1)
+    if np.median(shift) < 0.5:
+        out["message"] += ("; no relative pose: the matched points do not move between the images (the same view "
+                           "twice?), a zero baseline has no translation direction")
+        return out
     est = metrics.estimate_relative_pose(f0["keypoints"][ok], f1["keypoints"][matches0[ok]], K0, K1, pose_config)
     if est is None:
         out["message"] += (f"; no relative pose: fewer than {pose_config.min_inliers} well-spread inliers "
@@ -167,4 +228,5 @@ def match_images(image0: np.ndarray, image1: np.ndarray, match: Callable, *, mas
                message=out["message"] + f"; relative pose from {int(inliers.sum())} inliers, rotation "
                f"{geometry.rotation_error_deg(np.eye(3), R):.1f} deg")
     return out
+
 

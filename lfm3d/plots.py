@@ -2,6 +2,7 @@
 matplotlib Figure; `save_figure` writes it reproducibly."""
 from __future__ import annotations
 
+from io import BytesIO
 from pathlib import Path
 
 import matplotlib
@@ -10,14 +11,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np
 
+from .io import atomic_write_bytes
+
 
 def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
-    """Write a PNG with fixed metadata (no software/version stamp), so reruns do not churn."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight", metadata={"Software": None})
+    """Write a PNG with fixed metadata (no software/version stamp), so reruns do not churn;
+    atomically (`io.atomic_write_bytes`): an interrupted save leaves the old file."""
+    buf = BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight", metadata={"Software": None})
     plt.close(fig)
-    return path
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def signal_examples_figure(examples: list[dict], rows: list[tuple[str, str]], error_label: str = "error",

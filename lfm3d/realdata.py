@@ -23,6 +23,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from PIL import Image, UnidentifiedImageError
 
 from . import geometry
 from .metrics import check_intrinsics
@@ -30,18 +31,41 @@ from .metrics import check_intrinsics
 TEMPLE_DIR = Path(__file__).resolve().parents[1] / "data" / "templeSparseRing"
 
 
+def imread(path: str | Path, flags: int = cv2.IMREAD_COLOR, what: str = "image") -> np.ndarray:
+    """`cv2.imread` (EXIF orientation applied) of a whole, readable image file, or ValueError
+    naming it: missing, not an image, or truncated / damaged (OpenCV only warns on a truncated
+    JPEG or PNG and returns the partly grey image; Pillow's full decode notices)."""
+    path = Path(path)
+    image = cv2.imread(str(path), flags) if path.is_file() else None
+    if image is None:
+        raise ValueError(f"cannot read {what} {path}: missing, unreadable or not an image")
+    try:
+        with Image.open(path) as im:
+            im.load()
+    except UnidentifiedImageError:      # a format only OpenCV reads
+        pass
+    except (OSError, SyntaxError, ValueError) as e:
+        raise ValueError(f"{what} {path} is truncated or damaged: {e}") from e
+    return image
+
+
+def exif_rotated(path: str | Path) -> bool:
+    """Whether the image file carries an EXIF orientation that turns it (readers then show it
+    rotated or mirrored)."""
+    try:
+        with Image.open(path) as im:
+            return im.getexif().get(0x0112, 1) not in (0, 1)
+    except (OSError, UnidentifiedImageError):
+        return False
+
+
 def read_rgb(path: str | Path) -> np.ndarray:
-    """(H,W,3) uint8 RGB, or FileNotFoundError naming the file."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    """(H,W,3) uint8 RGB, or ValueError naming the file (`imread`)."""
+    return cv2.cvtColor(imread(path), cv2.COLOR_BGR2RGB)
 
 
 def read_mask(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
-    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if m is None:
-        raise FileNotFoundError(f"cannot read mask {path}")
+    m = imread(path, cv2.IMREAD_GRAYSCALE, "mask")
     if m.shape != shape:
         raise ValueError(f"mask {path} is {m.shape}, its image is {shape}")
     return m > 0
@@ -148,20 +172,32 @@ def resize_pair(pair: dict, factor: float) -> dict:
 def _matrix(value, shape, where: str) -> np.ndarray:
     try:
         a = np.array(value.split() if isinstance(value, str) else value, np.float64)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{where}: expected {int(np.prod(shape))} numbers, got {value!r}") from e
+    except (TypeError, ValueError, OverflowError) as e:
+        raise ValueError(f"{where}: expected {int(np.prod(shape))} numbers, got {str(value)[:80]}") from e
     if a.size != int(np.prod(shape)):
         raise ValueError(f"{where}: expected {int(np.prod(shape))} numbers, got {a.size}")
     return a.reshape(shape)
 
 
-def check_principal_point(K: np.ndarray, shape: tuple[int, int], where: str) -> None:
-    """Intrinsics that belong to another image size (principal point outside the image) are
-    an error naming the entry."""
-    h, w = shape
+FOCAL_RANGE = (0.1, 20.0)   # plausible focal lengths, in units of the image's longer side
+
+
+def check_fits(K: np.ndarray, shape: tuple[int, ...], where: str) -> np.ndarray:
+    """K (3,3) checked against its image of `shape` (H,W,...): the principal point inside the
+    image and each focal length within FOCAL_RANGE x the longer side (0.1x is a fisheye's
+    170 deg field of view, 20x a 3 deg telephoto); otherwise intrinsics of another image size or
+    not in pixels, a ValueError naming `where`."""
+    h, w = shape[:2]
     if not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
         raise ValueError(f"{where}: principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is outside the "
                          f"{w}x{h} image: intrinsics for another image size?")
+    lo, hi = (f * max(h, w) for f in FOCAL_RANGE)
+    for f in (K[0, 0], K[1, 1]):
+        if not lo <= f <= hi:
+            raise ValueError(f"{where}: focal length {f:g} pixels is implausible for the {w}x{h} image: it must "
+                             f"lie between {FOCAL_RANGE[0]:g}x and {FOCAL_RANGE[1]:g}x the longer side "
+                             f"({lo:g} to {hi:g} pixels)")
+    return K
 
 
 REQUIRED_FIELDS = ("image0", "image1", "K0", "K1", "R_1_0", "t_1_0")
@@ -176,18 +212,23 @@ def load_pairs_file(path: str | Path) -> list[dict]:
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"no such pairs file: {path}")
+    if not path.is_file():
+        raise ValueError(f"{path}: the pairs file is a folder (or not a regular file); give a .json or .csv file")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: the pairs file is not UTF-8 text ({e})") from e
     if path.suffix.lower() == ".csv":
-        with open(path, newline="") as f:
-            reader = csv.DictReader(f)
-            entries = list(reader)
-            header = reader.fieldnames or []
+        reader = csv.DictReader(text.splitlines())
+        entries = list(reader)
+        header = reader.fieldnames or []
         absent = [c for c in REQUIRED_FIELDS if c not in header]
         if absent:
             raise ValueError(f"{path}: the first line must be the header {','.join(REQUIRED_FIELDS)}"
                              f"[,mask0,mask1]; it lacks {absent} (no header, or an empty file?)")
     else:
         try:
-            entries = json.loads(path.read_text())
+            entries = json.loads(text)
         except json.JSONDecodeError as e:
             raise ValueError(f"{path}: not valid JSON ({e})") from e
         if not isinstance(entries, list):
@@ -204,6 +245,9 @@ def load_pairs_file(path: str | Path) -> list[dict]:
         missing = [f for f in REQUIRED_FIELDS if not e.get(f)]
         if missing:
             raise ValueError(f"{where}: missing fields {missing}")
+        paths = [f for f in ("image0", "image1", "mask0", "mask1", "name") if e.get(f) is not None and not isinstance(e[f], str)]
+        if paths:
+            raise ValueError(f"{where}: {paths[0]} must be a string (a path relative to the file), got {e[paths[0]]!r}")
         K = [check_intrinsics(_matrix(e[f"K{i}"], (3, 3), f"{where} K{i}"), f"{where} K{i}") for i in (0, 1)]
         R = _matrix(e["R_1_0"], (3, 3), f"{where} R_1_0")
         if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
@@ -221,7 +265,7 @@ def load_pairs_file(path: str | Path) -> list[dict]:
         where = f"{path} entry {k}"
         rgb = [read_rgb(path.parent / e[f"image{i}"]) for i in (0, 1)]
         for i in (0, 1):
-            check_principal_point(K[i], rgb[i].shape[:2], f"{where} K{i}")
+            check_fits(K[i], rgb[i].shape, f"{where} K{i}")
         masks = [read_mask(path.parent / e[f"mask{i}"], rgb[i].shape[:2]) if e.get(f"mask{i}") else None
                  for i in (0, 1)]
         pairs.append({"rgb0": rgb[0], "rgb1": rgb[1], "mask0": masks[0], "mask1": masks[1],

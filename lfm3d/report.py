@@ -8,15 +8,16 @@ A record is `{"table", "row", "split", "metric", "value", "ci_low", "ci_high", "
 from __future__ import annotations
 
 import csv
+import fcntl
 import io
-import json
 import math
-from dataclasses import asdict, dataclass
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from .io import atomic_write_bytes, write_json
+from .io import CorruptFileError, atomic_write_bytes, read_json, write_json
 from .statistics import ACC_COLUMNS, AUC_COLUMNS, FIG4_STATS, clusters_of, paired_differences, summarize
 
 KEY = ("table", "row", "split", "metric", "scale", "seed")
@@ -35,32 +36,73 @@ class Record:
     seed: int
 
 
+FIELDS = tuple(f.name for f in fields(Record))
+
+
+def check_record(r, where: str) -> dict:
+    """`r` if it is a record (a dict of every Record field, finite numbers), else ValueError
+    (`where` names it)."""
+    if not isinstance(r, dict):
+        raise ValueError(f"{where}: a record is an object with {list(FIELDS)}, got a {type(r).__name__}")
+    missing = [k for k in FIELDS if k not in r]
+    if missing:
+        raise ValueError(f"{where}: the record {dict(list(r.items())[:4])} lacks the fields {missing}")
+    for k in ("value", "ci_low", "ci_high"):
+        v = r[k]
+        if not (v is None and k != "value" or isinstance(v, (int, float)) and math.isfinite(v)):
+            raise ValueError(f"{where}: the record {r['table']} / {r['row']} / {r['metric']} has a non-finite or "
+                             f"non-numeric {k}: {v!r}")
+    return r
+
+
 def load_results(path: str | Path) -> list[dict]:
+    """The records of the results JSON at `path` ([] when absent), each checked (`check_record`);
+    a file that is not such a list is a CorruptFileError naming it."""
     path = Path(path)
-    return json.loads(path.read_text()) if path.exists() else []
+    if not path.exists():
+        return []
+    records = read_json(path)
+    if not isinstance(records, list):
+        raise CorruptFileError(f"corrupt {path}: a JSON {type(records).__name__}, not a list of records")
+    try:
+        return [check_record(r, f"record {k}") for k, r in enumerate(records)]
+    except ValueError as e:
+        raise CorruptFileError(f"corrupt {path}: {e}") from None
+
+
+@contextmanager
+def locked(path: Path):
+    """Hold an exclusive lock (`fcntl.flock` on `<path>.lock` beside it) for a read-merge-write
+    of `path`, so that concurrent writers (two notebook runs into one folder) lose nothing."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def update_results(path: str | Path, records: list[Record]) -> list[dict]:
-    """Merge `records` into the JSON list at `path` (atomically); returns the new list."""
-    new = [asdict(r) for r in records]
-    for r in new:
-        for k in ("value", "ci_low", "ci_high"):
-            if r[k] is not None and not math.isfinite(r[k]):
-                raise ValueError(f"non-finite {k} in {r}")
+    """Merge `records` into the JSON list at `path` (under `locked`, written atomically);
+    returns the new list."""
+    new = [check_record(asdict(r), "update_results") for r in records]
     fresh = {tuple(r[k] for k in KEY) for r in new}
-    kept = [r for r in load_results(path) if tuple(r[k] for k in KEY) not in fresh]
-    merged = sorted(kept + new, key=lambda r: tuple(str(r[k]) for k in KEY))
-    write_json(path, merged)
+    with locked(Path(path)):
+        kept = [r for r in load_results(path) if tuple(r[k] for k in KEY) not in fresh]
+        merged = sorted(kept + new, key=lambda r: tuple(str(r[k]) for k in KEY))
+        write_json(path, merged)
     return merged
 
 
 def drop_other_runs(path: str | Path, scale: str, seed: int) -> int:
     """Remove from the results JSON at `path` the records of another (scale, seed) than the run
     about to write there (one results.json, one RESULTS.md, describe one run); returns how many."""
-    records = load_results(path)
-    kept = [r for r in records if (r["scale"], r["seed"]) == (scale, seed)]
-    if len(kept) < len(records):
-        write_json(path, kept)
+    with locked(Path(path)):
+        records = load_results(path)
+        kept = [r for r in records if (r["scale"], r["seed"]) == (scale, seed)]
+        if len(kept) < len(records):
+            write_json(path, kept)
     return len(records) - len(kept)
 
 

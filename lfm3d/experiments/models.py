@@ -346,6 +346,9 @@ def read_card(name: str, required: tuple[str, ...] = (), folder: Path | None = N
     if not path.exists():
         raise FileNotFoundError(f"no released model {name!r}: {path} is missing (`make train` trains it)")
     card = read_json(path, required=CARD_KEYS + tuple(required))
+    if card["name"] != name:
+        raise CorruptFileError(f"{path} is the card of {card['name']!r}, not of {name!r}: a model copied under "
+                               "another's name; restore both files from git or retrain (`make train`)")
     if card["dtype"] not in ENCODINGS:
         raise CorruptFileError(f"{path}: dtype {card['dtype']!r} is not one of {ENCODINGS}")
     if is_delta(card["dtype"]) and not card.get("base"):

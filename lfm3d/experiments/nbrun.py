@@ -6,7 +6,6 @@
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -15,7 +14,8 @@ from pathlib import Path
 import jupytext
 import papermill as pm
 
-from lfm3d import report
+from lfm3d import cli, report
+from lfm3d.io import CorruptFileError
 
 from .cache import REPO_ROOT, run_dir
 from .results import write_results_markdown
@@ -79,9 +79,9 @@ def execute(py: Path, scale: str, output_dir: str | Path, seed: int = 0,
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scale", default="release")
-    ap.add_argument("--seed", type=int, default=0)
+    ap = cli.Parser(prog="python -m lfm3d.experiments.nbrun", description=__doc__.splitlines()[0])
+    ap.add_argument("--scale", type=cli.scale, default="release")
+    ap.add_argument("--seed", type=cli.seed, default=0)
     ap.add_argument("--output-dir", default="figures")
     ap.add_argument("--only", default="", help="comma-separated notebook names or NN prefixes")
     ap.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
@@ -89,7 +89,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results", action="store_true",
                     help="only rewrite RESULTS.md from results.json (headed by the records' own scale and seed)")
     args = ap.parse_args(argv)
-    get_scale(args.scale)
     if not Path(args.output_dir).is_absolute():     # as the notebooks take it (notebook_setup)
         args.output_dir = str(REPO_ROOT / args.output_dir)
     if args.results:
@@ -103,8 +102,12 @@ def main(argv: list[str] | None = None) -> int:
         wanted = [w.strip() for w in args.only.split(",") if w.strip()]
         notebooks = [p for p in notebooks if any(p.stem == w or p.stem.startswith(w) for w in wanted)]
         if not notebooks:
-            raise SystemExit(f"no notebook matches {args.only!r}")
+            ap.error(f"--only {args.only!r}: no notebook matches")
     results = Path(args.output_dir) / "results.json"
+    try:
+        report.load_results(results)     # a damaged one is refused before any notebook runs
+    except CorruptFileError as e:
+        ap.error(str(e))
     previous = results.with_name("results.previous.json")
     if len(notebooks) == len(discover()) and results.exists():
         # every notebook writes its records anew: a row no notebook makes now does not linger;
@@ -128,11 +131,11 @@ def main(argv: list[str] | None = None) -> int:
 def write_results_md(args) -> int:
     """RESULTS.md in the output folder from its results.json (lfm3d.experiments.results)."""
     if not (Path(args.output_dir) / "results.json").exists():
-        raise SystemExit(f"no results.json in {args.output_dir}: run the notebooks first")
+        return cli.fail("nbrun --results", f"no results.json in {args.output_dir}: run the notebooks first")
     try:
         print("[nbrun] wrote", write_results_markdown(args.output_dir))
-    except ValueError as e:
-        raise SystemExit(f"nbrun --results: {e}")
+    except (ValueError, CorruptFileError) as e:
+        return cli.fail("nbrun --results", str(e))
     return 0
 
 

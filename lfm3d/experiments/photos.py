@@ -41,7 +41,8 @@ def photo_matcher(name: str, scale="release", progress: bool = True):
         print(f"lfm3d: training the `{S.name}` model {row!r} on first use (cached under runs/{S.name}/; "
               "minutes to an hour on a CPU)", file=sys.stderr)
     model = at_match_threshold(S, load_variant(S, row, progress=progress))   # as the tables measured it
-    source = memoized_source(variant_source(S, variant))
+    source = variant_source(S, variant)            # None for a 2D matcher
+    source = None if source is None else memoized_source(source)
     return train.pair_matcher(model, source), source
 
 

@@ -22,7 +22,7 @@ from lfm3d.signaldata import load_crops
 from lfm3d.signalnet import UNet, count_parameters
 from lfm3d.signals import NetworkSource, crop_error
 
-from lfm3d import train
+from lfm3d import cli, train
 from lfm3d.matcher import Matcher
 
 from . import estimators, matchers, models
@@ -267,7 +267,7 @@ def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pro
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m lfm3d.experiments.release", description=__doc__.split("\n\n")[0])
+    p = cli.Parser(prog="python -m lfm3d.experiments.release", description=__doc__.split("\n\n")[0])
     p.add_argument("--only", nargs="+", choices=sorted(NETWORKS) + sorted(MATCHERS), help="train these models only")
     p.add_argument("--prepare", action="store_true",
                    help="render and featurise the training data of the --only matchers, then stop")
@@ -291,7 +291,10 @@ def main(argv: list[str] | None = None) -> int:
         return _main_next(p, args)
     if args.list:
         for name in list(NETWORKS) + list(MATCHERS):
-            state = models.read_card(name)["sha256"][:12] if models.released(name) else "not released"
+            try:
+                state = models.read_card(name)["sha256"][:12] if models.released(name) else "not released"
+            except (CorruptFileError, ValueError) as e:     # list every model's state, damaged ones too
+                state = f"damaged: {e}"
             print(f"{name}: {state}")
         return 0
     names = args.only or sorted(NETWORKS) + sorted(MATCHERS)
