@@ -156,3 +156,150 @@ def test_resize_below_16_is_refused_zero_included(tmp_path, capsys, monkeypatch,
     no_compute(monkeypatch)
     refused(["match", temple(1), temple(2), "--out", str(tmp_path / "m.png"), "--model", "pretrained",
              "--resize", resize], capsys, "--resize must be at least 16 pixels")
+
+
+# ------------------------------------------------------------------ crashes
+@pytest.mark.parametrize("model", sorted(photos.MODELS))
+def test_every_model_matches_a_temple_pair(tmp_path, capsys, model):
+    record = tmp_path / "m.json"
+    rc, out, err = run_main(["match", temple(1), temple(2), "--out", str(tmp_path / "m.png"), "--json", str(record),
+                             "--model", model, "--max-keypoints", "128", "--box0", *BOX, "--box1", *BOX,
+                             "--K0", *K, "--K1", *K], capsys)
+    assert rc == 0, err
+    saved = json.loads(record.read_text())
+    assert saved["model"] == model and len(saved["matches"]) > 0 and f"{model}: " in out
+
+
+def test_a_large_photo_is_matched_at_1024_and_reported_in_its_own_pixels(tmp_path, capsys):
+    """The temple view scaled 3.2x (2048x1536, its intrinsics with it) is matched at 1024x768 by
+    default, with a note; keypoints and image sizes in the large photo's pixels, and the pose as
+    the calibration says (views 1 and 2: 23 deg apart)."""
+    big = []
+    for i in (1, 2):
+        path = tmp_path / f"big{i}.png"
+        cv2.imwrite(str(path), cv2.resize(cv2.imread(temple(i)), (2048, 1536), interpolation=cv2.INTER_CUBIC))
+        big.append(str(path))
+    s = 3.2
+    Kbig = [1520.4 * s, 0, s * (302.32 + 0.5) - 0.5, 0, 1525.9 * s, s * (246.87 + 0.5) - 0.5, 0, 0, 1]
+    box = [str(float(v) * s) for v in BOX]
+    record = tmp_path / "m.json"
+    rc, out, err = run_main(["match", *big, "--out", str(tmp_path / "m.png"), "--json", str(record),
+                             "--model", "pretrained", "--max-keypoints", "512", "--box0", *box, "--box1", *box,
+                             "--K0", *map(str, Kbig), "--K1", *map(str, Kbig)], capsys)
+    assert rc == 0, err
+    assert any("note: matched at 1024x768" in line and "2048x1536" in line for line in err)
+    saved = json.loads(record.read_text())
+    assert saved["image_size0"] == [2048, 1536]
+    kp = np.array(saved["keypoints0"])
+    assert kp[:, 0].max() > 1024 and kp[:, 0].min() >= 150 * s - 4 and kp[:, 0].max() <= 450 * s + 4
+    views = realdata.load_temple_views()
+    truth = geometry.relative_pose(views[0].cam_from_world, views[1].cam_from_world)
+    assert geometry.rotation_error_deg(truth[:3, :3], np.array(saved["R"])) < 3.0
+
+
+def test_a_resize_above_the_pixel_limit_is_refused(tmp_path, capsys, monkeypatch):
+    no_compute(monkeypatch)
+    refused(["match", temple(1), temple(2), "--out", str(tmp_path / "m.png"), "--model", "pretrained",
+             "--resize", "100000"], capsys, "megapixels; at most 4.2 are matched")
+
+
+def test_a_box_of_the_whole_image_is_the_whole_image():
+    rgb = realdata.read_rgb(T / "templeSR0001.png")
+    assert matching.mask_from_box(rgb, (0, 0, 640, 480)).all()
+
+
+@pytest.mark.parametrize("name", ["x.jpg", "x.txt"])
+def test_a_figure_name_that_is_not_png_is_refused_first(tmp_path, capsys, monkeypatch, name):
+    no_compute(monkeypatch)
+    refused(["match", temple(1), temple(2), "--out", str(tmp_path / name), "--json", str(tmp_path / "m.json"),
+             "--model", "pretrained"], capsys, "the figure is written as PNG; give a name ending in .png")
+
+
+def test_a_figure_name_without_suffix_gets_png_and_says_so(tmp_path, capsys):
+    rc, out, _ = run_main(["match", temple(1), temple(2), "--out", str(tmp_path / "x"), "--model", "pretrained",
+                           "--max-keypoints", "64", "--box0", *BOX, "--box1", *BOX], capsys)
+    assert rc == 0 and f"wrote {tmp_path / 'x.png'}" in out and (tmp_path / "x.png").exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["match", temple(1), temple(2), "--out", "m.png", "--scale", "bogus"],
+    ["write-pairs", "--scale", "bogus"],
+    ["write-homographies", "--scale", "bogus"],
+])
+def test_an_unknown_scale_is_one_line(capsys, argv):
+    refused(argv, capsys, "unknown scale 'bogus'")
+
+
+def test_nbrun_unknown_scale_and_seed_are_one_line(capsys):
+    refused(["--scale", "bogus"], capsys, "unknown scale 'bogus'", nbrun.main)
+    refused(["--seed", "-1"], capsys, "--seed: must lie in [0, 2**32)", nbrun.main)
+
+
+@pytest.fixture
+def damaged_models(tmp_path, monkeypatch):
+    """A copy of models/ with the finetuned 2D matcher's weights damaged, as LFM3D_MODELS."""
+    folder = tmp_path / "models"
+    shutil.copytree(models.models_dir(), folder)
+    weights = folder / "matcher-sg-finetuned-generic-seed0.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-100])
+    monkeypatch.setenv("LFM3D_MODELS", str(folder))
+    return folder
+
+
+def test_a_damaged_release_model_is_one_line_in_match_and_listed_by_release(tmp_path, capsys, damaged_models):
+    refused(["match", temple(1), temple(2), "--out", str(tmp_path / "m.png"), "--model", "finetuned"], capsys,
+            "matcher-sg-finetuned-generic-seed0.safetensors has sha256")
+    rc, out, _ = run_main(["--list"], capsys, release.main)
+    lines = out.splitlines()
+    assert rc == 0 and len(lines) == len(release.NETWORKS) + len(release.MATCHERS)
+    assert any(line.startswith("matcher-sg-finetuned-generic-seed0: damaged:") for line in lines)
+    assert sum("damaged" in line for line in lines) == 1
+
+
+def test_a_tiny_image_is_refused_before_the_depth_network(tmp_path, capsys, monkeypatch):
+    no_compute(monkeypatch)
+    tiny = tmp_path / "tiny.png"
+    cv2.imwrite(str(tiny), np.zeros((1, 1, 3), np.uint8))
+    refused(["match", str(tiny), temple(2), "--out", str(tmp_path / "m.png"), "--model", "lfm3d-depth"], capsys,
+            "is 1x1 pixels: at least 16 a side")
+
+
+def test_render_pair_out_of_reach_band_and_huge_instance_are_one_line(tmp_path, capsys):
+    out = str(tmp_path / "p.npz")
+    refused(["render-pair", "--category", "shoe", "--instance", str(10 ** 30), "--out", out], capsys,
+            "--instance: must lie in [0, 2**32)")
+    refused(["render-pair", "--category", "shoe", "--min-angle", "179.9", "--max-angle", "180",
+             "--image-size", "32", "--out", out], capsys, "render-pair: --min-angle 179.9 / --max-angle 180: no pair")
+
+
+def test_write_pairs_unknown_category_is_refused_and_writes_nothing(capsys, monkeypatch):
+    from lfm3d.experiments import datasets
+    monkeypatch.setattr(datasets, "ensure_pairs", lambda *a, **k: pytest.fail("dataset made"))
+    refused(["write-pairs", "--scale", "smoke", "--categories", "spaceship"], capsys,
+            "--categories: invalid choice: 'spaceship'")
+
+
+def test_pairs_file_wrong_field_types_folder_and_huge_number(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((60, 80, 3), np.uint8))
+    K0 = [[100.0, 0, 40.0], [0, 100.0, 30.0], [0, 0, 1]]
+    good = {"image0": "a.png", "image1": "a.png", "K0": K0, "K1": K0, "R_1_0": np.eye(3).tolist(),
+            "t_1_0": [1.0, 0, 0]}
+    cases = {"image1 must be a string": {**good, "image1": 5},
+             "mask0 must be a string": {**good, "mask0": ["m.png"]},
+             "t_1_0: expected 3 numbers": {**good, "t_1_0": [10 ** 400, 0, 0]}}
+    for message, entry in cases.items():
+        path = tmp_path / "pairs.json"
+        path.write_text(json.dumps([entry]))
+        with pytest.raises(ValueError, match=message):
+            realdata.load_pairs_file(path)
+    with pytest.raises(ValueError, match="the pairs file is a folder"):
+        realdata.load_pairs_file(tmp_path)
+
+
+def write_records(folder: Path, records) -> None:
+    (folder / "results.json").write_text(json.dumps(records))
+
+
+def test_nbrun_results_with_a_record_missing_fields_is_one_line(tmp_path, capsys):
+    write_records(tmp_path, [{"table": "table1", "row": "x", "value": 1.0}])
+    refused(["--results", "--output-dir", str(tmp_path)], capsys, "lacks the fields", nbrun.main)
