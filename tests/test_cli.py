@@ -199,6 +199,7 @@ def test_a_large_photo_is_matched_at_1024_and_reported_in_its_own_pixels(tmp_pat
 
 def test_a_resize_above_the_pixel_limit_is_refused(tmp_path, capsys, monkeypatch):
     no_compute(monkeypatch)
+    monkeypatch.setattr(matching, "resize_view", lambda *a: pytest.fail("resized"))   # a 7.5 GP allocation
     refused(["match", temple(1), temple(2), "--out", str(tmp_path / "m.png"), "--model", "pretrained",
              "--resize", "100000"], capsys, "megapixels; at most 4.2 are matched")
 
@@ -303,3 +304,63 @@ def write_records(folder: Path, records) -> None:
 def test_nbrun_results_with_a_record_missing_fields_is_one_line(tmp_path, capsys):
     write_records(tmp_path, [{"table": "table1", "row": "x", "value": 1.0}])
     refused(["--results", "--output-dir", str(tmp_path)], capsys, "lacks the fields", nbrun.main)
+
+
+# ------------------------------------------------------------------ messages
+def test_one_intrinsics_without_the_other_is_refused(tmp_path, capsys, monkeypatch):
+    no_compute(monkeypatch)
+    refused(["match", temple(1), temple(2), "--out", str(tmp_path / "m.png"), "--model", "pretrained",
+             "--K0", "1500"], capsys, "--K0 given without --K1")
+
+
+def test_a_mask_refused_after_an_exif_rotation_says_so(tmp_path, capsys, monkeypatch):
+    no_compute(monkeypatch)
+    photo = tmp_path / "turned.jpg"
+    exif = Image.Exif()
+    exif[0x0112] = 6                                      # shown turned 90 deg: 480x640
+    Image.open(temple(1)).convert("RGB").save(photo, exif=exif)
+    mask = tmp_path / "mask.png"
+    cv2.imwrite(str(mask), np.full((480, 640), 255, np.uint8))     # drawn on the stored 640x480 pixels
+    refused(["match", str(photo), temple(2), "--out", str(tmp_path / "m.png"), "--model", "pretrained",
+             "--mask0", str(mask)], capsys, "EXIF orientation")
+
+
+def test_two_identical_images_say_zero_baseline(tmp_path, capsys):
+    rc, out, _ = run_main(["match", temple(1), temple(1), "--out", str(tmp_path / "m.png"), "--model", "pretrained",
+                           "--max-keypoints", "256", "--box0", *BOX, "--box1", *BOX, "--K0", *K, "--K1", *K], capsys)
+    assert rc == 0 and "do not move between the images" in out and "zero baseline" in out
+
+
+def test_a_non_utf8_pairs_file_is_named(tmp_path):
+    path = tmp_path / "pairs.csv"
+    path.write_bytes(b"image0,image1\n\xff\xfe\x00bad\n")
+    with pytest.raises(ValueError, match=f"{path}: the pairs file is not UTF-8"):
+        realdata.load_pairs_file(path)
+
+
+def test_a_corrupt_results_json_is_named(tmp_path, capsys):
+    (tmp_path / "results.json").write_text("[{\"table\": ")
+    line = refused(["--results", "--output-dir", str(tmp_path)], capsys, "not valid JSON", nbrun.main)
+    assert str(tmp_path / "results.json") in line
+
+
+def test_a_negative_instance_is_refused_like_a_negative_seed(tmp_path, capsys):
+    for option in ("--instance", "--seed"):
+        refused(["render-pair", "--category", "shoe", option, "-1", "--out", str(tmp_path / "p.npz")], capsys,
+                f"{option}: must lie in [0, 2**32), got -1")
+
+
+def test_a_nan_in_results_json_is_refused_not_shown(tmp_path, capsys):
+    record = {"table": "table1", "row": "x", "split": "shoe", "metric": "acc@5", "value": float("nan"),
+              "ci_low": 68.8, "ci_high": 100.0, "scale": "smoke", "seed": 0}
+    write_records(tmp_path, [record])
+    refused(["--results", "--output-dir", str(tmp_path)], capsys, "non-finite or non-numeric value: nan", nbrun.main)
+    assert not (tmp_path / "RESULTS.md").exists()
+
+
+@pytest.mark.skipif(not Path("/proc/self").exists(), reason="needs /proc")
+def test_an_unwritable_out_is_refused_before_the_compute(capsys, monkeypatch):
+    """/proc takes no new file, whatever the permission bits say (root included)."""
+    no_compute(monkeypatch)
+    refused(["match", temple(1), temple(2), "--out", "/proc/lfm3d-m.png", "--model", "pretrained"], capsys,
+            "cannot write in the folder /proc")
