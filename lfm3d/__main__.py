@@ -30,9 +30,9 @@ def _shard(text: str) -> tuple[int, int]:
     try:
         k, n = (int(x) for x in text.split("/"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--shard must look like K/N (e.g. 3/8), got {text!r}")
+        raise argparse.ArgumentTypeError(f"must look like K/N (e.g. 3/8), got {text!r}")
     if not 0 <= k < n:
-        raise argparse.ArgumentTypeError(f"--shard K/N needs 0 <= K < N, got {text!r}")
+        raise argparse.ArgumentTypeError(f"K/N needs 0 <= K < N, got {text!r}")
     return k, n
 
 
@@ -104,19 +104,19 @@ def _check_not_inputs(outputs: list[tuple[str, str | None]], inputs: list[tuple[
 
 def _render_pair(args) -> int:
     if args.category not in shapes.CATEGORIES:
-        return cli.fail("render-pair", f"unknown category {args.category!r}; choose one of: "
+        return cli.fail("lfm3d render-pair", f"unknown category {args.category!r}; choose one of: "
                         f"{', '.join(shapes.CATEGORIES)}")
     problem = _render_pair_problem(args)
     if problem:
-        return cli.fail("render-pair", problem)
+        return cli.fail("lfm3d render-pair", problem)
     obj = data.cached_object(args.category, args.instance, args.object_seed)
     rng = np.random.default_rng(args.seed)
     try:
         pair = data.sample_pair(obj, rng, (args.min_angle, args.max_angle), image_size=args.image_size,
                                 photos=list(data.background_images()))
     except RuntimeError as e:      # no draw in the band saw enough of the object twice
-        return cli.fail("render-pair", f"--min-angle {args.min_angle:g} / --max-angle {args.max_angle:g}: {e}; "
-                        "try a wider or lower band")
+        return cli.fail("lfm3d render-pair", f"--min-angle {args.min_angle:g} / --max-angle {args.max_angle:g}: "
+                        f"{e}; try a wider or lower band")
     io.save_npz(args.out, pair)
     print(f"wrote {args.out}: {args.category} #{args.instance}, optical axes {pair['angle']:.1f} deg apart")
     return 0
@@ -244,7 +244,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as e:          # a bad argument (one line already printed) or --help
+        return int(e.code or 0)
     return int(args.run(args) or 0)
 
 

@@ -11,10 +11,11 @@ SEED_LIMIT = 2 ** 32    # numpy's seed range
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse whose errors are one line `prog: message` (no usage block) and exit code 2."""
+    """argparse whose errors are one line `prog: --option: what is wrong` (no usage block) and
+    exit code 2."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: {message}\n")
+        self.exit(2, f"{self.prog}: {message.removeprefix('argument ')}\n")
 
 
 def fail(prog: str, message: str) -> int:

@@ -319,12 +319,15 @@ def test_cli_render_pair_and_categories(tmp_path, boxes, monkeypatch, capsys):
     assert main(args) == 0 and out.read_bytes() == first  # the seed fixes the pair
     assert main(["render-pair", "--category", "nope", "--out", str(tmp_path / "x.npz")]) == 2
     assert "unknown category" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["write-pairs", "--shard", "3/2"])
+    assert main(["write-pairs", "--shard", "3/2"]) == 2
+    assert capsys.readouterr().err.startswith("lfm3d write-pairs: --shard: K/N needs 0 <= K < N")
 
 
 def test_cli_write_pairs_shards(tmp_path, boxes, monkeypatch):
     from lfm3d.__main__ import main
+    from lfm3d import shapes
+
+    monkeypatch.setattr(shapes, "CATEGORIES", (*shapes.CATEGORIES, "box"))    # --categories takes known names
 
     monkeypatch.setenv("LFM3D_RUNS", str(tmp_path))
     assert main(["write-pairs", "--scale", "smoke", "--split", "test", "--categories", "box", "--shard", "0/2"]) == 0
@@ -429,6 +432,9 @@ def test_shard_schema_is_recorded_checked_on_read_and_repaired_on_write(tmp_path
 
 def test_cli_write_pairs_repairs_a_shard_of_the_wrong_schema(tmp_path, boxes, monkeypatch):
     from lfm3d.__main__ import main
+    from lfm3d import shapes
+
+    monkeypatch.setattr(shapes, "CATEGORIES", (*shapes.CATEGORIES, "box"))    # --categories takes known names
 
     monkeypatch.setenv("LFM3D_RUNS", str(tmp_path))
     args = ["write-pairs", "--scale", "smoke", "--split", "test", "--categories", "box", "--shard", "0/2"]
@@ -521,13 +527,13 @@ def test_cli_render_pair_bad_arguments_are_one_line_and_exit_code_2(tmp_path, bo
     for name, extra in cases.items():
         assert main(base + extra) == 2, name
         err = capsys.readouterr().err
-        assert err.count("\n") == 1 and err.startswith(f"render-pair: {name.strip()}") and "Traceback" not in err, err
+        assert err.count("\n") == 1 and err.startswith(f"lfm3d render-pair: {name.strip()}") and "Traceback" not in err, err
     assert not rendered
     if os.geteuid() != 0:   # root may write anywhere
         locked = tmp_path / "locked"
         locked.mkdir(mode=0o500)
         assert main(base[:-1] + [str(locked / "pair.npz")]) == 2
-        assert "not writable" in capsys.readouterr().err
+        assert "cannot write in the folder" in capsys.readouterr().err
     import subprocess
     import sys
 

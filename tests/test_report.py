@@ -126,18 +126,18 @@ def test_metric_order_and_decimals():
     assert "| net | 0.040 |" in text
 
 
-def test_nbrun_results_rewrites_results_md(tmp_path):
+def test_nbrun_results_rewrites_results_md(tmp_path, capsys):
     from lfm3d.experiments import nbrun
 
-    with pytest.raises(SystemExit, match="no results.json"):
-        nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)])
+    assert nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)]) == 2
+    assert "no results.json" in capsys.readouterr().err
     update_results(tmp_path / "results.json", [rec("SIFT + MNN", 3.0)])
     assert nbrun.main(["--scale", "smoke", "--results", "--output-dir", str(tmp_path)]) == 0
     text = (tmp_path / "RESULTS.md").read_text()
     assert text.startswith("# Results at scale `smoke`, seed 0") and "| SIFT + MNN | – | – | 3.0 [2.0, 4.0] |" in text
 
 
-def test_results_header_comes_from_the_records_not_the_command_line(tmp_path):
+def test_results_header_comes_from_the_records_not_the_command_line(tmp_path, capsys):
     """`nbrun --results --scale paper` over records made at `smoke` is headed `smoke`; records
     of two scales are refused (defect: the header used to follow --scale)."""
     from lfm3d.experiments import nbrun
@@ -146,8 +146,8 @@ def test_results_header_comes_from_the_records_not_the_command_line(tmp_path):
     assert nbrun.main(["--scale", "paper", "--results", "--output-dir", str(tmp_path)]) == 0
     assert (tmp_path / "RESULTS.md").read_text().startswith("# Results at scale `smoke`, seed 0")
     update_results(tmp_path / "results.json", [Record("table1", "x", "shoe", "acc@5", 1.0, 0.0, 2.0, "small", 0)])
-    with pytest.raises(SystemExit, match="2 \\(scale, seed\\) combinations"):
-        nbrun.main(["--results", "--output-dir", str(tmp_path)])
+    assert nbrun.main(["--results", "--output-dir", str(tmp_path)]) == 2
+    assert "2 (scale, seed) combinations" in capsys.readouterr().err
 
 
 def test_a_full_run_writes_results_json_anew_and_a_partial_one_merges(tmp_path, monkeypatch):
