@@ -2,8 +2,8 @@
 matplotlib Figure; `save_figure` writes it reproducibly."""
 from __future__ import annotations
 
-import io
 import sys
+from io import BytesIO
 from pathlib import Path
 
 import matplotlib
@@ -12,22 +12,27 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np
 
+from .io import atomic_write_bytes
+
 
 def save_figure(fig, path: str | Path, dpi: int = 110, display_dpi: int = 72) -> None:
-    """Write a PNG with fixed metadata (no software/version stamp), so reruns do not churn; inside
-    a notebook kernel also show it inline, as a PNG at `display_dpi` (moderate: an executed
+    """Write a PNG with fixed metadata (no software/version stamp), so reruns do not churn,
+    atomically (`io.atomic_write_bytes`: an interrupted save leaves the old file); inside a
+    notebook kernel also show it inline, as a PNG at `display_dpi` (moderate: an executed
     notebook stays small; the same figure gives the same bytes). Returns nothing, so that a cell
     ending in it shows no path of this machine."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight", metadata={"Software": None})
+    atomic_write_bytes(path, _png(fig, dpi))
     if _in_kernel():
         from IPython.display import Image, display
 
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=display_dpi, bbox_inches="tight", metadata={"Software": None})
-        display(Image(data=buffer.getvalue(), format="png"))
+        display(Image(data=_png(fig, display_dpi), format="png"))
     plt.close(fig)
+
+
+def _png(fig, dpi: int) -> bytes:
+    buffer = BytesIO()
+    fig.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight", metadata={"Software": None})
+    return buffer.getvalue()
 
 
 def _in_kernel() -> bool:

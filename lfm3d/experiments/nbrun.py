@@ -8,7 +8,6 @@ twins open with the last release run's figures and tables; other scales never wr
 """
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import sys
@@ -19,7 +18,8 @@ import jupytext
 import nbformat
 import papermill as pm
 
-from lfm3d import report
+from lfm3d import cli, report
+from lfm3d.io import CorruptFileError
 
 from . import compare
 from .cache import REPO_ROOT, run_dir
@@ -127,9 +127,9 @@ def publishes(scale: str, output_dir: str | Path) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scale", default="release")
-    ap.add_argument("--seed", type=int, default=0)
+    ap = cli.Parser(prog="python -m lfm3d.experiments.nbrun", description=__doc__.splitlines()[0])
+    ap.add_argument("--scale", type=cli.scale, default="release")
+    ap.add_argument("--seed", type=cli.seed, default=0)
     ap.add_argument("--output-dir", default="figures")
     ap.add_argument("--only", default="", help="comma-separated notebook names or NN prefixes")
     ap.add_argument("--timeout", type=int, default=3600, help="seconds per cell")
@@ -141,7 +141,6 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.compare:
         return compare.cli(args.compare)
-    get_scale(args.scale)
     if not Path(args.output_dir).is_absolute():     # as the notebooks take it (notebook_setup)
         args.output_dir = str(REPO_ROOT / args.output_dir)
     if args.results:
@@ -156,8 +155,12 @@ def main(argv: list[str] | None = None) -> int:
         wanted = [w.strip() for w in args.only.split(",") if w.strip()]
         notebooks = [p for p in notebooks if any(p.stem == w or p.stem.startswith(w) for w in wanted)]
         if not notebooks:
-            raise SystemExit(f"no notebook matches {args.only!r}")
+            ap.error(f"--only {args.only!r}: no notebook matches")
     results = Path(args.output_dir) / "results.json"
+    try:
+        report.load_results(results)     # a damaged one is refused before any notebook runs
+    except CorruptFileError as e:
+        ap.error(str(e))
     previous = results.with_name("results.previous.json")
     if len(notebooks) == len(discover()) and results.exists():
         # every notebook writes its records anew: a row no notebook makes now does not linger;
@@ -185,13 +188,13 @@ def write_results_md(args) -> int:
     """RESULTS.md in the output folder from its results.json (lfm3d.experiments.results), and
     README.md's results block when that folder is the repository's figures/."""
     if not (Path(args.output_dir) / "results.json").exists():
-        raise SystemExit(f"no results.json in {args.output_dir}: run the notebooks first")
+        return cli.fail("nbrun --results", f"no results.json in {args.output_dir}: run the notebooks first")
     try:
         print("[nbrun] wrote", write_results_markdown(args.output_dir))
         if Path(args.output_dir).resolve() == (REPO_ROOT / "figures").resolve():
             print("[nbrun] wrote", write_readme_summary(REPO_ROOT / "README.md", args.output_dir))
-    except ValueError as e:
-        raise SystemExit(f"nbrun --results: {e}")
+    except (ValueError, CorruptFileError) as e:
+        return cli.fail("nbrun --results", str(e))
     return 0
 
 
