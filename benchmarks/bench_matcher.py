@@ -3,6 +3,10 @@ for both backbones with and without the 3D branch, next to kornia's LightGlue; t
 Sinkhorn in the superglue forward; training throughput (pairs/s) of the `small` variants.
 
     .venv/bin/python benchmarks/bench_matcher.py [--sizes 256 512 1024 2048] [--repeats 3] [--threads 1]
+        [--precision-sizes 256 1024]
+
+float32 against bfloat16 autocast: the release matcher's training step and inference side by side
+(`precision_comparison`).
 
 On CPU the latency is the CPU time of the process with one thread (default `--threads 1`):
 the time on an idle core, robust to the other jobs of a shared machine; the wall time is
@@ -199,6 +203,56 @@ def training_throughput(device_name: str, repeats: int) -> list[dict]:
     return rows
 
 
+def precision_comparison(device_name: str, sizes: list[int], repeats: int) -> list[dict]:
+    """float32 against bfloat16 autocast (`lfm3d.matcher.autocast`) for the release matcher
+    (pretrained LightGlue backbone, 9 layers, NOCS through PE with the gate): a training step
+    (forward, backward, Adam) on a batch of 8 padded pairs and an inference forward of one pair,
+    at each keypoint count, timed interleaved (fp32, bf16, fp32, ...) so that load changes hit
+    both alike. The Adam step runs at lr 0 (the weights stay, so every repeat times the same work)."""
+    import torch
+    from lfm3d.featurepairs import collate_pairs, synthetic_pairs
+    from lfm3d.matcher import Matcher, autocast, lightglue_config
+    from lfm3d.train import TrainConfig, assignment_nll, set_trainable, train_mode
+
+    device = torch.device(device_name)
+    torch.manual_seed(0)
+    model = Matcher(lightglue_config(9, signal_encoding="pe", signal_gate=True)).to(device)
+    params = set_trainable(model, TrainConfig())
+    optimizer = torch.optim.Adam(params, 0.0)
+    rows = []
+    for n in sizes:
+        batch = collate_pairs(synthetic_pairs(8, n, 128, count_jitter=0.1, seed=n), device)
+        single = collate_pairs(synthetic_pairs(1, n, 128, count_jitter=0.0, seed=n), device)
+
+        def train_step(bf16):
+            train_mode(model)
+            with autocast(device, bf16):
+                out = model(batch)
+            loss = assignment_nll(out["log_assignment"], batch["gt_matches0"], batch["gt_matches1"]).mean()
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+        @torch.no_grad()
+        def forward(bf16):
+            model.eval()
+            with autocast(device, bf16):
+                model(single)
+
+        for what, fn in (("train step (batch 8)", train_step), ("inference (1 pair)", forward)):
+            times = {False: [], True: []}
+            for bf16 in (False, True):
+                fn(bf16)                                   # warm-up
+            for _ in range(repeats):
+                for bf16 in (False, True):
+                    times[bf16].append(_time(lambda: fn(bf16), 1, device, warmup=False))
+            fp32, bf16 = ((statistics.median(t[1] for t in times[b]), statistics.median(t[0] for t in times[b]))
+                          for b in (False, True))
+            rows.append({"what": what, "keypoints": n, "fp32_ms": fp32[0], "bf16_ms": bf16[0],
+                         "fp32_wall_ms": fp32[1], "bf16_wall_ms": bf16[1]})
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[256, 512, 1024, 2048])
@@ -208,6 +262,8 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", default=MODELS)
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--no-train", action="store_true")
+    parser.add_argument("--precision-sizes", type=int, nargs="*", default=[256, 1024],
+                        help="keypoint counts of the float32 / bfloat16 comparison (none: skip it)")
     args = parser.parse_args()
     import torch
 
@@ -217,6 +273,8 @@ def main() -> None:
         kind, _, names = args.worker.partition(":")
         if kind == "train":
             rows = training_throughput(device, args.repeats)
+        elif kind == "precision":
+            rows = precision_comparison(device, args.precision_sizes, args.repeats)
         elif kind == "memory":
             rows = peak_memory(names, args.sizes, device)
         else:
@@ -230,10 +288,11 @@ def main() -> None:
     groups = [[m for m in args.models if m.startswith("superglue")],
               [m for m in args.models if not m.startswith("superglue")]]
     workers = [f"latency:{','.join(g)}" for g in groups if g] + [f"memory:{m}" for m in args.models] \
-        + ([] if args.no_train else ["train"])
+        + ([] if args.no_train else ["train"]) + (["precision"] if args.precision_sizes else [])
     for worker in workers:
         cmd = [sys.executable, __file__, "--worker", worker, "--sizes", *map(str, args.sizes),
-               "--repeats", str(args.repeats), "--threads", str(args.threads), "--device", device]
+               "--repeats", str(args.repeats), "--threads", str(args.threads), "--device", device,
+               "--precision-sizes", *map(str, args.precision_sizes)]
         out = subprocess.run(cmd, env=env, capture_output=True, text=True)
         if out.returncode:
             raise SystemExit(f"{worker} failed:\n{out.stderr[-3000:]}")
@@ -275,6 +334,14 @@ def main() -> None:
         for r in train_rows:
             print(f"| {r['case']} | {r['keypoints']} | {r['batch']} | {r['step_s']:.2f} ({r['wall_step_s']:.2f}) "
                   f"| {r['pairs_per_s']:.1f} |")
+    precision_rows = [r for r in rows if "what" in r]
+    if precision_rows:
+        print(f"\n## float32 against bfloat16 autocast, release matcher (lightglue, 9 layers, NOCS + PE), {device}, "
+              f"{args.threads} thread(s), {clock} (wall), timed interleaved\n")
+        print("| what | keypoints | fp32 ms | bf16 ms | fp32 / bf16 |\n|---|---|---|---|---|")
+        for r in precision_rows:
+            print(f"| {r['what']} | {r['keypoints']} | {r['fp32_ms']:.0f} ({r['fp32_wall_ms']:.0f}) | "
+                  f"{r['bf16_ms']:.0f} ({r['bf16_wall_ms']:.0f}) | x{r['fp32_ms'] / r['bf16_ms']:.2f} |")
     print(f"\n(total {time.time() - start:.0f} s)")
 
 
