@@ -33,11 +33,13 @@
 #
 # The two numbers of the paper's text, for a method against the reference $b$ (SG-Finetuned):
 # the maximum recall $R^{\max} = \max_\tau \mathrm R(\tau)$, its gain $R^{\max} - R_b^{\max}$, and the
-# precision at the reference's maximum recall, interpolated as the best precision among the
-# thresholds that still reach it,
+# precision at the reference's maximum recall, read at the highest recall both curves reach,
+# $R^\ast = \min(R^{\max}, R_b^{\max})$ (the reference's maximum recall itself unless the
+# method's curve stops short of it, so the number is defined for every method and cannot vanish
+# by one match), interpolated as the best precision among the thresholds that still reach it,
 #
-# $$\mathrm P @ R_b^{\max} = \max_{\tau:\ \mathrm R(\tau) \ge R_b^{\max}} \mathrm P(\tau), \qquad
-#   \text{gain} = \mathrm P @ R_b^{\max} - \mathrm P_b @ R_b^{\max} .$$
+# $$\mathrm P @ R^\ast = \max_{\tau:\ \mathrm R(\tau) \ge R^\ast} \mathrm P(\tau), \qquad
+#   \text{gain} = \mathrm P @ R^\ast - \mathrm P_b @ R^\ast .$$
 #
 # Each comes with a 95% interval from a cluster bootstrap over object instances (the same
 # resampled instances for the method and the reference). On shoes the LFM-3D trained and
