@@ -4,9 +4,10 @@ pairs of each split twice in one pass: in float32 as the notebooks evaluate them
 forwards, `methods.learned_method`) and with the same model's forward in bf16 autocast
 (`train.pair_matcher(bf16=True)`, `lfm3d.matcher.autocast`; not stored). The stored features,
 the pairs, the 3D signal of each view (one fp32 evaluation of its source shared by both) and the
-pose solver are the same; the only new compute is the bf16 forwards. Per row and split: Acc@5/10/15
-in fp32 and bf16, the pairs whose Acc@15 outcome flips, the median |rotation error difference|,
-and "within one pair" when every Acc@N of bf16 is within one pair's share of fp32's, else "not".
+pose solver are the same; the only new compute is the bf16 forwards. Per row and split: the pairs whose
+matches are identical, Acc@5/10/15 in fp32 and bf16, the pairs whose Acc@15 outcome flips, the
+median |rotation error difference|, and "within one pair" when every Acc@N of bf16 is within one
+pair's share of fp32's, else "not".
 
     [LFM3D_RUNS=<runs root>] OMP_NUM_THREADS=2 python studies/bf16_inference_parity.py [--scale release]
         [--splits shoe camera]
@@ -50,15 +51,18 @@ def parity_methods(scale, name: str, seed: int, label: str) -> tuple[Method, Met
 
 
 def parity_row(fp32: list[dict], bf16: list[dict]) -> dict:
-    """The comparison of one row's records in fp32 and bf16 (the same pairs): pairs, Acc@N of
-    each (%), the pairs whose Acc@15 outcome flips, the median |rotation error difference| (deg;
-    failures count 180) and whether every Acc@N differs by at most one pair's share."""
-    by_pair = {r["pair"]: r["rot_err"] for r in bf16}
+    """The comparison of one row's records in fp32 and bf16 (the same pairs): pairs, the pairs
+    whose matches are identical (records with matches0), Acc@N of each (%), the pairs whose
+    Acc@15 outcome flips, the median |rotation error difference| (deg; failures count 180) and
+    whether every Acc@N differs by at most one pair's share."""
+    by_pair = {r["pair"]: r for r in bf16}
     if sorted(by_pair) != sorted(r["pair"] for r in fp32):
         raise ValueError("fp32 and bf16 records are not of the same pairs")
-    a = failures_as_180([r["rot_err"] for r in fp32])
-    b = failures_as_180([by_pair[r["pair"]] for r in fp32])
+    twins = [(r, by_pair[r["pair"]]) for r in fp32]
+    a = failures_as_180([r["rot_err"] for r, _ in twins])
+    b = failures_as_180([r["rot_err"] for _, r in twins])
     row = {"pairs": len(a), "flips@15": int(((a < 15) != (b < 15)).sum()),
+           "same_matches": sum(np.array_equal(x["matches0"], y["matches0"]) for x, y in twins if "matches0" in x),
            "median_abs_diff": float(np.median(np.abs(a - b))) if len(a) else float("nan")}
     within = True
     for t in ACC_THRESHOLDS:
@@ -78,18 +82,18 @@ def main():
     S = get_scale(args.scale)
     print(f"Scale `{S.name}`: Table 1's learned rows (release matchers, every training seed) in float32 "
           f"(stored forwards) and with the matcher forward in bf16 autocast; same features, signals, pairs, pose.\n")
-    print("| split | row | pairs | Acc@5 fp32 / bf16 | Acc@10 fp32 / bf16 | Acc@15 fp32 / bf16 | Acc@15 flips | "
-          "median abs. rot. error diff. (deg) | verdict |\n|---|---|---|---|---|---|---|---|---|")
+    print("| split | row | pairs | same matches | Acc@5 fp32 / bf16 | Acc@10 fp32 / bf16 | Acc@15 fp32 / bf16 | Acc@15 flips | "
+          "median abs. rot. error diff. (deg) | verdict |\n|---|---|---|---|---|---|---|---|---|---|")
     for split in args.splits:
         rows = [(name, seed, name if seed == S.matcher_release.seeds_of(name)[0] else seed_row(name, seed))
                 for name in TABLE1_LEARNED[split] for seed in S.matcher_release.seeds_of(name)]
         methods = [m for name, seed, label in rows for m in parity_methods(S, name, seed, label)]
-        records = evaluate_split(S, split, methods)
+        records = evaluate_split(S, split, methods, keep_matches=True)
         for _, _, label in rows:
             r = parity_row([x for x in records if x["method"] == label],
                            [x for x in records if x["method"] == f"{label} {BF16}"])
             cells = " | ".join(f"{r[c][0]:.1f} / {r[c][1]:.1f}" for c in (f"Acc@{t:g}" for t in ACC_THRESHOLDS))
-            print(f"| {split} | {label} | {r['pairs']} | {cells} | {r['flips@15']} | {r['median_abs_diff']:.3f} | "
+            print(f"| {split} | {label} | {r['pairs']} | {r['same_matches']} | {cells} | {r['flips@15']} | {r['median_abs_diff']:.3f} | "
                   f"{r['verdict']} |", flush=True)
 
 

@@ -66,10 +66,13 @@ def test_the_bf16_method_runs_under_autocast_and_keeps_off_the_fp32_store(study,
 
 
 def test_the_parity_row_counts_flips_and_pairs_against_hand_counts(study):
-    fp32 = [{"pair": k, "rot_err": e} for k, e in enumerate([3.0, 8.0, 12.0, 14.0, 20.0, float("nan")])]
-    bf16 = [{"pair": k, "rot_err": e} for k, e in enumerate([3.5, 8.0, 12.0, 16.0, 20.0, 180.0])][::-1]
+    fp32 = [{"pair": k, "rot_err": e, "matches0": np.array([k, -1])}
+            for k, e in enumerate([3.0, 8.0, 12.0, 14.0, 20.0, float("nan")])]
+    bf16 = [{"pair": k, "rot_err": e, "matches0": np.array([k, -1 if k else 1])}
+            for k, e in enumerate([3.5, 8.0, 12.0, 16.0, 20.0, 180.0])][::-1]
     row = study.parity_row(fp32, bf16)
     assert row["pairs"] == 6 and row["flips@15"] == 1          # pair 3 crosses 15 deg
+    assert row["same_matches"] == 5                            # pair 0's second keypoint differs
     assert row["Acc@15"] == pytest.approx((400 / 6, 300 / 6)) and row["Acc@5"] == pytest.approx((100 / 6,) * 2)
     assert row["median_abs_diff"] == pytest.approx(0.0)      # |diffs| 0.5, 0, 0, 2, 0, 0 (NaN = 180)
     assert row["verdict"] == "within one pair"
