@@ -14,6 +14,7 @@ pair's share of fp32's, else "not".
 """
 import argparse
 import sys
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from page import tee  # noqa: E402
 from lfm3d import train  # noqa: E402
 from lfm3d.evaluation import Method, memoized_matcher  # noqa: E402
+from lfm3d.experiments.cache import run_dir  # noqa: E402
 from lfm3d.experiments.datasets import EVAL_SPLITS  # noqa: E402
 from lfm3d.experiments.matchers import variant_by_name  # noqa: E402
 from lfm3d.experiments.methods import at_match_threshold, learned_method, load_variant, variant_source  # noqa: E402
@@ -73,6 +75,12 @@ def parity_row(fp32: list[dict], bf16: list[dict]) -> dict:
     return row
 
 
+def cache_files(scale) -> Counter:
+    """Files under runs/<scale>/ by their kind (first folder): what a run computed shows as new ones."""
+    root = run_dir(get_scale(scale).name)
+    return Counter(p.relative_to(root).parts[0] for p in root.rglob("*") if p.is_file())
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--scale", default="release", choices=sorted(SCALES))
@@ -80,10 +88,11 @@ def main():
     args = p.parse_args()
     tee(__file__)
     S = get_scale(args.scale)
+    before = cache_files(S)
     print(f"Scale `{S.name}`: Table 1's learned rows (release matchers, every training seed) in float32 "
           f"(stored forwards) and with the matcher forward in bf16 autocast; same features, signals, pairs, pose.\n")
-    print("| split | row | pairs | same matches | Acc@5 fp32 / bf16 | Acc@10 fp32 / bf16 | Acc@15 fp32 / bf16 | Acc@15 flips | "
-          "median abs. rot. error diff. (deg) | verdict |\n|---|---|---|---|---|---|---|---|---|---|")
+    print("| split | row | pairs | same matches | Acc@5 fp32 / bf16 | Acc@10 fp32 / bf16 | Acc@15 fp32 / bf16 | "
+          "Acc@15 flips | median abs. rot. error diff. (deg) | verdict |\n|---|---|---|---|---|---|---|---|---|---|")
     for split in args.splits:
         rows = [(name, seed, name if seed == S.matcher_release.seeds_of(name)[0] else seed_row(name, seed))
                 for name in TABLE1_LEARNED[split] for seed in S.matcher_release.seeds_of(name)]
@@ -93,8 +102,11 @@ def main():
             r = parity_row([x for x in records if x["method"] == label],
                            [x for x in records if x["method"] == f"{label} {BF16}"])
             cells = " | ".join(f"{r[c][0]:.1f} / {r[c][1]:.1f}" for c in (f"Acc@{t:g}" for t in ACC_THRESHOLDS))
-            print(f"| {split} | {label} | {r['pairs']} | {r['same_matches']} | {cells} | {r['flips@15']} | {r['median_abs_diff']:.3f} | "
-                  f"{r['verdict']} |", flush=True)
+            print(f"| {split} | {label} | {r['pairs']} | {r['same_matches']} | {cells} | {r['flips@15']} | "
+                  f"{r['median_abs_diff']:.3f} | {r['verdict']} |", flush=True)
+    written = cache_files(S) - before
+    print("\nFiles this run wrote to the cache (fp32 forwards, features or renders it did not find): "
+          + (", ".join(f"{kind} {n}" for kind, n in sorted(written.items())) or "none") + ".")
 
 
 if __name__ == "__main__":
