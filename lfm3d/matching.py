@@ -101,14 +101,19 @@ def intrinsics(values, shape: tuple[int, ...], name: str = "K") -> np.ndarray:
 
 
 def load_view(image: str | Path, mask: str | Path | None = None, box=None, K=None, resize: int | None = None,
-              names: tuple[str, ...] = ("mask", "box", "K", "resize")) -> tuple[np.ndarray, tuple]:
-    """(rgb, view) of one photo: the image (H,W,3) as read and the view to match, (rgb, mask or
-    None, K or None) at the `matching_side` of `resize` (`resize_view`): the object from a mask
-    file or a box (GrabCut on the view to match), not both; K from 9 numbers or a focal length.
-    `names` are the inputs' names in the errors (e.g. the CLI's "--mask0")."""
+              names: tuple[str, ...] = ("mask", "box", "K", "resize")) -> tuple:
+    """(rgb, mask or None, K or None) of one photo, to match (`view_to_match` of `read_image`)."""
+    return view_to_match(read_image(image), mask, box, K, resize, names, image)
+
+
+def view_to_match(rgb: np.ndarray, mask: str | Path | None = None, box=None, K=None, resize: int | None = None,
+                  names: tuple[str, ...] = ("mask", "box", "K", "resize"), image: str | Path | None = None) -> tuple:
+    """(rgb, mask or None, K or None) of the photo `rgb` (H,W,3) (read from the file `image`) at
+    the `matching_side` of `resize` (`resize_view`): the object from a mask file or a box
+    (GrabCut on the resized view), not both; K from 9 numbers or a focal length. `names` are the
+    inputs' names in the errors (e.g. the CLI's "--mask0")."""
     if mask and box:
         raise ValueError(f"give {names[0]} or {names[1]}, not both")
-    rgb = read_image(image)
     K = None if K is None else intrinsics(K, rgb.shape, names[2])
     side = matching_side(rgb.shape, resize, names[3])
     m = None
@@ -117,13 +122,13 @@ def load_view(image: str | Path, mask: str | Path | None = None, box=None, K=Non
             m = read_mask(mask, rgb.shape, names[0])
         except ValueError as e:
             raise ValueError(f"{e} (the image is turned by its EXIF orientation, the mask must be turned too)"
-                             if "same size" in str(e) and realdata.exif_rotated(image) else str(e)) from None
+                             if "same size" in str(e) and image and realdata.exif_rotated(image) else str(e)) from None
     view = (rgb, m, K) if side is None else resize_view(rgb, m, K, side)
     if box:
         scale = np.tile(np.array(view[0].shape[1::-1], np.float64) / rgb.shape[1::-1], 2)   # (sx, sy, sx, sy)
         view = (view[0], mask_from_box(view[0], np.array(check_box(box, rgb.shape, names[1])) * scale,
                                        name=names[1]), view[2])
-    return rgb, view
+    return view
 
 
 def in_original_pixels(out: dict, shapes: list[tuple[int, ...]]) -> dict:
