@@ -36,16 +36,17 @@ def imread(path: str | Path, flags: int = cv2.IMREAD_COLOR, what: str = "image")
     naming it: missing, not an image, or truncated / damaged (OpenCV only warns on a truncated
     JPEG or PNG and returns the partly grey image; Pillow's full decode notices)."""
     path = Path(path)
+    if path.is_file():
+        try:                                # first, so that OpenCV's decoder prints nothing on a damaged file
+            with Image.open(path) as im:
+                im.load()
+        except UnidentifiedImageError:      # a format only OpenCV reads, or none
+            pass
+        except (OSError, SyntaxError, ValueError) as e:
+            raise ValueError(f"{what} {path} is truncated or damaged: {e}") from e
     image = cv2.imread(str(path), flags) if path.is_file() else None
     if image is None:
         raise ValueError(f"cannot read {what} {path}: missing, unreadable or not an image")
-    try:
-        with Image.open(path) as im:
-            im.load()
-    except UnidentifiedImageError:      # a format only OpenCV reads
-        pass
-    except (OSError, SyntaxError, ValueError) as e:
-        raise ValueError(f"{what} {path} is truncated or damaged: {e}") from e
     return image
 
 

@@ -231,9 +231,10 @@ def test_an_unknown_scale_is_one_line(capsys, argv):
     refused(argv, capsys, "unknown scale 'bogus'")
 
 
-def test_nbrun_unknown_scale_and_seed_are_one_line(capsys):
-    refused(["--scale", "bogus"], capsys, "unknown scale 'bogus'", nbrun.main)
-    refused(["--seed", "-1"], capsys, "--seed: must lie in [0, 2**32)", nbrun.main)
+def test_nbrun_unknown_scale_and_seed_are_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(nbrun, "execute", lambda *a, **k: pytest.fail("a notebook ran"))
+    for bad, message in ((["--scale", "bogus"], "unknown scale 'bogus'"), (["--seed", "-1"], "--seed: must lie in")):
+        refused([*bad, "--only", "01", "--output-dir", str(tmp_path)], capsys, message, nbrun.main)
 
 
 @pytest.fixture
@@ -364,3 +365,26 @@ def test_an_unwritable_out_is_refused_before_the_compute(capsys, monkeypatch):
     no_compute(monkeypatch)
     refused(["match", temple(1), temple(2), "--out", "/proc/lfm3d-m.png", "--model", "pretrained"], capsys,
             "cannot write in the folder /proc")
+
+
+# ------------------------------------------------------------------ found by the probe round over these changes
+def test_a_truncated_png_is_one_line_without_the_decoders_own(tmp_path):
+    cut = tmp_path / "t.png"
+    cut.write_bytes((T / "templeSR0001.png").read_bytes()[:50000])
+    child = subprocess.run([sys.executable, "-m", "lfm3d", "match", str(cut), temple(2), "--out",
+                            str(tmp_path / "m.png"), "--model", "pretrained"], cwd=ROOT, capture_output=True, text=True)
+    err = child.stderr.strip().splitlines()
+    assert child.returncode == 2 and len(err) == 1 and f"image {cut} is truncated or damaged" in err[0], err
+
+
+def test_release_from_a_folder_that_is_no_run_and_a_negative_wall_time_are_one_line(tmp_path, capsys):
+    refused(["--from", str(tmp_path), "--only", "nocs-shoe"], capsys, "not a training run's folder", release.main)
+    (tmp_path / "artefact.json").write_text("{}")
+    refused(["--from", str(tmp_path), "--only", "nocs-shoe", "--wall-s", "-5"], capsys,
+            "--wall-s must be a positive number", release.main)
+
+
+def test_nbrun_timeout_below_one_second_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(nbrun, "execute", lambda *a, **k: pytest.fail("a notebook ran"))
+    refused(["--timeout", "-1", "--only", "01", "--output-dir", str(tmp_path)], capsys,
+            "--timeout must be >= 1 second", nbrun.main)

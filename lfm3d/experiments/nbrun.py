@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--results", action="store_true",
                     help="only rewrite RESULTS.md from results.json (headed by the records' own scale and seed)")
     args = ap.parse_args(argv)
+    if args.timeout < 1:
+        ap.error(f"--timeout must be >= 1 second, got {args.timeout}")
     if not Path(args.output_dir).is_absolute():     # as the notebooks take it (notebook_setup)
         args.output_dir = str(REPO_ROOT / args.output_dir)
     if args.results:

@@ -285,6 +285,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wall-s", type=float, help="the wall seconds of --from's training (when its train.json lacks it)")
     p.add_argument("--machine", help="the machine that trained --from, in words (when its train.json lacks it)")
     args = p.parse_args(argv)
+    if args.folder and not (Path(args.folder) / "artefact.json").is_file():
+        p.error(f"--from {args.folder}: not a training run's folder (no artefact.json there)")
+    if args.wall_s is not None and not args.wall_s > 0:
+        p.error(f"--wall-s must be a positive number of seconds, got {args.wall_s:g}")
     if args.retrain_stale and not args.next:
         p.error("--retrain-stale acts on models/next/ (--next)")
     if args.next:
