@@ -165,8 +165,9 @@ def _match_args(p: argparse.ArgumentParser) -> None:
                        help=f"intrinsics of image{i}: 9 numbers (row-major) or a focal length in pixels")
     p.add_argument("--max-keypoints", type=int, default=1024)
     p.add_argument("--resize", type=int, default=None,
-                   help=f"match at this longer side in pixels (intrinsics follow; default: {matching.MATCH_LONGER_SIDE} "
-                   "for a longer photo, else as it is); the figure and JSON stay in the photos' pixels")
+                   help="match at this longer side in pixels (intrinsics follow; default: "
+                   f"{matching.MATCH_LONGER_SIDE} for a longer photo, else as it is); the figure and JSON stay in "
+                   "the photos' pixels")
 
 
 def _match_output(path: str) -> str:

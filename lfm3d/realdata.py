@@ -246,7 +246,8 @@ def load_pairs_file(path: str | Path) -> list[dict]:
         missing = [f for f in REQUIRED_FIELDS if not e.get(f)]
         if missing:
             raise ValueError(f"{where}: missing fields {missing}")
-        paths = [f for f in ("image0", "image1", "mask0", "mask1", "name") if e.get(f) is not None and not isinstance(e[f], str)]
+        paths = [f for f in ("image0", "image1", "mask0", "mask1", "name")
+                 if e.get(f) is not None and not isinstance(e[f], str)]
         if paths:
             raise ValueError(f"{where}: {paths[0]} must be a string (a path relative to the file), got {e[paths[0]]!r}")
         K = [check_intrinsics(_matrix(e[f"K{i}"], (3, 3), f"{where} K{i}"), f"{where} K{i}") for i in (0, 1)]
