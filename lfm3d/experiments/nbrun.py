@@ -141,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.compare:
         return compare.cli(args.compare)
+    if args.timeout < 1:
+        ap.error(f"--timeout must be >= 1 second, got {args.timeout}")
     if not Path(args.output_dir).is_absolute():     # as the notebooks take it (notebook_setup)
         args.output_dir = str(REPO_ROOT / args.output_dir)
     if args.results:
