@@ -11,10 +11,10 @@ __version__ = "0.1.0"
 
 
 def __getattr__(name: str):
-    """`lfm3d.match_images` (lfm3d.matching), imported on first use: `import lfm3d` stays light
-    (it only selects the OpenGL platform)."""
-    if name == "match_images":
-        from .matching import match_images
+    """`lfm3d.load_matcher` and `lfm3d.match_images` (lfm3d.api), imported on first use:
+    `import lfm3d` stays light (it only selects the OpenGL platform)."""
+    if name in ("load_matcher", "match_images", "PhotoMatcher"):
+        from . import api
 
-        return match_images
+        return getattr(api, name)
     raise AttributeError(f"module 'lfm3d' has no attribute {name!r}")

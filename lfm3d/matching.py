@@ -46,6 +46,14 @@ def read_mask(path: str | Path, shape: tuple[int, ...], name: str = "mask") -> n
     return check_mask(mask > 0, shape, f"{name} {path}")
 
 
+def check_image(rgb: np.ndarray, name: str = "image") -> np.ndarray:
+    """`rgb` as an (H,W,3) uint8 array, or ValueError naming it."""
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"{name} must be (H,W,3) uint8, got {rgb.dtype} {rgb.shape}")
+    return rgb
+
+
 def check_mask(mask: np.ndarray, shape: tuple[int, ...], name: str = "mask") -> np.ndarray:
     """`mask` as (H,W) bool of the image's size with at least one object pixel."""
     mask = np.asarray(mask)
@@ -100,26 +108,29 @@ def intrinsics(values, shape: tuple[int, ...], name: str = "K") -> np.ndarray:
     return realdata.check_fits(metrics.check_intrinsics(v.reshape(3, 3), name), shape, name)
 
 
-def load_view(image: str | Path, mask: str | Path | None = None, box=None, K=None, resize: int | None = None,
-              names: tuple[str, ...] = ("mask", "box", "K", "resize")) -> tuple[np.ndarray, tuple]:
-    """(rgb, view) of one photo: the image (H,W,3) as read and the view to match, (rgb, mask or
-    None, K or None) at the `matching_side` of `resize` (`resize_view`): the object from a mask
-    file or a box (GrabCut on the view to match), not both; K from 9 numbers or a focal length.
-    `names` are the inputs' names in the errors (e.g. the CLI's "--mask0")."""
-    if mask and box:
+def load_view(image: str | Path | np.ndarray, mask: str | Path | np.ndarray | None = None, box=None, K=None,
+              resize: int | None = None, names: tuple[str, ...] = ("mask", "box", "K", "resize")
+              ) -> tuple[np.ndarray, tuple]:
+    """(rgb, view) of one photo (a file, or an (H,W,3) uint8 array): the image as read and the
+    view to match, (rgb, mask or None, K or None) at the `matching_side` of `resize`
+    (`resize_view`): the object from a mask (a file, or an (H,W) array) or a box (GrabCut on
+    the view to match), not both; K from 9 numbers, a 3x3 or a focal length. `names` are the inputs' names in the errors (e.g. the CLI's "--mask0")."""
+    if mask is not None and box is not None:
         raise ValueError(f"give {names[0]} or {names[1]}, not both")
-    rgb = read_image(image)
+    rgb = check_image(image) if isinstance(image, np.ndarray) else read_image(image)
     K = None if K is None else intrinsics(K, rgb.shape, names[2])
     side = matching_side(rgb.shape, resize, names[3])
     m = None
-    if mask:
+    if isinstance(mask, np.ndarray):
+        m = check_mask(mask, rgb.shape, names[0])
+    elif mask:
         try:
             m = read_mask(mask, rgb.shape, names[0])
         except ValueError as e:
             raise ValueError(f"{e} (the image is turned by its EXIF orientation, the mask must be turned too)"
                              if "same size" in str(e) and realdata.exif_rotated(image) else str(e)) from None
     view = (rgb, m, K) if side is None else resize_view(rgb, m, K, side)
-    if box:
+    if box is not None:
         scale = np.tile(np.array(view[0].shape[1::-1], np.float64) / rgb.shape[1::-1], 2)   # (sx, sy, sx, sy)
         view = (view[0], mask_from_box(view[0], np.array(check_box(box, rgb.shape, names[1])) * scale,
                                        name=names[1]), view[2])
@@ -188,9 +199,7 @@ def match_images(image0: np.ndarray, image1: np.ndarray, match: Callable, *, mas
     (M,) bool, num_inliers; R and t are None when no pose is found, and `message` says why."""
     views = []
     for i, (rgb, mask) in enumerate(((image0, mask0), (image1, mask1))):
-        rgb = np.asarray(rgb)
-        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-            raise ValueError(f"image{i} must be (H,W,3) uint8, got {rgb.dtype} {rgb.shape}")
+        rgb = check_image(rgb, f"image{i}")
         views.append((rgb, None if mask is None else check_mask(mask, rgb.shape, f"mask{i}")))
     (rgb0, m0), (rgb1, m1) = views
     pair = {"rgb0": rgb0, "rgb1": rgb1, "mask0": m0, "mask1": m1}

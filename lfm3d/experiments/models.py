@@ -19,7 +19,8 @@ module it is loaded into, and a delta-encoded model's base against the card, and
 clear error on any mismatch. A released model is identified by its card (its sha256), not by
 the cache key of the code that trains it.
 
-`LFM3D_MODELS` moves the `models/` folder (tests). `models/next/` (`next_dir`) holds the next
+`LFM3D_MODELS` moves the `models/` folder (tests); a package installed without its checkout
+reads the copy it was installed with (`models_dir`). `models/next/` (`next_dir`) holds the next
 release's models while it is trained a session at a time (`python -m lfm3d.experiments.release
 --next`); nothing loads them until they are moved to `models/`.
 """
@@ -29,7 +30,9 @@ import hashlib
 import math
 import os
 import platform
+import site
 import subprocess
+import sysconfig
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,8 +74,24 @@ class Base:
     sha256: str
 
 
+def installed_models_dir() -> Path | None:
+    """The models `pip install .` ships (pyproject's data-files: `<prefix>/share/lfm3d/models`,
+    the user base's for `--user`), or None when neither holds them."""
+    for prefix in (sysconfig.get_path("data"), site.getuserbase()):
+        folder = Path(prefix) / "share" / "lfm3d" / "models"
+        if folder.is_dir():
+            return folder
+    return None
+
+
 def models_dir() -> Path:
-    return Path(os.environ.get("LFM3D_MODELS", REPO_ROOT / "models"))
+    """Where the release models are: `LFM3D_MODELS` when set, else the checkout's models/, else
+    the installed copy (`installed_models_dir`); the checkout's folder (where `make train`
+    writes) when there is neither."""
+    if os.environ.get("LFM3D_MODELS"):
+        return Path(os.environ["LFM3D_MODELS"])
+    checkout = REPO_ROOT / "models"
+    return checkout if checkout.is_dir() else installed_models_dir() or checkout
 
 
 def next_dir() -> Path:
