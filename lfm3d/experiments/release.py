@@ -3,19 +3,28 @@ continues from the last checkpoint in runs/release/) and write it with its card 
 (`experiments.models`). `make figures` then loads them instead of training.
 
     python -m lfm3d.experiments.release [--only NAME ...] [--list] [--prepare] [--repack] [--next]
+        [--scale release|smoke|small|paper] [--device cuda|cpu] [--set train.bf16=true --set ...]
+    python -m lfm3d.experiments.release --only NAME --export DIR   # its pairs as npz for `torchrun -m lfm3d.train`
     python -m lfm3d.experiments.release --only nocs-shoe --from runs/release/signals/nocs-shoe-KEY \
         [--commit C] [--wall-s S] [--machine M]   # a network trained earlier, with the facts its log lacks
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
+import os
 import time
+import types
+import typing
 from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
+import torch
 from safetensors.torch import load_file
 
+from lfm3d.featurepairs import save_feature_pairs
 from lfm3d.io import CorruptFileError, config_differences, load_checkpoint, read_json, write_json
 from lfm3d.shapes import SEEN_CATEGORIES
 from lfm3d.signaldata import load_crops
@@ -33,9 +42,16 @@ from .scales import NEXT_RELEASE_MATCHERS, MatcherReleaseScale, Scale, get_scale
 # name -> (signal, categories) of the released signal networks
 NETWORKS = {estimators.network_name(signal, cats): (signal, cats)
             for signal, cats in (("nocs", ["shoe"]), ("inverse_depth", list(SEEN_CATEGORIES)))}
+
+
+def release_matchers(scale: str | Scale) -> dict[str, tuple[matchers.Variant, int]]:
+    """name -> (variant, training seed) of the release matchers of `scale` (`matcher_release`)."""
+    return {release_name(v, seed): (v, seed) for v, seed in
+            ((matchers.variant_by_name(name), seed) for name, seed in get_scale(scale).matcher_release.releases())}
+
+
 # name -> (variant, training seed) of the released matchers (after the signal networks they use)
-MATCHERS = {release_name(v, seed): (v, seed) for v, seed in
-            ((matchers.variant_by_name(name), seed) for name, seed in get_scale("release").matcher_release.releases())}
+MATCHERS = release_matchers("release")
 # An encoding is kept when its validation precision and recall are at most this below fp32's
 # (1 point; 0.5 for cards without "encoding_tolerance"): on the 64 validation pairs of the
 # 1500-step SG-Finetuned (shoe) seed 1, the pooled scores' own bootstrap SE is 6.6 / 4.2 points,
@@ -58,7 +74,7 @@ NEXT_MATCHERS = next_matchers(NEXT_RELEASE_MATCHERS)
 
 
 def release_network(scale: str | Scale, signal: str, categories: list[str], folder: Path | None = None,
-                    **facts) -> dict:
+                    out: Path | None = None, **facts) -> dict:
     """Write the trained network of `folder` (default: the scale's `training_artefact`, trained
     first if needed) to models/ with its card (`models.save_model`). The folder's recorded
     recipe must be the scale's network (signal, categories, U-Net config: else ValueError).
@@ -66,7 +82,8 @@ def release_network(scale: str | Scale, signal: str, categories: list[str], fold
     "precision"); "fit_cm": its error on as many of its own training crops as it has
     validation crops, beside the validation error (a gap mixes overfitting with the shift from
     training crops to inference-like crops of held-out instances; none says capacity or steps).
-    `facts` override train.json's (wall_s, commit, machine of a run whose train.json predates them)."""
+    `facts` override train.json's (wall_s, commit, machine of a run whose train.json predates them);
+    `out`: the models folder (default models/)."""
     S = get_scale(scale)
     categories = estimators.network_categories(signal, categories)
     if folder is None:
@@ -108,7 +125,7 @@ def release_network(scale: str | Scale, signal: str, categories: list[str], fold
             "parameters": count_parameters(net), "precision": {f"val_cm_{k}": v for k, v in errors.items()},
             "fit_cm": fit, "reproduce": f"make train  (python -m lfm3d.experiments.release --only {name})", **extra}
     return models.save_model(name, net, card, "float16" if abs(errors["float16"] - errors["float32"]) < 0.01
-                             else "float32")
+                             else "float32", folder=out)
 
 
 def _window_means(train_log: list[dict], width: int) -> list[dict]:
@@ -266,9 +283,105 @@ def repack_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pro
     return models.save_model(name, model, card, encoding, base, folder)
 
 
+def with_overrides(scale: Scale, assignments: list[str]) -> Scale:
+    """`scale` with each "PATH=VALUE" of `assignments` set: PATH a dotted path of fields into the
+    Scale dataclasses (`train.bf16`, `matcher_release.steps`, `match_threshold`), VALUE parsed to
+    the field's type (true/false, numbers, none where allowed, comma-separated tuples). A path
+    or value that does not fit: ValueError naming the assignment."""
+    for text in assignments:
+        path, sep, value = text.partition("=")
+        if not sep or not path:
+            raise ValueError(f"--set {text!r}: expected PATH=VALUE (e.g. train.bf16=true)")
+        try:
+            scale = _set_field(scale, path.split("."), value.strip(), path)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--set {text}: {e}") from None
+    return scale
+
+
+def _set_field(obj, parts: list[str], value: str, path: str):
+    """Dataclass `obj` with field path `parts` set to `value` (parsed to the field's type)."""
+    names = [f.name for f in dataclasses.fields(obj)]
+    if parts[0] not in names:
+        raise ValueError(f"{type(obj).__name__} has no field {parts[0]!r} (its fields: {', '.join(names)})")
+    current = getattr(obj, parts[0])
+    if dataclasses.is_dataclass(current) != (len(parts) > 1):
+        raise ValueError(f"{path} is a group of fields: set one of {', '.join(f.name for f in dataclasses.fields(current))}"
+                         if dataclasses.is_dataclass(current) else f"{'.'.join(parts[:1])} is a value, not a group")
+    if len(parts) > 1:
+        return replace(obj, **{parts[0]: _set_field(current, parts[1:], value, path)})
+    return replace(obj, **{parts[0]: parse_value(value, typing.get_type_hints(type(obj))[parts[0]])})
+
+
+def parse_value(text: str, hint):
+    """`text` as a value of the type `hint` (bool, int, float, str, X | None, tuple[X, ...] or a
+    fixed tuple of them, comma-separated); ValueError saying what was expected."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and text.lower() in ("none", "null"):
+            return None
+        (hint,) = [a for a in args if a is not type(None)]
+        return parse_value(text, hint)
+    if origin is tuple:
+        items = [t.strip() for t in text.split(",")] if text.strip() else []
+        kinds = [args[0]] * len(items) if len(args) == 2 and args[1] is Ellipsis else list(args)
+        if len(kinds) != len(items) or any(typing.get_origin(k) is tuple for k in kinds):
+            raise ValueError(f"expected {len(kinds)} comma-separated values, got {text!r}" if len(kinds) != len(items)
+                             else "a tuple of tuples cannot be set from the command line")
+        return tuple(parse_value(t, k) for t, k in zip(items, kinds))
+    if hint is bool:
+        if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise ValueError(f"expected true or false, got {text!r}")
+        return text.lower() in ("true", "1", "yes")
+    if hint in (int, float):
+        try:
+            return hint(text)
+        except ValueError:
+            raise ValueError(f"expected {'an integer' if hint is int else 'a number'}, got {text!r}") from None
+    if hint is str:
+        return text
+    raise ValueError(f"a field of type {hint} cannot be set from the command line")
+
+
+def export_pairs(scale: str | Scale, name: str, folder: str | Path) -> tuple[Path, Path, str]:
+    """Write the training and validation feature pairs of release matcher `name` of `scale`
+    (rendered and featurised first if needed) to `folder`/<name>-train.npz and -val.npz
+    (`featurepairs.save_feature_pairs`: what `python -m lfm3d.train` reads); returns both paths
+    and the torchrun command that trains the matcher from them by its release recipe."""
+    S = get_scale(scale)
+    variant, seed = release_matchers(S)[name]
+    S = S.for_release_matcher(variant.name)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for split, suffix in (("release-train", "train"), ("val", "val")):
+        paths.append(save_feature_pairs(folder / f"{name}-{suffix}.npz", matchers.variant_pairs(S, variant, True, split)))
+    recipe = {"matcher": asdict(matchers.variant_config(S, variant)),
+              "train": asdict(matchers.release_training_config(S, seed))}
+    command = (f"torchrun --nproc_per_node=K -m lfm3d.train --pairs {paths[0]} --val-pairs {paths[1]} "
+               f"--out {folder / name} " + " ".join(f"--{k} '{json.dumps(v)}'" for k, v in recipe.items()))
+    return paths[0], paths[1], command
+
+
+def _device_problem(device: str | None) -> str | None:
+    """Why training cannot run on `device` (one line), or None. `cpu` hides the GPUs from torch
+    (CUDA_VISIBLE_DEVICES, before CUDA is first used): every trainer takes `train.default_device()`."""
+    if device == "cuda" and not torch.cuda.is_available():
+        return f"--device cuda: torch sees no CUDA device (its build: {'CUDA ' + torch.version.cuda if torch.version.cuda else 'CPU only'})"
+    if device == "cpu":
+        os.environ["CUDA_VISIBLE_DEVICES"] = ""
+    return None
+
+
+def scale_models_dir(scale: Scale) -> Path | None:
+    """Where `main` writes the models of `scale`: models/ for `release` (None), else
+    models/<scale>/, so that another recipe never replaces the release models."""
+    return None if scale.name == "release" else models.models_dir() / scale.name
+
+
 def main(argv: list[str] | None = None) -> int:
     p = cli.Parser(prog="python -m lfm3d.experiments.release", description=__doc__.split("\n\n")[0])
-    p.add_argument("--only", nargs="+", choices=sorted(NETWORKS) + sorted(MATCHERS), help="train these models only")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="train these models only (--list names them)")
     p.add_argument("--prepare", action="store_true",
                    help="render and featurise the training data of the --only matchers, then stop")
     p.add_argument("--list", action="store_true", help="list the release models and their cards' state")
@@ -284,29 +397,59 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--commit", help="the commit that trained --from (when its train.json lacks it)")
     p.add_argument("--wall-s", type=float, help="the wall seconds of --from's training (when its train.json lacks it)")
     p.add_argument("--machine", help="the machine that trained --from, in words (when its train.json lacks it)")
+    p.add_argument("--scale", type=cli.scale, default="release",
+                   help="whose recipe (default release); runs/<scale>/ holds the training, models/ the result")
+    p.add_argument("--device", choices=("cuda", "cpu"), default=None,
+                   help="where the matchers train (default: cuda when torch sees one); the signal networks train on the CPU")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
+                   help="override one recipe value of the scale (scales.py), e.g. train.bf16=true, matcher_release.steps=3000")
+    p.add_argument("--export", metavar="DIR",
+                   help="write the --only matchers' training and validation pairs as npz to DIR and print the "
+                        "torchrun command that trains each from them (docs/training.md)")
     args = p.parse_args(argv)
     if args.retrain_stale and not args.next:
         p.error("--retrain-stale acts on models/next/ (--next)")
+    try:
+        S = with_overrides(get_scale(args.scale), args.overrides)
+    except ValueError as e:
+        p.error(str(e))
+    problem = _device_problem(args.device)
+    if problem:
+        p.error(problem)
     if args.next:
+        if args.scale != "release" or args.overrides:
+            p.error("--next stages the release's next matchers: no --scale or --set with it")
         return _main_next(p, args)
+    of, out = release_matchers(S), scale_models_dir(S)
+    stray = sorted(set(args.only or ()) - set(NETWORKS) - set(of))
+    if stray:
+        p.error(f"--only {' '.join(stray)}: not a release model of scale {S.name!r} (its matchers: "
+                f"{', '.join(sorted(of)) or 'none'})")
+    if args.export:
+        if not args.only or set(args.only) - set(of):
+            p.error("--export needs --only with matchers (their pair sets are exported)")
+        for name in args.only:
+            train_path, val_path, command = export_pairs(S, name, args.export)
+            print(f"{name}: wrote {train_path} and {val_path}; train it with\n  {command}")
+        return 0
     if args.list:
-        for name in list(NETWORKS) + list(MATCHERS):
+        for name in list(NETWORKS) + list(of):
             try:
-                state = models.read_card(name)["sha256"][:12] if models.released(name) else "not released"
+                state = models.read_card(name, folder=out)["sha256"][:12] if models.released(name, out) else "not released"
             except (CorruptFileError, ValueError) as e:     # list every model's state, damaged ones too
                 state = f"damaged: {e}"
             print(f"{name}: {state}")
         return 0
-    names = args.only or sorted(NETWORKS) + sorted(MATCHERS)
+    names = args.only or sorted(NETWORKS) + sorted(of)
     if args.repack:
-        names = args.only or [n for n in sorted(MATCHERS) if models.released(n)]
+        names = args.only or [n for n in sorted(of) if models.released(n, out)]
     if args.prepare:
-        _prepare("release", [n for n in names if n in MATCHERS])
+        _prepare(S, [n for n in names if n in of])
         return 0
     if args.repack:
-        if set(names) - set(MATCHERS):
-            p.error(f"--repack rewrites matchers; {sorted(set(names) - set(MATCHERS))} are signal networks")
-        _repack("release", MATCHERS, names)
+        if set(names) - set(of):
+            p.error(f"--repack rewrites matchers; {sorted(set(names) - set(of))} are signal networks")
+        _repack(S, of, names, out)
         return 0
     if args.folder and len(names) != 1:
         p.error("--from needs exactly one --only NAME")
@@ -314,17 +457,17 @@ def main(argv: list[str] | None = None) -> int:
              if v is not None}
     if facts and not args.folder:
         p.error("--commit, --wall-s and --machine describe a run given by --from")
-    if args.folder and names[0] in MATCHERS:
+    if args.folder and names[0] in of:
         p.error("--from writes a signal network; a matcher's run is found from its recipe")
     for name in names:
         t0 = time.time()
-        if name in MATCHERS:
-            _report(name, release_matcher("release", *MATCHERS[name]), t0)
+        if name in of:
+            _report(name, release_matcher(S, *of[name], folder=out), t0, path=models.weights_path(name, out))
             continue
         signal, cats = NETWORKS[name]
-        card = release_network("release", signal, cats, args.folder, **facts)
+        card = release_network(S, signal, cats, args.folder, out, **facts)
         print(f"{name}: {card['steps']} steps, validation {card['curve'][-1]['val_cm']:.3f} cm, "
-              f"{card['dtype']}, {card['bytes'] / 1e6:.1f} MB -> {models.weights_path(name)} "
+              f"{card['dtype']}, {card['bytes'] / 1e6:.1f} MB -> {models.weights_path(name, out)} "
               f"({time.time() - t0:.0f} s)")
     return 0
 
@@ -377,7 +520,7 @@ def _prepare(scale: str | Scale, names: list[str]) -> None:
     """Render and featurise the training and validation pairs of release matchers `names`."""
     for name in names:
         for split in ("release-train", "val"):
-            matchers.variant_pairs(scale, MATCHERS[name][0], True, split)
+            matchers.variant_pairs(scale, release_matchers(scale)[name][0], True, split)
 
 
 def _repack(scale: str | Scale, of: dict, names: list[str], folder: Path | None = None) -> None:

@@ -1,0 +1,92 @@
+"""`python -m lfm3d.experiments.release` with --scale, --device and --set, and its --export for the
+torchrun route (`python -m lfm3d.train` on the exported npz), at scale smoke on the CPU."""
+import json
+import os
+import shlex
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from lfm3d.experiments import models, release
+from lfm3d.experiments.cache import REPO_ROOT
+from lfm3d.experiments.scales import get_scale
+from lfm3d.featurepairs import load_feature_pairs
+
+CHEAP = "matcher-sg-finetuned-camera-seed0"      # a 2D matcher: no signal network to train first
+
+
+def _code(argv: list[str]) -> int:
+    """release.main's exit code (its argument errors exit through argparse)."""
+    try:
+        return release.main(argv)
+    except SystemExit as e:
+        return e.code
+
+
+def test_set_parses_each_value_to_its_fields_type():
+    S = release.with_overrides(get_scale("smoke"), ["train.bf16=true", "matcher_release.steps=200_000",
+                                                    "match_threshold=none", "signals.mults=1,2,4", "train.lr=8e-5",
+                                                    "features.extractor=aliked"])
+    assert S.train.bf16 is True and S.matcher_release.steps == 200_000 and S.match_threshold is None
+    assert S.signals.mults == (1, 2, 4) and S.train.lr == 8e-5 and S.features.extractor == "aliked"
+    assert S.train.stage2_steps == get_scale("smoke").train.stage2_steps          # the rest as the preset's
+    assert release.with_overrides(get_scale("release"), ["match_threshold=0.01"]).match_threshold == 0.01
+
+
+@pytest.mark.parametrize("assignment, message", [
+    ("train.steps=3", "TrainScale has no field 'steps' (its fields: homography_steps"),
+    ("trian.bf16=true", "Scale has no field 'trian'"),
+    ("train=3", "train is a group of fields: set one of homography_steps"),
+    ("train.bf16.x=1", "bf16 is a value, not a group"),
+    ("train.bf16=maybe", "expected true or false, got 'maybe'"),
+    ("matcher_release.steps=many", "expected an integer, got 'many'"),
+    ("signals.mults=1,x", "expected an integer, got 'x'"),
+    ("train.val_instances=1", "expected 2 comma-separated values"),
+    ("train.bf16", "expected PATH=VALUE"),
+])
+def test_a_bad_set_is_one_line_and_exit_code_2(assignment, message, capsys):
+    assert _code(["--scale", "smoke", "--set", assignment, "--list"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and err.startswith("python -m lfm3d.experiments.release: --set")
+
+
+def test_an_unknown_model_and_a_missing_cuda_are_one_line(capsys):
+    assert _code(["--scale", "paper", "--only", CHEAP]) == 2
+    err = capsys.readouterr().err
+    assert f"--only {CHEAP}: not a release model of scale 'paper' (its matchers: none)" in err and err.count("\n") == 1
+    if not torch.cuda.is_available():
+        assert _code(["--device", "cuda", "--list"]) == 2
+        assert "--device cuda: torch sees no CUDA device" in capsys.readouterr().err
+
+
+def test_the_release_command_at_smoke_on_the_cpu_then_the_torchrun_route(tmp_path, monkeypatch, capsys):
+    """The release recipe of one matcher at smoke with two recipe values overridden writes its
+    model and card to models/smoke/ (never over the release models), the card saying what was
+    set; --export writes its pairs and a torchrun command that trains it from them."""
+    monkeypatch.setenv("LFM3D_RUNS", str(tmp_path / "runs"))
+    monkeypatch.setenv("LFM3D_MODELS", str(tmp_path / "models"))
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", os.environ.get("CUDA_VISIBLE_DEVICES", ""))   # --device cpu sets it
+    sets = ["--set", "matcher_release.steps=2", "--set", "train.bf16=true"]
+    assert release.main(["--scale", "smoke", "--device", "cpu", "--only", CHEAP, *sets]) == 0
+    assert f"{CHEAP}: trained, 2 steps" in capsys.readouterr().out
+    card = models.read_card(CHEAP, folder=tmp_path / "models" / "smoke")
+    assert card["steps"] == 2 and card["recipe"]["scale"] == "smoke" and card["recipe"]["train"]["bf16"] is True
+    assert not (tmp_path / "models" / f"{CHEAP}.json").exists()
+    assert release.main(["--scale", "smoke", *sets, "--list"]) == 0 and f"{CHEAP}: {card['sha256'][:12]}" in \
+        capsys.readouterr().out
+
+    assert release.main(["--scale", "smoke", "--only", CHEAP, *sets, "--export", str(tmp_path / "export")]) == 0
+    command = capsys.readouterr().out.strip().splitlines()[-1].strip()
+    argv = shlex.split(command)
+    assert argv[:3] == ["torchrun", "--nproc_per_node=K", "-m"]
+    train_pairs = load_feature_pairs(tmp_path / "export" / f"{CHEAP}-train.npz")
+    assert len(train_pairs) == get_scale("smoke").matcher_release.pairs      # the camera class's release pairs
+    assert json.loads(argv[argv.index("--train") + 1])["steps"] == 2
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "OMP_NUM_THREADS": "1"}
+    run = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=1", *argv[2:]],
+                         capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    history = json.loads((tmp_path / "export" / CHEAP / "history.json").read_text())
+    assert len(history["train"]) == 2 and history["val"]
