@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from lfm3d import cli, data, io, matching, plots, shapes
+from lfm3d import api, cli, data, io, matching, plots, shapes
 from lfm3d.experiments import datasets, photos
 from lfm3d.experiments.models import ModelMismatchError
 
@@ -207,17 +207,18 @@ def _match(args) -> int:
         print(f"lfm3d match: note: matched at {view0[0].shape[1]}x{view0[0].shape[0]} and {view1[0].shape[1]}x"
               f"{view1[0].shape[0]} (photos {rgb0.shape[1]}x{rgb0.shape[0]}, {rgb1.shape[1]}x{rgb1.shape[0]}; "
               "--resize to change); the figure and JSON are in the photos' pixels", file=sys.stderr)
-    out = matching.match_images(view0[0], view1[0], match, mask0=view0[1], mask1=view1[1], K0=view0[2], K1=view1[2],
-                                max_keypoints=args.max_keypoints, source=source)
-    out = matching.in_original_pixels(out, [rgb0.shape, rgb1.shape])
+    out = api.match_loaded(loaded, match, max_keypoints=args.max_keypoints, source=source)
     plots.save_figure(plots.photo_matches_figure(rgb0, rgb1, out, args.model), args.out)
     print(f"{args.model}: {out['message']}")
     if out["R"] is not None:
         print("R (cam1_from_cam0):", np.array2string(out["R"], precision=4).replace("\n", ""),
               " t direction:", np.array2string(out["t"], precision=4))
+        print("pose: not to be trusted: " + "; ".join(out["pose_warnings"]) if out["pose_warnings"] else
+              "pose: passes the trust checks (inliers, their spread, near-identity; docs/photos.md says how often a "
+              "passing pose is still wrong)")
     if args.json:
         keys = ("keypoints0", "keypoints1", "matches0", "matching_scores0", "matches", "confidence",
-                "image_size0", "image_size1", "R", "t", "inliers", "num_inliers", "message")
+                "image_size0", "image_size1", "R", "t", "inliers", "num_inliers", "pose_warnings", "message")
         record = {k: (out[k].tolist() if isinstance(out[k], np.ndarray) else out[k]) for k in keys}
         io.write_json(args.json, {"model": args.model, **record})
     print(f"wrote {args.out}" + (f" and {args.json}" if args.json else ""))

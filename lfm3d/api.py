@@ -60,14 +60,20 @@ def match_images(image0, image1, matcher: PhotoMatcher | Callable | str = "lfm3d
     Returns `matching.match_images`' fields (keypoints0/1, matches (M,2), confidence (M,), R,
     t, inliers, num_inliers, message, ...) and `pose_warnings` (`pose_warnings`: why the pose is
     not to be trusted; empty when it is, or when there is no pose)."""
-    if isinstance(matcher, str):
-        matcher = load_matcher(matcher)
-    options.setdefault("source", getattr(matcher, "source", None))
     loaded = [matching.load_view(image, mask, box, K, resize, (f"mask{i}", f"box{i}", f"K{i}", "resize"))
               for i, (image, mask, box, K) in enumerate(((image0, mask0, box0, K0), (image1, mask1, box1, K1)))]
+    return match_loaded(loaded, load_matcher(matcher) if isinstance(matcher, str) else matcher,
+                        max_keypoints=max_keypoints, **options)
+
+
+def match_loaded(loaded: list[tuple[np.ndarray, tuple]], matcher: Callable, **options) -> dict:
+    """`match_images` on two `matching.load_view` results [(rgb, view)] * 2 (the CLI's inputs,
+    checked before a model is loaded): `matching.match_images` on the views, its keypoints in the
+    photos' pixels, and `pose_warnings`."""
     (rgb0, view0), (rgb1, view1) = loaded
+    options.setdefault("source", getattr(matcher, "source", None))
     out = matching.match_images(view0[0], view1[0], matcher, mask0=view0[1], mask1=view1[1], K0=view0[2],
-                                K1=view1[2], max_keypoints=max_keypoints, **options)
+                                K1=view1[2], **options)
     out = matching.in_original_pixels(out, [rgb0.shape, rgb1.shape])
     out["pose_warnings"] = pose_warnings(out)
     return out

@@ -21,9 +21,11 @@ def test_cli_on_a_narrow_temple_pair_writes_figure_and_json_and_recovers_the_pos
             "--json", str(record), "--model", "pretrained", "--box0", "150", "50", "450", "430",
             "--box1", "150", "50", "450", "430", "--K0", *K_TEMPLE, "--K1", "1520.4"]
     assert main(["match", *args]) == 0
-    assert "relative pose from" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "relative pose from" in printed and "pose: passes the trust checks" in printed
     assert cv2.imread(str(figure)) is not None
     out = json.loads(record.read_text())
+    assert out["pose_warnings"] == []
     views = realdata.load_temple_views()
     truth = geometry.relative_pose(views[0].cam_from_world, views[1].cam_from_world)
     assert geometry.rotation_error_deg(truth[:3, :3], np.array(out["R"])) < 3.0
