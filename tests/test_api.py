@@ -1,6 +1,7 @@
 """The library entry point `import lfm3d; lfm3d.load_matcher(name); lfm3d.match_images(...)`, where
 it finds the models (LFM3D_MODELS, the checkout, an installed copy), and the pose-trust rule."""
 import json
+import re
 import os
 import shutil
 import subprocess
@@ -108,3 +109,37 @@ def test_pose_trust_flags_a_near_identity_pose_with_few_inliers_and_passes_a_goo
     clustered = api.pose_warnings(_result(100, 120, 200, spread=0.05))
     assert len(clustered) == 1 and "the inliers cover" in clustered[0]
     assert api.pose_warnings({"R": None}) == []
+
+
+def _no_match(pair, f0, f1):
+    return np.full(len(f0["keypoints"]), -1), np.zeros(len(f0["keypoints"]), np.float32)
+
+
+def test_match_images_takes_arrays_resizes_large_ones_and_answers_in_their_pixels():
+    """A 1920x1440 array is matched at 1024 px (the default) and its keypoints come back in its
+    own pixels; a 3x3 K and a focal length are both intrinsics."""
+    import cv2
+    small = realdata.read_rgb(realdata.TEMPLE_DIR / "templeSR0001.png")
+    big = cv2.resize(small, (1920, 1440), interpolation=cv2.INTER_LINEAR)
+    K = np.array([[4500.0, 0, 960], [0, 4500, 720], [0, 0, 1]])
+    out = lfm3d.match_images(big, big, _no_match, box0=(450, 150, 1350, 1290), K0=K, K1=4500, extractor="sift",
+                             max_keypoints=256)
+    assert tuple(out["image_size0"]) == (1920, 1440) and out["matches"].shape == (0, 2)
+    kp = out["keypoints0"]
+    assert kp[:, 0].max() > 1024 and kp[:, 0].min() >= 440 and kp[:, 0].max() <= 1360    # inside the box, full size
+    assert out["pose_warnings"] == [] and "fewer than" in out["message"]
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"mask0": np.ones((5, 5), bool)}, "mask0 is (5, 5) (width, height), its image (640, 480)"),
+    ({"mask0": np.ones((480, 640), bool), "box0": (0, 0, 10, 10)}, "give mask0 or box0, not both"),
+    ({"K0": [1, 2, 3], "K1": 900}, "K0 needs 9 numbers"),
+    ({"box1": (50, 50, 10, 100)}, "box1 (50, 50, 10, 100) does not fit the image"),
+    ({"resize": 4}, "resize must be at least 16 pixels"),
+])
+def test_bad_inputs_to_match_images_are_one_error_naming_them(kwargs, message):
+    rgb = realdata.read_rgb(realdata.TEMPLE_DIR / "templeSR0001.png")
+    with pytest.raises(ValueError, match=re.escape(message)):
+        lfm3d.match_images(rgb, rgb, _no_match, **kwargs)
+    with pytest.raises(ValueError, match=re.escape("image must be (H,W,3) uint8, got float64")):
+        lfm3d.match_images(rgb.astype(float), rgb, _no_match)
