@@ -307,7 +307,7 @@ def _set_field(obj, parts: list[str], value: str, path: str):
     current = getattr(obj, parts[0])
     if dataclasses.is_dataclass(current) != (len(parts) > 1):
         raise ValueError(f"{path} is a group of fields: set one of {', '.join(f.name for f in dataclasses.fields(current))}"
-                         if dataclasses.is_dataclass(current) else f"{'.'.join(parts[:1])} is a value, not a group")
+                         if dataclasses.is_dataclass(current) else f"{parts[0]} is a value, not a group")
     if len(parts) > 1:
         return replace(obj, **{parts[0]: _set_field(current, parts[1:], value, path)})
     return replace(obj, **{parts[0]: parse_value(value, typing.get_type_hints(type(obj))[parts[0]])})
@@ -429,7 +429,10 @@ def main(argv: list[str] | None = None) -> int:
         if not args.only or set(args.only) - set(of):
             p.error("--export needs --only with matchers (their pair sets are exported)")
         for name in args.only:
-            train_path, val_path, command = export_pairs(S, name, args.export)
+            try:
+                train_path, val_path, command = export_pairs(S, name, args.export)
+            except OSError as e:
+                p.error(f"--export {args.export}: cannot write there ({e.strerror or e})")
             print(f"{name}: wrote {train_path} and {val_path}; train it with\n  {command}")
         return 0
     if args.list:
