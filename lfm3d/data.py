@@ -163,7 +163,8 @@ class PairDataset(ShardDataset):
 @dataclass(frozen=True)
 class PairSetConfig:
     """Everything a rendered pair dataset depends on. Pair j shows category
-    `categories[j % C]`, instance `instances[(j // C) % I]` (made with `object_seed`), at an
+    `categories[j % C]`, instance `instances[(j // C) % I]` of `mesh_source` (procedural: made
+    with `object_seed`; a mesh folder: the category's instance-th model), at an
     angle in `angle_range`, or, with `angle_bands`, in band `angle_bands[j % B]` (as many
     pairs in each band, whatever each band's acceptance rate)."""
 
@@ -179,16 +180,29 @@ class PairSetConfig:
     backgrounds: str = "images"  # "images": half plain colours, half photos/textures; "plain"
     cameras: CameraDistribution = field(default_factory=CameraDistribution)
     angle_bands: tuple[tuple[float, float], ...] = ()
+    mesh_source: str = shapes.PROCEDURAL  # or a mesh folder (`shapes.read_mesh_folder`)
 
     def params(self) -> dict:
-        """Every parameter, JSON-able (the shard manifest's `params`)."""
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """Every parameter, JSON-able (the shard manifest's `params`; `mesh_params`)."""
+        return mesh_params(dataclasses.asdict(self))
+
+
+def mesh_params(params: dict) -> dict:
+    """A config's parameters (with its `mesh_source`), JSON-able: the procedural source is left
+    out (the keys of the sets made before mesh sources existed), a mesh folder's path comes with
+    its `shapes.mesh_fingerprint`."""
+    params = json.loads(json.dumps(params))
+    source = params.pop("mesh_source")
+    if source != shapes.PROCEDURAL:
+        params.update(mesh_source=str(source), meshes=shapes.mesh_fingerprint(source))
+    return params
 
 
 @functools.lru_cache(maxsize=32)
-def cached_object(category: str, instance: int, seed: int = 0) -> ObjectMesh:
-    """`shapes.make_object`, memoized (building textured meshes is not free)."""
-    return shapes.make_object(category, instance, seed)
+def cached_object(category: str, instance: int, seed: int = 0, source: str = shapes.PROCEDURAL) -> ObjectMesh:
+    """`shapes.load_object(source, category, instance, seed)`, memoized (building or loading
+    textured meshes is not free)."""
+    return shapes.load_object(source, category, instance, seed)
 
 
 @functools.lru_cache(maxsize=1)
@@ -221,13 +235,14 @@ def write_pairs(root: str | Path, config: PairSetConfig, shard: tuple[int, int] 
         raise ValueError("a pair dataset needs at least one category and one instance")
     if config.backgrounds not in ("images", "plain"):
         raise ValueError(f"backgrounds must be 'images' or 'plain', got {config.backgrounds!r}")
+    shapes.check_objects(config.mesh_source, config.categories, config.instances)
     photos = list(background_images()) if config.backgrounds == "images" else None
 
     def make_items(rng: np.random.Generator, indices: range) -> list[dict]:
         C, I = len(config.categories), len(config.instances)
         with Renderer() as renderer:
             return [sample_pair(cached_object(config.categories[j % C], config.instances[(j // C) % I],
-                                              config.object_seed),
+                                              config.object_seed, config.mesh_source),
                                 rng, pair_angle_range(config, j), renderer, config.image_size, config.cameras,
                                 config.min_covisible, photos=photos)
                     for j in indices]

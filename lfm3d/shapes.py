@@ -18,10 +18,15 @@ material needed). Per category, front/up:
   chair: seat faces +x, back at -x; book: lying flat, cover up, spine at -y;
   cereal_box: standing, wide printed front +x; laptop: user side +x, hinge and screen at -x.
 All stand on their bottom (z = min). `load_gso_model` / `load_mesh_folder` read real textured
-meshes in Google Scanned Objects' layout with the same normalization.
+meshes in Google Scanned Objects' layout with the same normalization; `load_object(source, ...)`
+picks the procedural objects or a mesh folder with a category map (`read_mesh_folder`), the mesh
+source of the pair and crop sets.
 """
 from __future__ import annotations
 
+import csv
+import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,8 +39,9 @@ from lfm3d.meshes import (box, cylinder, loft, merge, revolve, rounded_box, roun
 from lfm3d.textures import keyboard_texture, make_texture, paste_in_tile, photo_images, stable_seed, textured
 
 __all__ = [
-    "CATEGORIES", "EXTENT", "SEEN_CATEGORIES", "UNSEEN_CATEGORIES", "ObjectMesh", "load_gso_model",
-    "load_mesh_folder", "make_object", "normalize_parts", "photo_images",
+    "CATEGORIES", "EXTENT", "PROCEDURAL", "SEEN_CATEGORIES", "UNSEEN_CATEGORIES", "MeshFolder", "ObjectMesh",
+    "load_gso_model", "load_mesh_folder", "load_object", "make_object", "mesh_fingerprint", "normalize_parts",
+    "photo_images", "read_mesh_folder",
 ]
 
 EXTENT = 0.30  # metres, longest bounding-box side of every object
@@ -488,3 +494,98 @@ def load_mesh_folder(root: str | Path, category: str = "unknown") -> list[Object
     if not models:
         raise FileNotFoundError(f"no models (<name>/meshes/model.obj) under {root}")
     return [load_gso_model(m, category, i) for i, m in enumerate(models)]
+
+
+# ---------------------------------------------------------------- mesh sources
+PROCEDURAL = "procedural"   # the mesh source of `make_object`
+CATEGORY_MAP_FILES = ("categories.json", "categories.csv")
+
+
+@dataclass(frozen=True)
+class MeshFolder:
+    """A folder of GSO-layout models with a category map: `categories.json` (an object
+    {model folder name: category}) or `categories.csv` (header `model,category`, a row a model).
+    models: category -> its model folders' names, sorted (instance i = the i-th)."""
+
+    root: Path
+    map_file: Path
+    models: dict[str, tuple[str, ...]]
+
+    def model_dir(self, category: str, instance: int) -> Path:
+        """The folder of instance `instance` of `category`, or ValueError naming the map file."""
+        names = self.models.get(category, ())
+        if not names:
+            raise ValueError(f"{self.map_file}: no model of category {category!r} (it maps models to "
+                             f"{sorted(self.models)})")
+        if not 0 <= int(instance) < len(names):
+            raise ValueError(f"{self.map_file}: instance {instance} of {category!r} does not exist: the folder has "
+                             f"{len(names)} {category} models (instances 0 to {len(names) - 1})")
+        return self.root / names[int(instance)]
+
+
+def read_mesh_folder(root: str | Path) -> MeshFolder:
+    """The `MeshFolder` at `root`, every mapped model checked to have meshes/model.obj; errors
+    (FileNotFoundError / ValueError) name the folder or map file and what is wrong."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"mesh folder {root} does not exist (a mesh source is 'procedural' or a folder)")
+    found = [root / name for name in CATEGORY_MAP_FILES if (root / name).is_file()]
+    if not found:
+        raise FileNotFoundError(f"mesh folder {root} has no category map ({' or '.join(CATEGORY_MAP_FILES)})")
+    map_file = found[0]
+    try:
+        text = map_file.read_text(encoding="utf-8")
+        if map_file.suffix == ".json":
+            mapping = json.loads(text)
+            if not isinstance(mapping, dict):
+                raise ValueError(f"expected an object {{model: category}}, got a {type(mapping).__name__}")
+        else:
+            rows = list(csv.DictReader(text.splitlines()))
+            if rows and not {"model", "category"} <= set(rows[0]):
+                raise ValueError("the header must be model,category")
+            mapping = {row["model"]: row["category"] for row in rows}
+    except (UnicodeDecodeError, ValueError) as e:
+        raise ValueError(f"cannot read category map {map_file}: {e}") from e
+    bad = [k for k, v in mapping.items() if not isinstance(k, str) or not isinstance(v, str) or not k or not v]
+    if bad or not mapping:
+        raise ValueError(f"category map {map_file}: " + (f"entry {bad[0]!r} is not a model name -> category name"
+                                                         if bad else "maps no model"))
+    missing = [m for m in mapping if not (root / m / "meshes" / "model.obj").is_file()]
+    if missing:
+        raise FileNotFoundError(f"category map {map_file} names {missing[0]!r}, which has no "
+                                f"{root / missing[0] / 'meshes' / 'model.obj'}")
+    models: dict[str, list[str]] = {}
+    for model, category in mapping.items():
+        models.setdefault(category, []).append(model)
+    return MeshFolder(root, map_file, {c: tuple(sorted(m)) for c, m in models.items()})
+
+
+def mesh_fingerprint(source: str | Path) -> str:
+    """sha256 of a mesh folder's category map and of the names and sizes of its models' files
+    (what pair and crop sets key on: editing a model re-renders them)."""
+    folder = read_mesh_folder(source)
+    digest = hashlib.sha256(folder.map_file.read_bytes())
+    for names in folder.models.values():
+        for name in names:
+            for path in sorted(p for p in (folder.root / name).rglob("*") if p.is_file()):
+                digest.update(f"{path.relative_to(folder.root)}:{path.stat().st_size}\n".encode())
+    return digest.hexdigest()
+
+
+def load_object(source: str, category: str, instance: int, seed: int = 0) -> ObjectMesh:
+    """Object `instance` of `category` from a mesh source: "procedural" (`make_object`, with
+    `seed`) or a `MeshFolder`'s path (the category's instance-th model, `load_gso_model`)."""
+    if source == PROCEDURAL:
+        return make_object(category, instance, seed)
+    return load_gso_model(read_mesh_folder(source).model_dir(category, instance), category, instance)
+
+
+def check_objects(source: str, categories, instances) -> None:
+    """ValueError / FileNotFoundError, before any rendering, when a (category, instance) of a
+    mesh folder `source` does not exist (procedural: nothing to check before `make_object`)."""
+    if source == PROCEDURAL:
+        return
+    folder = read_mesh_folder(source)
+    for category in categories:
+        folder.model_dir(category, max(instances))
+        folder.model_dir(category, min(instances))

@@ -1,7 +1,7 @@
 """Training data of the signal networks (paper Sec. 4.2): single views rendered for the network,
 directly as its input crops, not borrowed from the matcher's pairs.
 
-Each crop shows one procedural object under its own random camera: a random direction (the
+Each crop shows one object (procedural, or of a mesh folder: `CropSetConfig.mesh_source`) under its own random camera: a random direction (the
 elevation band of `CropDistribution`), distance and roll (upright views, roll within
 +-`upright_roll_deg`, oversampled; the rest any in-plane rotation), random light and background.
 The focal length and principal point are then chosen so that the object's tight square box (the
@@ -29,8 +29,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from lfm3d import geometry, io
-from lfm3d.data import background_images, cached_object
+from lfm3d import geometry, io, shapes
+from lfm3d.data import background_images, cached_object, mesh_params
 from lfm3d.render import (Camera, Renderer, bounding_sphere, elevation_deg, random_background, random_direction,
                           random_light)
 from lfm3d.shapes import ObjectMesh
@@ -118,9 +118,10 @@ def render_crop(renderer: Renderer, obj: ObjectMesh, rng: np.random.Generator, s
 def render_crops(objects: Sequence[tuple[str, int]], count: int, seed: int, size: int, signal: str,
                  cameras: CropDistribution = CropDistribution(), supersample: int = 3, object_seed: int = 0,
                  photos: Sequence[np.ndarray] | None = None, start: int = 0, stop: int | None = None,
-                 renderer: Renderer | None = None) -> dict[str, np.ndarray]:
+                 renderer: Renderer | None = None, mesh_source: str = shapes.PROCEDURAL) -> dict[str, np.ndarray]:
     """Crops j in [start, stop) (default: all `count`) of the set: crop j shows
-    `objects[j * len(objects) // count]` ((category, instance) pairs, `data.cached_object`) and
+    `objects[j * len(objects) // count]` ((category, instance) pairs of `mesh_source`,
+    `data.cached_object`) and
     uses the generator seeded with (seed, j). photos: background images (None: the shipped
     `data.background_images`). Returns the stacked arrays of the module docstring."""
     if signal not in SIGNAL_DIMS:
@@ -132,7 +133,7 @@ def render_crops(objects: Sequence[tuple[str, int]], count: int, seed: int, size
     own = renderer is None
     renderer = renderer or Renderer()
     try:
-        crops = [render_crop(renderer, cached_object(*objects[j * len(objects) // count], object_seed),
+        crops = [render_crop(renderer, cached_object(*objects[j * len(objects) // count], object_seed, mesh_source),
                              np.random.default_rng([seed, j]), size, signal, cameras, supersample, photos)
                  for j in range(start, stop)]
     finally:
@@ -165,13 +166,15 @@ class CropSetConfig:
     supersample: int = 3
     object_seed: int = 0
     cameras: CropDistribution = field(default_factory=CropDistribution)
+    mesh_source: str = shapes.PROCEDURAL  # or a mesh folder (`shapes.read_mesh_folder`)
 
     @property
     def objects(self) -> list[tuple[str, int]]:
         return [(c, int(i)) for c in self.categories for i in self.instances]
 
     def params(self) -> dict:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        """Every parameter, JSON-able (`data.mesh_params`)."""
+        return mesh_params(dataclasses.asdict(self))
 
 
 def crop_schema(size: int, signal: str) -> dict:
@@ -184,10 +187,12 @@ def write_crops(root: str | Path, config: CropSetConfig, shard: tuple[int, int] 
                 progress: bool = True) -> Path:
     """Render the crop set `config` into `root` as shards of `crops_per_shard` crops (resumable,
     shardable across processes: `shards.write_shards`). Crop j is `render_crops`' crop j."""
+    shapes.check_objects(config.mesh_source, config.categories, config.instances)
+
     def make_items(rng: np.random.Generator, indices: range) -> list[dict]:
         arrays = render_crops(config.objects, config.count, config.seed, config.size, config.signal,
                               config.cameras, config.supersample, config.object_seed,
-                              start=indices.start, stop=indices.stop)
+                              start=indices.start, stop=indices.stop, mesh_source=config.mesh_source)
         return [{k: arrays[k][i] for k in CROP_KEYS} for i in range(len(indices))]
 
     return write_shards(root, "crops", config.params(), config.count, config.crops_per_shard, make_items,

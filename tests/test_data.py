@@ -24,7 +24,7 @@ def renderer():
 @pytest.fixture
 def boxes(monkeypatch):
     """Datasets build their objects through `data.cached_object`: use textured boxes."""
-    monkeypatch.setattr(D, "cached_object", lambda category, instance, seed=0: textured_box(
+    monkeypatch.setattr(D, "cached_object", lambda category, instance, seed=0, source="procedural": textured_box(
         seed=instance, category=category, instance=instance))
     rng = np.random.default_rng(5)
     photos = tuple(rng.integers(0, 256, size=(60, 90, 3), dtype=np.uint8) for _ in range(2))
@@ -340,7 +340,7 @@ import sys
 sys.path.insert(0, {tests!r})
 from lfm3d import data as D
 from test_render import textured_box
-D.cached_object = lambda category, instance, seed=0: textured_box(seed=instance, category=category, instance=instance)
+D.cached_object = lambda category, instance, seed=0, source="procedural": textured_box(seed=instance, category=category, instance=instance)
 D.write_pairs({root!r}, D.PairSetConfig(**{config!r}), progress=False)
 """
 

@@ -67,7 +67,7 @@ def pair_config(scale: str | Scale, split: str, categories: tuple[str, ...] | li
     return PairSetConfig(categories=categories, instances=tuple(instances), n_pairs=per_cat * len(categories),
                          angle_range=tuple(angle), image_size=size, seed=seed,
                          pairs_per_shard=d.pairs_per_shard, min_covisible=0.05 if split == "bands" else 0.1,
-                         angle_bands=ANGLE_BANDS if split == "bands" else ())
+                         angle_bands=ANGLE_BANDS if split == "bands" else (), mesh_source=d.mesh_source)
 
 
 def pairs_artefact(scale: str | Scale, split: str, categories=None) -> Artefact:

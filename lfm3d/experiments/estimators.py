@@ -72,7 +72,7 @@ def crops_config(scale: str | Scale, signal: str, categories: list[str], split: 
         raise ValueError(f"split must be 'train' or 'val', got {split!r}")
     extra = {} if cameras is None else {"cameras": cameras}
     return CropSetConfig(categories=tuple(categories), instances=tuple(range(first, first + n)), count=count,
-                         size=sig.image_size, signal=signal, seed=seed, **extra)
+                         size=sig.image_size, signal=signal, seed=seed, mesh_source=S.data.mesh_source, **extra)
 
 
 def crops_artefact(scale: str | Scale, signal: str, categories: list[str], split: str) -> Artefact:

@@ -25,6 +25,10 @@ class DataScale:
     test_angle: tuple[float, float] = (90.0, 120.0)   # the paper's evaluation band
     homography_pairs: int = 512
     band_pairs: int = 120            # shoe test pairs, as many in each angle band (Acc@15 by band, beyond the paper)
+    # Where the objects of every pair and crop set come from: "procedural" (lfm3d.shapes) or a
+    # folder of Google Scanned Objects models with a category map (docs/meshes.md); instance i of
+    # a category is its i-th model, so the instance ranges of the splits must exist there.
+    mesh_source: str = "procedural"
 
 
 @dataclass(frozen=True)
