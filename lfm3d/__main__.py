@@ -6,6 +6,8 @@
     python -m lfm3d write-homographies --scale small [--shard K/N]
     python -m lfm3d match IMAGE0 IMAGE1 --out matches.png [--model lfm3d-depth] [--box0 x0 y0 x1 y1]
         [--mask0 m0.png] [--K0 f | --K0 k11 ... k33] [--json matches.json] [--max-keypoints 1024] [--resize 640]
+    python -m lfm3d pairs-from-capture --format transforms|colmap|objectron INPUT --out pairs.json
+        [--min-angle 90 --max-angle 120] [--images DIR] [--masks DIR] [--video FILE] [--every N] [--max-pairs N]
 
 A bad argument is one line on stderr and exit code 2.
 """
@@ -224,12 +226,69 @@ def _match(args) -> int:
     return 0
 
 
+def _capture_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="transforms: transforms.json or its folder; colmap: the folder with cameras.txt "
+                   "and images.txt; objectron: the annotation file (.pbdata)")
+    p.add_argument("--format", required=True, choices=("transforms", "colmap", "objectron"))
+    p.add_argument("--out", required=True, help="the pairs file (JSON); written frames go to <out stem>_frames/")
+    p.add_argument("--min-angle", type=float, default=90.0, help="optical-axis angle band, degrees (the paper: 90-120)")
+    p.add_argument("--max-angle", type=float, default=120.0)
+    p.add_argument("--images", default=None, help="colmap: the folder of the images")
+    p.add_argument("--masks", default=None, help="colmap: masks <masks>/<image name>.png (optional)")
+    p.add_argument("--video", default=None, help="objectron: the sequence's video")
+    p.add_argument("--every", type=int, default=1, help="use every N-th frame")
+    p.add_argument("--max-pairs", type=int, default=100, help="at most this many pairs, spread over all in the band")
+
+
+def _capture_problem(args) -> str | None:
+    """What is wrong with pairs-from-capture's arguments (one line), checked before reading."""
+    for name, value in (("--min-angle", args.min_angle), ("--max-angle", args.max_angle)):
+        if not 0.0 <= value <= 180.0:
+            return f"{name} must lie in [0, 180] degrees, got {value:g}"
+    if args.min_angle >= args.max_angle:
+        return f"--min-angle {args.min_angle:g} must be below --max-angle {args.max_angle:g}"
+    for name, value in (("--every", args.every), ("--max-pairs", args.max_pairs)):
+        if value < 1:
+            return f"{name} must be >= 1, got {value}"
+    needs = {"colmap": "--images", "objectron": "--video"}.get(args.format)
+    if needs and getattr(args, needs[2:]) is None:
+        return f"--format {args.format} needs {needs}"
+    if Path(args.out).suffix.lower() != ".json":
+        return f"--out {args.out}: the pairs file is JSON; give a name ending in .json"
+    return _unwritable(args.out, "--out", "pairs.json")
+
+
+def _pairs_from_capture(args) -> int:
+    prog = "lfm3d pairs-from-capture"
+    problem = _capture_problem(args)
+    if problem:
+        return cli.fail(prog, problem)
+    from lfm3d import captures
+    try:
+        if args.format == "transforms":
+            frames = captures.transforms_frames(args.input)
+        elif args.format == "colmap":
+            frames = captures.colmap_frames(args.input, args.images, args.masks)
+        else:
+            frames = captures.objectron_frames(args.input, args.video)
+        entries = captures.write_capture_pairs(frames, args.out, (args.min_angle, args.max_angle), args.max_pairs,
+                                               args.every)
+    except (ValueError, FileNotFoundError) as e:
+        return cli.fail(prog, str(e))
+    except ImportError as e:
+        return cli.fail(prog, f"--format {args.format} reads protobuf: {e} (pip install protobuf)")
+    print(f"wrote {args.out}: {len(entries)} pairs of {len(frames)} frames at {args.min_angle:g}-{args.max_angle:g} deg")
+    return 0
+
+
 COMMANDS: list[tuple[str, str, Callable, Callable]] = [
     ("categories", "list the object category names, one a line", lambda p: None, _categories),
     ("render-pair", "render one wide-baseline pair to an .npz", _render_pair_args, _render_pair),
     ("write-pairs", "render a scale's pair dataset (resumable, shardable)", _write_pairs_args, _write_pairs),
     ("write-homographies", "write a scale's homography pairs", _write_homographies_args, _write_homographies),
     ("match", "match two photos of an object (figure, JSON, relative pose)", _match_args, _match),
+    ("pairs-from-capture", "a pairs file from a transforms.json, a COLMAP model or an Objectron sequence",
+     _capture_args, _pairs_from_capture),
 ]
 
 

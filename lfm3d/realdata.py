@@ -1,6 +1,7 @@
 """Real image pairs: the Middlebury templeSparseRing views shipped in `data/templeSparseRing/`
 (Seitz, Curless, Diebel, Scharstein, Szeliski 2006) and a generic pairs file for a user's own
-data (Objectron, ScanNet-style exports).
+data (`lfm3d.captures` writes one from a NeRF-style transforms.json, a COLMAP model or an
+Objectron sequence).
 
 Real pairs are pair dicts like the rendered ones but without depth or NOCS: `rgb0/1`, `K0/1`,
 `cam_from_world0/1`, `mask0/1` (None when unknown), `angle`, `name`.
@@ -156,7 +157,6 @@ def resize_pair(pair: dict, factor: float) -> dict:
     if factor == 1.0:
         return pair
     out = dict(pair)
-    S = np.array([[factor, 0, 0.5 * factor - 0.5], [0, factor, 0.5 * factor - 0.5], [0, 0, 1]])
     for i in (0, 1):
         rgb = pair[f"rgb{i}"]
         size = (max(1, round(rgb.shape[1] * factor)), max(1, round(rgb.shape[0] * factor)))
@@ -164,8 +164,14 @@ def resize_pair(pair: dict, factor: float) -> dict:
         if pair.get(f"mask{i}") is not None:
             out[f"mask{i}"] = cv2.resize(pair[f"mask{i}"].astype(np.uint8), size,
                                          interpolation=cv2.INTER_NEAREST) > 0
-        out[f"K{i}"] = S @ pair[f"K{i}"]
+        out[f"K{i}"] = scaled_intrinsics(pair[f"K{i}"], factor, factor)
     return out
+
+
+def scaled_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K (3,3) of the image resized by sx (width) and sy (height), pixel centres at integers:
+    u' = sx (u + 0.5) - 0.5."""
+    return np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]]) @ K
 
 
 # ------------------------------------------------------------------------------- pairs file
@@ -201,6 +207,30 @@ def check_fits(K: np.ndarray, shape: tuple[int, ...], where: str) -> np.ndarray:
 
 
 REQUIRED_FIELDS = ("image0", "image1", "K0", "K1", "R_1_0", "t_1_0")
+
+
+def entry_cameras(e: dict, where: str) -> tuple[list[np.ndarray], np.ndarray]:
+    """The checked cameras of one pairs-file entry `e` (module docstring): ([K0, K1] (3,3),
+    cam_from_world1 (4,4) = [R_1_0 | t_1_0]), or ValueError naming `where`: missing fields,
+    paths that are no strings, intrinsics, a rotation, a finite non-zero translation."""
+    missing = [f for f in REQUIRED_FIELDS if not e.get(f)]
+    if missing:
+        raise ValueError(f"{where}: missing fields {missing}")
+    paths = [f for f in ("image0", "image1", "mask0", "mask1", "name") if e.get(f) is not None and not isinstance(e[f], str)]
+    if paths:
+        raise ValueError(f"{where}: {paths[0]} must be a string (a path relative to the file), got {e[paths[0]]!r}")
+    K = [check_intrinsics(_matrix(e[f"K{i}"], (3, 3), f"{where} K{i}"), f"{where} K{i}") for i in (0, 1)]
+    R = _matrix(e["R_1_0"], (3, 3), f"{where} R_1_0")
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise ValueError(f"{where}: R_1_0 is not a rotation")
+    t = _matrix(e["t_1_0"], (3,), f"{where} t_1_0")
+    if not np.isfinite(t).all():
+        raise ValueError(f"{where}: t_1_0 = {t.tolist()} is not finite")
+    if np.linalg.norm(t) < 1e-12:
+        raise ValueError(f"{where}: t_1_0 is zero (no baseline: the translation direction is undefined)")
+    T1 = np.eye(4)
+    T1[:3, :3], T1[:3, 3] = R, t
+    return K, T1
 
 
 def load_pairs_file(path: str | Path) -> list[dict]:
@@ -239,27 +269,7 @@ def load_pairs_file(path: str | Path) -> list[dict]:
                                  f"got a {type(e).__name__}")
     if not entries:
         raise ValueError(f"{path}: holds no pairs")
-    cameras = []
-    for k, e in enumerate(entries):
-        where = f"{path} entry {k}"
-        missing = [f for f in REQUIRED_FIELDS if not e.get(f)]
-        if missing:
-            raise ValueError(f"{where}: missing fields {missing}")
-        paths = [f for f in ("image0", "image1", "mask0", "mask1", "name") if e.get(f) is not None and not isinstance(e[f], str)]
-        if paths:
-            raise ValueError(f"{where}: {paths[0]} must be a string (a path relative to the file), got {e[paths[0]]!r}")
-        K = [check_intrinsics(_matrix(e[f"K{i}"], (3, 3), f"{where} K{i}"), f"{where} K{i}") for i in (0, 1)]
-        R = _matrix(e["R_1_0"], (3, 3), f"{where} R_1_0")
-        if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-            raise ValueError(f"{where}: R_1_0 is not a rotation")
-        t = _matrix(e["t_1_0"], (3,), f"{where} t_1_0")
-        if not np.isfinite(t).all():
-            raise ValueError(f"{where}: t_1_0 = {t.tolist()} is not finite")
-        if np.linalg.norm(t) < 1e-12:
-            raise ValueError(f"{where}: t_1_0 is zero (no baseline: the translation direction is undefined)")
-        T1 = np.eye(4)
-        T1[:3, :3], T1[:3, 3] = R, t
-        cameras.append((K, T1))
+    cameras = [entry_cameras(e, f"{path} entry {k}") for k, e in enumerate(entries)]
     pairs = []
     for k, (e, (K, T1)) in enumerate(zip(entries, cameras)):
         where = f"{path} entry {k}"
