@@ -120,18 +120,21 @@ def transforms_frames(path: str | Path) -> list[Frame]:
         where = f"{path} frame {k}"
         if not isinstance(f, dict) or not isinstance(f.get("file_path"), str) or "transform_matrix" not in f:
             raise ValueError(f"{where}: a frame needs 'file_path' and 'transform_matrix'")
-        get = lambda key, default=None: f.get(key, meta.get(key, default))  # noqa: E731 (per-frame overrides)
+        def get(key, default=None):      # a number of the frame, else of the file, else `default`
+            value = f.get(key, meta.get(key, default))
+            return None if value is None else float(_numbers(value, 1, f"{where} {key}")[0])
+
         if get("w") is None or get("h") is None:
             raise ValueError(f"{where}: no image size 'w' / 'h'")
-        w, h = (int(_numbers(get(key), 1, f"{where} {key}")[0]) for key in ("w", "h"))
+        w, h = int(get("w")), int(get("h"))
+        if w < 1 or h < 1:
+            raise ValueError(f"{where}: image size {w}x{h} is not positive")
         if get("fl_x") is None and get("camera_angle_x") is None:
             raise ValueError(f"{where}: no focal length ('fl_x' or 'camera_angle_x')")
-        fx = float(get("fl_x") if get("fl_x") is not None else 0.5 * w / np.tan(0.5 * float(get("camera_angle_x"))))
-        fy = float(get("fl_y", fx))
-        cx, cy = float(get("cx", w / 2)), float(get("cy", h / 2))
-        K = opencv_K(fx, fy, cx, cy, f"{where} intrinsics")
+        fx = get("fl_x") if get("fl_x") is not None else 0.5 * w / np.tan(0.5 * get("camera_angle_x"))
+        K = opencv_K(fx, get("fl_y", fx), get("cx", w / 2), get("cy", h / 2), f"{where} intrinsics")
         c2w = _rigid(_numbers(f["transform_matrix"], 16, f"{where} transform_matrix").reshape(4, 4), where)
-        dist = np.array([float(get(key, 0.0)) for key in ("k1", "k2", "p1", "p2", "k3")])
+        dist = np.array([get(key, 0.0) for key in ("k1", "k2", "p1", "p2", "k3")])
         image = path.parent / f["file_path"]
         if not image.suffix and not image.exists():
             image = image.with_suffix(".png")
@@ -181,8 +184,11 @@ def colmap_frames(model: str | Path, images: str | Path, masks: str | Path | Non
         p = _numbers(parts[4:], count, f"{where} {parts[1]} parameters")
         fx, fy, cx, cy, dist = read(p)
         dist = np.array(dist, np.float64)
-        cameras[parts[0]] = (opencv_K(fx, fy, cx, cy, f"{where} intrinsics"),
-                             (int(parts[2]), int(parts[3])), dist if dist.any() else None)
+        size = _numbers(parts[2:4], 2, f"{where} WIDTH HEIGHT")
+        if np.any(size < 1) or np.any(size != np.round(size)):
+            raise ValueError(f"{where}: WIDTH HEIGHT must be positive integers, got {parts[2]} {parts[3]}")
+        cameras[parts[0]] = (opencv_K(fx, fy, cx, cy, f"{where} intrinsics"), (int(size[0]), int(size[1])),
+                             dist if dist.any() else None)
     if not cameras:
         raise ValueError(f"{path}: holds no camera")
     path = model / "images.txt"
