@@ -64,13 +64,17 @@ def _errors(nb) -> list[str]:
 
 @pytest.mark.parametrize("py", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_committed_twin_holds_a_release_run(py):
-    """The committed .ipynb opens with the figures and tables of the last `make figures` (release)."""
+    """The committed .ipynb opens with the figures and tables of the last `make figures` (release):
+    every figure the notebook draws, and for a table-only section its table."""
     nb = nbformat.read(py.with_suffix(".ipynb"), as_version=4)
     injected = [c for c in nb.cells if nbrun.INJECTED in c.metadata.get("tags", [])]
     assert injected and 'scale = "release"' in injected[0].source, \
         f"{py.with_suffix('.ipynb').name} holds no release run: run `make figures`"
     assert _errors(nb) == []
-    assert _images(nb), "no figure shown"
+    draws = "save_figure(" in py.read_text()
+    assert bool(_images(nb)) == draws, "a figure the notebook draws is not shown" if draws else "a stray figure"
+    if not draws:   # a table-only section (Table 4): its table is shown
+        assert any("text/markdown" in o.get("data", {}) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
 
 
 def test_committed_twins_are_small():
