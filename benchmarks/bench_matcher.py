@@ -3,7 +3,7 @@ for both backbones with and without the 3D branch, next to kornia's LightGlue; t
 Sinkhorn in the superglue forward; training throughput (pairs/s) of the `small` variants.
 
     .venv/bin/python benchmarks/bench_matcher.py [--sizes 256 512 1024 2048] [--repeats 3] [--threads 1]
-        [--precision-sizes 256 1024]
+        [--precision-sizes 256 1024] [--precision-only]
 
 float32 against bfloat16 autocast: the release matcher's training step and inference side by side
 (`precision_comparison`).
@@ -264,6 +264,7 @@ def main() -> None:
     parser.add_argument("--no-train", action="store_true")
     parser.add_argument("--precision-sizes", type=int, nargs="*", default=[256, 1024],
                         help="keypoint counts of the float32 / bfloat16 comparison (none: skip it)")
+    parser.add_argument("--precision-only", action="store_true", help="only the float32 / bfloat16 comparison")
     args = parser.parse_args()
     import torch
 
@@ -289,6 +290,8 @@ def main() -> None:
               [m for m in args.models if not m.startswith("superglue")]]
     workers = [f"latency:{','.join(g)}" for g in groups if g] + [f"memory:{m}" for m in args.models] \
         + ([] if args.no_train else ["train"]) + (["precision"] if args.precision_sizes else [])
+    if args.precision_only:
+        workers = ["precision"]
     for worker in workers:
         cmd = [sys.executable, __file__, "--worker", worker, "--sizes", *map(str, args.sizes),
                "--repeats", str(args.repeats), "--threads", str(args.threads), "--device", device,
@@ -303,30 +306,31 @@ def main() -> None:
         if "model" in r:
             latency.setdefault((r["model"], r["keypoints"]), {}).update(r)
     clock = "CPU time" if device == "cpu" else "wall time"
-    print(f"## Matcher forward, one pair, {device}, {args.threads} thread(s): median {clock} of {args.repeats} "
-          f"(wall time in brackets)\n")
-    print("| keypoints (per image) | " + " | ".join(f"{m} ms" for m in args.models) + " | peak MB ("
-          + ", ".join(args.models) + ") |")
-    print("|---" * (len(args.models) + 2) + "|")
-    for n in args.sizes:
-        cells = [f"{latency[(m, n)]['ms']:.0f} ({latency[(m, n)]['wall_ms']:.0f})" for m in args.models]
-        peaks = ", ".join(f"{latency[(m, n)]['peak_mb']:.0f}" for m in args.models)
-        print(f"| {n} | " + " | ".join(cells) + f" | {peaks} |")
-    print()
+    if latency:
+        print(f"## Matcher forward, one pair, {device}, {args.threads} thread(s): median {clock} of {args.repeats} "
+              f"(wall time in brackets)\n")
+        print("| keypoints (per image) | " + " | ".join(f"{m} ms" for m in args.models) + " | peak MB ("
+              + ", ".join(args.models) + ") |")
+        print("|---" * (len(args.models) + 2) + "|")
+        for n in args.sizes:
+            cells = [f"{latency[(m, n)]['ms']:.0f} ({latency[(m, n)]['wall_ms']:.0f})" for m in args.models]
+            peaks = ", ".join(f"{latency[(m, n)]['peak_mb']:.0f}" for m in args.models)
+            print(f"| {n} | " + " | ".join(cells) + f" | {peaks} |")
+        print()
 
-    def ratio(a, b, n):
-        if (a, n) in latency and (b, n) in latency:
-            return latency[(a, n)]["ms"] / latency[(b, n)]["ms"]
-        return float("nan")
+        def ratio(a, b, n):
+            if (a, n) in latency and (b, n) in latency:
+                return latency[(a, n)]["ms"] / latency[(b, n)]["ms"]
+            return float("nan")
 
-    ref = 1024 if 1024 in args.sizes else args.sizes[-1]
-    print(f"- 3D branch cost at {ref} keypoints: superglue x{ratio('superglue+3d', 'superglue', ref):.3f}, "
-          f"lightglue x{ratio('lightglue+3d', 'lightglue', ref):.3f} (target <= 1.05)")
-    print(f"- lightglue backbone / kornia LightGlue at {ref}: x{ratio('lightglue', 'kornia-lightglue', ref):.3f} "
-          f"(target <= 1.10); with the 3D branch x{ratio('lightglue+3d', 'kornia-lightglue', ref):.3f}")
-    shares = [f"{n}: {100 * latency[('superglue', n)]['sinkhorn_ms'] / latency[('superglue', n)]['ms']:.0f}%"
-              for n in args.sizes if ("superglue", n) in latency]
-    print(f"- Sinkhorn (100 iterations) share of the superglue forward: {', '.join(shares)}")
+        ref = 1024 if 1024 in args.sizes else args.sizes[-1]
+        print(f"- 3D branch cost at {ref} keypoints: superglue x{ratio('superglue+3d', 'superglue', ref):.3f}, "
+              f"lightglue x{ratio('lightglue+3d', 'lightglue', ref):.3f} (target <= 1.05)")
+        print(f"- lightglue backbone / kornia LightGlue at {ref}: x{ratio('lightglue', 'kornia-lightglue', ref):.3f} "
+              f"(target <= 1.10); with the 3D branch x{ratio('lightglue+3d', 'kornia-lightglue', ref):.3f}")
+        shares = [f"{n}: {100 * latency[('superglue', n)]['sinkhorn_ms'] / latency[('superglue', n)]['ms']:.0f}%"
+                  for n in args.sizes if ("superglue", n) in latency]
+        print(f"- Sinkhorn (100 iterations) share of the superglue forward: {', '.join(shares)}")
     train_rows = [r for r in rows if "case" in r]
     if train_rows:
         print(f"\n## Training step (forward + backward + Adam), {device}, {args.threads} thread(s), {clock}\n")

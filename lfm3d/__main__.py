@@ -196,12 +196,10 @@ def _match(args) -> int:
         _check_writable(args.out, "--out")
         if args.json:
             _check_writable(args.json, "--json", "out.json")
-        rgb0, rgb1 = (matching.read_image(path) for path in (args.image0, args.image1))
-        view0, view1 = (matching.view_to_match(rgb, getattr(args, f"mask{i}"), getattr(args, f"box{i}"),
-                                               getattr(args, f"K{i}"), args.resize,
-                                               (f"--mask{i}", f"--box{i}", f"--K{i}", "--resize"), path)
-                        for i, (rgb, path) in enumerate(((rgb0, args.image0), (rgb1, args.image1))))
-        loaded = [(rgb0, view0), (rgb1, view1)]
+        loaded = [matching.load_photo(path, getattr(args, f"mask{i}"), getattr(args, f"box{i}"), getattr(args, f"K{i}"),
+                                      args.resize, (f"--mask{i}", f"--box{i}", f"--K{i}", "--resize"))
+                  for i, path in enumerate((args.image0, args.image1))]
+        (rgb0, view0), (rgb1, view1) = loaded
         match, source = photos.photo_matcher(args.model, args.scale)
     except (ValueError, io.CorruptFileError, ModelMismatchError, FileNotFoundError) as e:
         return cli.fail("lfm3d match", str(e))

@@ -60,12 +60,8 @@ def match_images(image0, image1, matcher: PhotoMatcher | Callable | str = "lfm3d
     Returns `matching.match_images`' fields (keypoints0/1, matches (M,2), confidence (M,), R,
     t, inliers, num_inliers, message, ...) and `pose_warnings` (`pose_warnings`: why the pose is
     not to be trusted; empty when it is, or when there is no pose)."""
-    loaded = []
-    for i, (image, mask, box, K) in enumerate(((image0, mask0, box0, K0), (image1, mask1, box1, K1))):
-        rgb = matching.check_image(image) if isinstance(image, np.ndarray) else matching.read_image(image)
-        names = (f"mask{i}", f"box{i}", f"K{i}", "resize")
-        loaded.append((rgb, matching.view_to_match(rgb, mask, box, K, resize, names,
-                                                   None if isinstance(image, np.ndarray) else image)))
+    loaded = [matching.load_photo(image, mask, box, K, resize, (f"mask{i}", f"box{i}", f"K{i}", "resize"))
+              for i, (image, mask, box, K) in enumerate(((image0, mask0, box0, K0), (image1, mask1, box1, K1)))]
     return match_loaded(loaded, load_matcher(matcher) if isinstance(matcher, str) else matcher,
                         max_keypoints=max_keypoints, **options)
 

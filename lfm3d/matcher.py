@@ -275,21 +275,23 @@ def attention_mask(valid_q: torch.Tensor, valid_k: torch.Tensor) -> torch.Tensor
 
 class LightGlueAttention(nn.Module):
     """The inner attention of kornia's LightGlue layers (no weights), with a bfloat16 path for
-    the CPU: there the fused `scaled_dot_product_attention` kernel's bfloat16 backward is slower
-    than its float32 one (`make bench`), so bfloat16 inputs take the explicit product
-    softmax(q k^T / sqrt(d)) v with the softmax in float32. Other inputs (float32, CUDA) keep
-    `scaled_dot_product_attention`, as kornia. q: (B, H, N, d), k, v: (B, H, S, d), mask:
-    bool broadcastable to (B, H, N, S) (True: attend) -> (B, H, N, d); a fully masked row gives 0."""
+    the CPU: there the fused `scaled_dot_product_attention` kernel gains little from bfloat16
+    (`make bench`), so bfloat16 inputs take the explicit product softmax(q k^T / sqrt(d) + bias) v,
+    the scale and the mask's bias fused into one batched product and the softmax computed in
+    float32. Other inputs (float32, CUDA) keep `scaled_dot_product_attention`, as kornia. q:
+    (B, H, N, d), k, v: (B, H, S, d), mask: bool broadcastable to (B, H, N, S) (True: attend) ->
+    (B, H, N, d); a fully masked row gives 0."""
 
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None):
         if q.dtype == torch.bfloat16 and q.device.type == "cpu":
-            logits = (q @ k.transpose(-1, -2)) * q.shape[-1] ** -0.5
-            with _float32("cpu"):
-                logits = logits.float()
-                if mask is not None:   # finite: a fully masked row stays finite (and its gradient)
-                    logits = logits.masked_fill(~mask, torch.finfo(logits.dtype).min)
-                weights = torch.softmax(logits, -1).to(v.dtype)
-            out = weights @ v
+            (b, h, n, d), s = q.shape, k.shape[-2]
+            if mask is None:
+                logits = (q * d ** -0.5) @ k.transpose(-1, -2)
+            else:   # a finite bias: a fully masked row stays finite (and its gradient)
+                bias = torch.zeros(mask.shape, dtype=q.dtype).masked_fill_(~mask, torch.finfo(q.dtype).min)
+                logits = torch.baddbmm(bias.expand(b, h, n, s).reshape(b * h, n, s), q.reshape(b * h, n, d),
+                                       k.reshape(b * h, s, d).transpose(1, 2), alpha=d ** -0.5).view(b, h, n, s)
+            out = torch.softmax(logits, -1, dtype=torch.float32).to(v.dtype) @ v
             return out if mask is None else out.masked_fill(~mask.any(-1, keepdim=True), 0.0)
         out = F.scaled_dot_product_attention(q.contiguous(), k.contiguous(), v.contiguous(), attn_mask=mask)
         return out if mask is None else out.nan_to_num()

@@ -112,9 +112,17 @@ def load_view(image: str | Path | np.ndarray, mask: str | Path | np.ndarray | No
               resize: int | None = None, names: tuple[str, ...] = ("mask", "box", "K", "resize")) -> tuple:
     """(rgb, mask or None, K or None) of one photo (a file, or an (H,W,3) uint8 array), to match
     (`view_to_match`)."""
+    return load_photo(image, mask, box, K, resize, names)[1]
+
+
+def load_photo(image: str | Path | np.ndarray, mask: str | Path | np.ndarray | None = None, box=None, K=None,
+               resize: int | None = None, names: tuple[str, ...] = ("mask", "box", "K", "resize")) -> tuple:
+    """(photo (H,W,3) uint8, its `load_view` view) of a file or an array."""
     if isinstance(image, np.ndarray):
-        return view_to_match(check_image(image), mask, box, K, resize, names)
-    return view_to_match(read_image(image), mask, box, K, resize, names, image)
+        rgb = check_image(image)
+        return rgb, view_to_match(rgb, mask, box, K, resize, names)
+    rgb = read_image(image)
+    return rgb, view_to_match(rgb, mask, box, K, resize, names, image)
 
 
 def view_to_match(rgb: np.ndarray, mask: str | Path | np.ndarray | None = None, box=None, K=None,

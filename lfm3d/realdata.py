@@ -30,6 +30,7 @@ from . import geometry
 from .metrics import check_intrinsics
 
 TEMPLE_DIR = Path(__file__).resolve().parents[1] / "data" / "templeSparseRing"
+TEMPLE_RING_DIR = TEMPLE_DIR.parent / "templeRing"     # the full ring of the same temple, 47 views
 
 
 def imread(path: str | Path, flags: int = cv2.IMREAD_COLOR, what: str = "image") -> np.ndarray:

@@ -121,7 +121,7 @@ def test_an_interrupted_feature_extraction_resumes_at_the_missing_shard(monkeypa
 def test_stored_forward_is_keyed_by_weights_and_inputs(tmp_path, monkeypatch):
     """A matcher's forward is stored by content (experiments.methods.StoredForward): the same
     weights on the same inputs read the file instead of running, in another wrapper and another
-    model object; changed weights (also changed in place), config or 3D signal find none; a
+    model object; changed weights (also changed in place), config, 3D signal or autocast find none; a
     corrupt file is recomputed. Truth: the model's own forward."""
     import torch
     from lfm3d.experiments.methods import StoredForward
@@ -159,6 +159,8 @@ def test_stored_forward_is_keyed_by_weights_and_inputs(tmp_path, monkeypatch):
     assert same(reader(batch), truth)                             # read from disk, not run
     with pytest.raises(AssertionError, match="recomputed"):      # another signal: no file for it
         reader({**batch, "signal0": batch["signal0"] + 0.25})
+    with pytest.raises(AssertionError, match="recomputed"), torch.autocast("cpu", torch.bfloat16):
+        reader(batch)                                             # a bf16 forward is not the stored fp32 one
     with torch.no_grad():
         twin.signal_encoder.mlp[-1].weight.add_(1e-3)             # changed in place after wrapping
     with pytest.raises(AssertionError, match="recomputed"):

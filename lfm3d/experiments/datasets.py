@@ -231,10 +231,12 @@ def temple_views(n: int = 4) -> list[dict]:
     return out
 
 
-def temple_evaluation_pairs(scale: str | Scale, band: tuple[float, float]) -> list[dict]:
-    """Temple pairs in `band` at the scale's real-image settings (resize, pairs per band)."""
+def temple_evaluation_pairs(scale: str | Scale, band: tuple[float, float],
+                            folder: str | Path = realdata.TEMPLE_DIR) -> list[dict]:
+    """Temple pairs (of the ring in `folder`) in `band` at the scale's real-image settings
+    (resize, pairs per band)."""
     F = get_scale(scale).features
-    pairs = realdata.temple_pairs(band)
+    pairs = realdata.temple_pairs(band, folder)
     if F.real_pairs_per_band:
         pairs = pairs[: F.real_pairs_per_band]
     return [realdata.resize_pair(p, F.real_image_scale) for p in pairs]

@@ -142,7 +142,8 @@ def at_match_threshold(scale: str | Scale, model: Matcher) -> Matcher:
 class StoredForward(torch.nn.Module):
     """`model`'s forward on one collated pair, stored on disk by content: the file under
     `folder/<model key>/` is named by a hash of every input tensor (keypoints, descriptors,
-    scores, image sizes, 3D signals at the keypoints) and of the device they are on, the model
+    scores, image sizes, 3D signals at the keypoints), of the device they are on and of the
+    autocast the forward runs in (`train.pair_matcher(bf16=True)`), the model
     key by a hash of its config, its weights and buffers, the code of `lfm3d.matcher` and of this
     module and the torch and kornia versions (its layers). A changed model, feature or signal
     thus finds no file, never a stale one; the tables that evaluate one matcher on the same pairs
@@ -180,7 +181,10 @@ class StoredForward(torch.nn.Module):
         if self.model.training:                  # batch statistics: not a stored result
             return self.model(batch)
         self._rekey()
-        h = hashlib.sha256(batch["keypoints0"].device.type.encode())
+        device = batch["keypoints0"].device.type
+        h = hashlib.sha256(device.encode())
+        if torch.is_autocast_enabled(device):    # a bf16 forward is not the float32 one
+            h.update(f"autocast {torch.get_autocast_dtype(device)}".encode())
         for name, value in sorted(batch.items()):
             h.update(_tensor_fingerprint(name, value))
         path = self.folder / f"{h.hexdigest()[:24]}.npz"
