@@ -388,8 +388,7 @@ def _prepare(frame: Frame, rgb: np.ndarray, folder: Path, out_dir: Path) -> tupl
 def select_pairs(frames: list[Frame], band: tuple[float, float], max_pairs: int) -> list[tuple[int, int, float]]:
     """(i, j, angle) of at most `max_pairs` frame pairs with optical-axis angle in [lo, hi) and
     a baseline (evenly spread over all such pairs, in frame order); ValueError when none."""
-    pairs = [(i, j, a) for i, j, a in realdata.view_pairs_in_band(frames, band)
-             if np.linalg.norm(geometry.relative_pose(frames[i].cam_from_world, frames[j].cam_from_world)[:3, 3]) > 1e-9]
+    pairs = realdata.view_pairs_in_band(frames, band)
     if not pairs:
         angles = [geometry.optical_axis_angle(frames[0].cam_from_world, f.cam_from_world) for f in frames[1:]]
         raise ValueError(f"no pair of the {len(frames)} frames has an optical-axis angle in [{band[0]:g}, {band[1]:g}) "

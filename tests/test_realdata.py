@@ -7,16 +7,22 @@ from scipy.spatial.transform import Rotation
 
 from lfm3d import geometry, realdata
 
-# the tight bounding box of the temple, from the dataset's README.txt
+# the tight bounding boxes of the temple, from each dataset's README.txt (their world frames differ)
 BOX = np.array([[-0.073568, 0.021728, -0.012445], [0.028855, 0.181892, 0.062736]])
+RING_BOX = np.array([[-0.023121, -0.038009, -0.091940], [0.078626, 0.121636, -0.017395]])
 
 
-def test_temple_cameras_see_the_temple_inside_its_mask():
-    views = realdata.load_temple_views()
-    assert len(views) == 16
-    centre = BOX.mean(0)
-    corners = np.array(np.meshgrid(*BOX.T)).reshape(3, -1).T
-    for v in views[::5]:
+@pytest.mark.parametrize("folder, box, count, step", [(realdata.TEMPLE_DIR, BOX, 16, 5),
+                                                       (realdata.TEMPLE_RING_DIR, RING_BOX, 47, 1)],
+                         ids=["sparse ring", "full ring"])
+def test_temple_cameras_see_the_temple_inside_its_mask(folder, box, count, step):
+    """Each camera projects the dataset's bounding box into its image, around the bright object:
+    the images are as the calibration has them (not turned)."""
+    views = realdata.load_temple_views(folder)
+    assert len(views) == count
+    centre = box.mean(0)
+    corners = np.array(np.meshgrid(*box.T)).reshape(3, -1).T
+    for v in views[::step]:
         R = v.cam_from_world[:3, :3]
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
         rgb = realdata.read_rgb(v.path)
@@ -28,8 +34,21 @@ def test_temple_cameras_see_the_temple_inside_its_mask():
         mask = realdata.brightness_mask(rgb)
         ys, xs = np.nonzero(mask)
         # the mask lies within the projected box (small margin), and is a sizeable part of it
-        assert xs.min() >= uv[:, 0].min() - 10 and xs.max() <= uv[:, 0].max() + 10
-        assert ys.min() >= uv[:, 1].min() - 10 and ys.max() <= uv[:, 1].max() + 10
+        assert xs.min() >= uv[:, 0].min() - 10 and xs.max() <= uv[:, 0].max() + 10, v.name
+        assert ys.min() >= uv[:, 1].min() - 10 and ys.max() <= uv[:, 1].max() + 10, v.name
+
+
+def test_the_full_ring_holds_the_sparse_rings_views():
+    """The 16 sparse-ring photographs are pixel for pixel views of the full ring, with the same
+    intrinsics and orientation (the two datasets' world origins differ by a translation)."""
+    ring = realdata.load_temple_views(realdata.TEMPLE_RING_DIR)
+    pixels = [realdata.read_rgb(v.path) for v in ring]
+    for view in realdata.load_temple_views():
+        rgb = realdata.read_rgb(view.path)
+        same = [r for r, p in zip(ring, pixels) if p.shape == rgb.shape and np.array_equal(p, rgb)]
+        assert len(same) == 1, view.name
+        np.testing.assert_allclose(same[0].K, view.K)
+        np.testing.assert_allclose(same[0].cam_from_world[:3, :3], view.cam_from_world[:3, :3], atol=1e-9)
 
 
 def test_pair_selection_by_optical_axis_band():
@@ -39,7 +58,11 @@ def test_pair_selection_by_optical_axis_band():
     a01 = geometry.optical_axis_angle(views[0].cam_from_world, views[1].cam_from_world)
     assert any((i, j) == (0, 1) for i, j, _ in realdata.view_pairs_in_band(views, (a01 - 1, a01 + 1)))
     every = realdata.view_pairs_in_band(views, (0.0, 180.1))
-    assert len(every) == 16 * 15 // 2
+    # views 1 and 11 are the ring's two ends: one camera centre twice, no relative pose
+    centre = {v.name: -v.cam_from_world[:3, :3].T @ v.cam_from_world[:3, 3] for v in views}
+    assert np.linalg.norm(centre["templeSR0001.png"] - centre["templeSR0011.png"]) < 1e-6
+    assert len(every) == 16 * 15 // 2 - 1 and (0, 10) not in [(i, j) for i, j, _ in every]
+    assert len(realdata.view_pairs_in_band(views, (0.0, 180.1), min_baseline=0)) == 16 * 15 // 2
 
 
 def test_brightness_mask_keeps_the_object_and_drops_specks():
