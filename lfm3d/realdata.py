@@ -121,7 +121,7 @@ def load_temple_views(folder: str | Path = TEMPLE_DIR) -> list[CalibratedPhoto]:
 def view_pairs_in_band(views: list, band: tuple[float, float], min_baseline: float = 0.01
                        ) -> list[tuple[int, int, float]]:
     """(i, j, angle) for i < j of views (anything with `cam_from_world`) whose optical axes make
-    an angle in [low, high) degrees and whose camera centres are at least `min_baseline` of the
+    an angle in [low, high) degrees and whose camera centres are more than `min_baseline` of the
     views' extent (the largest distance between two centres) apart: the same viewpoint twice (a
     ring's two ends) has no relative pose to estimate."""
     centres = np.array([-v.cam_from_world[:3, :3].T @ v.cam_from_world[:3, 3] for v in views]).reshape(-1, 3)
@@ -130,7 +130,7 @@ def view_pairs_in_band(views: list, band: tuple[float, float], min_baseline: flo
     out = []
     for i, j in itertools.combinations(range(len(views)), 2):
         a = geometry.optical_axis_angle(views[i].cam_from_world, views[j].cam_from_world)
-        if band[0] <= a < band[1] and apart[i, j] >= least:
+        if band[0] <= a < band[1] and apart[i, j] > least:
             out.append((i, j, a))
     return out
 

@@ -227,22 +227,23 @@ def train_network(net: UNet, signal: str, data: dict[str, np.ndarray], cfg: NetT
     rgb_all = torch.from_numpy(data["rgb"]).permute(0, 3, 1, 2)          # (N,3,S,S) uint8
     tgt_all = torch.from_numpy(data["target"]).permute(0, 3, 1, 2)       # (N,V,S,S)
     msk_all = torch.from_numpy(data["mask"])
+    device = next(net.parameters()).device      # batches go where the net is (CPU or CUDA)
     net.train()
     bar = tqdm(total=cfg.steps, initial=step, desc=f"train {signal}", disable=not progress, mininterval=2)
     stop = cfg.steps if until is None else min(until, cfg.steps)
     while step < stop:
         idx = torch.from_numpy(rng.integers(0, len(rgb_all), cfg.batch_size))
-        x = rgb_all[idx].float() / 255.0
+        x = rgb_all[idx].to(device).float() / 255.0
         if cfg.color_jitter:
             j = cfg.color_jitter
-            gain = 1 + (torch.rand(len(x), 1, 1, 1, generator=gen) * 2 - 1) * j
-            bias = (torch.rand(len(x), 1, 1, 1, generator=gen) * 2 - 1) * j / 2
+            gain = 1 + (torch.rand(len(x), 1, 1, 1, generator=gen).to(device) * 2 - 1) * j
+            bias = (torch.rand(len(x), 1, 1, 1, generator=gen).to(device) * 2 - 1) * j / 2
             x = ((x - 0.5) * gain + 0.5 + bias).clamp(0, 1)
         if cfg.channel_jitter:
-            x = (x * (1 + (torch.rand(len(x), 3, 1, 1, generator=gen) * 2 - 1) * cfg.channel_jitter)).clamp(0, 1)
+            x = (x * (1 + (torch.rand(len(x), 3, 1, 1, generator=gen).to(device) * 2 - 1) * cfg.channel_jitter)).clamp(0, 1)
         for group in opt.param_groups:
             group["lr"] = _lr_at(step, cfg)
-        loss = signal_loss(net, signal, x, tgt_all[idx], msk_all[idx], cfg.mask_weight, cfg.loss)
+        loss = signal_loss(net, signal, x, tgt_all[idx].to(device), msk_all[idx].to(device), cfg.mask_weight, cfg.loss)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -8,6 +8,7 @@ the paired difference to the pretrained matcher with a 95 % bootstrap interval o
 object: the pairs share it, so the intervals speak of this object's views, not of objects.
 
     OMP_NUM_THREADS=2 python studies/temple_ring.py [--rows "SG-Finetuned (shoe)" ...] [--pairs-per-band 0]
+        [--bands 0 30 60 90 120]
 """
 import argparse
 import sys
@@ -34,6 +35,8 @@ def main():
     p.add_argument("--rows", nargs="*", default=[], help="learned rows beyond the generic ones")
     p.add_argument("--pairs-per-band", type=int, default=0, help="at most this many pairs a band, spread "
                    "evenly over its angles (0: all)")
+    p.add_argument("--bands", type=float, nargs="*", default=[b[0] for b in BANDS],
+                   help="the bands to evaluate, by their lower edge (default: all five)")
     p.add_argument("--n-boot", type=int, default=1000)
     args = p.parse_args()
     tee(__file__)
@@ -45,7 +48,7 @@ def main():
           f"brightness masks; rotation error of the pose from the matches (failures: 180 deg)\n")
     print("| band | pairs | row | " + " | ".join(COLUMNS) + " | Acc@15 - pretrained [95 %] | Acc@5 - pretrained [95 %] |")
     print("|---" * (6 + len(COLUMNS) - 1) + "|")
-    for band in BANDS:
+    for band in (b for b in BANDS if b[0] in args.bands):
         pairs = sorted(temple_evaluation_pairs(S, band, realdata.TEMPLE_RING_DIR), key=lambda q: q["angle"])
         if args.pairs_per_band and len(pairs) > args.pairs_per_band:
             step = len(pairs) / args.pairs_per_band

@@ -14,7 +14,7 @@ from dataclasses import asdict
 
 import numpy as np
 
-from lfm3d import geometry
+from lfm3d import geometry, train
 from lfm3d.featurepairs import keypoint_signal, pair_views
 from lfm3d.features import extract
 from lfm3d.io import load_checkpoint, read_json, write_json
@@ -160,7 +160,9 @@ def ensure_network(scale: str | Scale, signal: str, categories: list[str], progr
     losses, every = [], S.signals.eval_every
     for until in range(every * (len(curve) + 1), cfg.steps + every, every):
         cpu, wall = time.process_time(), time.time()
-        losses = train_network(net, signal, data, cfg, ckpt, progress=progress, until=min(until, cfg.steps))
+        losses = train_network(net.to(train.default_device()), signal, data, cfg, ckpt, progress=progress,
+                               until=min(until, cfg.steps))
+        net.cpu()                            # the validation and the source run on the CPU
         cost["train_cpu_s"] += time.process_time() - cpu
         cost["wall_s"] += time.time() - wall
         curve.append({"step": len(losses), "val_cm": crop_error(NetworkSource(net, signal, S.signals.image_size),
