@@ -276,15 +276,20 @@ def attention_mask(valid_q: torch.Tensor, valid_k: torch.Tensor) -> torch.Tensor
 class LightGlueAttention(nn.Module):
     """The inner attention of kornia's LightGlue layers (no weights), with a bfloat16 path for
     the CPU: there the fused `scaled_dot_product_attention` kernel gains little from bfloat16
-    (`make bench`), so bfloat16 inputs take the explicit product softmax(q k^T / sqrt(d) + bias) v,
+    (`make bench`), so bfloat16 inputs of up to `EXPLICIT_MAX_LOGITS` logits (a batch of 8 pairs
+    up to ~720 keypoints a side) take the explicit product softmax(q k^T / sqrt(d) + bias) v,
     the scale and the mask's bias fused into one batched product and the softmax computed in
     float32. Other inputs (float32, CUDA) keep `scaled_dot_product_attention`, as kornia. q:
     (B, H, N, d), k, v: (B, H, S, d), mask: bool broadcastable to (B, H, N, S) (True: attend) ->
     (B, H, N, d); a fully masked row gives 0."""
 
+    # above this many logits (B H N S) the explicit product's memory traffic costs more than the
+    # fused kernel saves (`make bench`: x1.1 against x1.5 at 1024 keypoints, batch 8)
+    EXPLICIT_MAX_LOGITS = 2 ** 24
+
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None):
-        if q.dtype == torch.bfloat16 and q.device.type == "cpu":
-            (b, h, n, d), s = q.shape, k.shape[-2]
+        (b, h, n, d), s = q.shape, k.shape[-2]
+        if q.dtype == torch.bfloat16 and q.device.type == "cpu" and b * h * n * s <= self.EXPLICIT_MAX_LOGITS:
             if mask is None:
                 logits = (q * d ** -0.5) @ k.transpose(-1, -2)
             else:   # a finite bias: a fully masked row stays finite (and its gradient)

@@ -350,10 +350,14 @@ def test_missing_or_misshaped_inputs_are_errors():
         model(b)
 
 
-def test_bf16_attention_equals_float32_attention_and_keeps_masked_rows_finite():
-    """The CPU bfloat16 path of LightGlueAttention computes softmax(q k^T / sqrt(d)) v like the
-    float32 kernel (to bfloat16's ~3 significant digits); a fully masked query row (a padded
-    keypoint) gives 0 and a finite gradient."""
+@pytest.mark.parametrize("explicit_max_logits", [LightGlueAttention.EXPLICIT_MAX_LOGITS, 0],
+                         ids=["explicit product", "fused kernel above the size limit"])
+def test_bf16_attention_equals_float32_attention_and_keeps_masked_rows_finite(explicit_max_logits, monkeypatch):
+    """Both CPU bfloat16 paths of LightGlueAttention (the explicit product, and the fused kernel
+    above `EXPLICIT_MAX_LOGITS`) compute softmax(q k^T / sqrt(d)) v like the float32 kernel (to
+    bfloat16's ~3 significant digits); a fully masked query row (a padded keypoint) gives 0 and
+    a finite gradient."""
+    monkeypatch.setattr(LightGlueAttention, "EXPLICIT_MAX_LOGITS", explicit_max_logits)
     torch.manual_seed(0)
     q, k, v = (torch.randn(2, 4, 16, 8) for _ in range(3))
     mask = torch.ones(2, 1, 16, 16, dtype=torch.bool)
