@@ -284,7 +284,7 @@ class LightGlueAttention(nn.Module):
     (B, H, N, d); a fully masked row gives 0."""
 
     # above this many logits (B H N S) the explicit product's memory traffic costs more than the
-    # fused kernel saves (`make bench`: x1.1 against x1.5 at 1024 keypoints, batch 8)
+    # fused kernel saves (`make bench`: a training step x1.1 against x1.4 at 1024 keypoints, batch 8)
     EXPLICIT_MAX_LOGITS = 2 ** 24
 
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None):
