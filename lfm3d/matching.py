@@ -118,11 +118,9 @@ def load_view(image: str | Path | np.ndarray, mask: str | Path | np.ndarray | No
 def load_photo(image: str | Path | np.ndarray, mask: str | Path | np.ndarray | None = None, box=None, K=None,
                resize: int | None = None, names: tuple[str, ...] = ("mask", "box", "K", "resize")) -> tuple:
     """(photo (H,W,3) uint8, its `load_view` view) of a file or an array."""
-    if isinstance(image, np.ndarray):
-        rgb = check_image(image)
-        return rgb, view_to_match(rgb, mask, box, K, resize, names)
-    rgb = read_image(image)
-    return rgb, view_to_match(rgb, mask, box, K, resize, names, image)
+    path = None if isinstance(image, np.ndarray) else image
+    rgb = check_image(image) if path is None else read_image(path)
+    return rgb, view_to_match(rgb, mask, box, K, resize, names, path)
 
 
 def view_to_match(rgb: np.ndarray, mask: str | Path | np.ndarray | None = None, box=None, K=None,

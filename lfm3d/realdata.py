@@ -124,7 +124,7 @@ def view_pairs_in_band(views: list, band: tuple[float, float], min_baseline: flo
     an angle in [low, high) degrees and whose camera centres are more than `min_baseline` of the
     views' extent (the largest distance between two centres) apart: the same viewpoint twice (a
     ring's two ends) has no relative pose to estimate."""
-    centres = np.array([-v.cam_from_world[:3, :3].T @ v.cam_from_world[:3, 3] for v in views]).reshape(-1, 3)
+    centres = np.array([geometry.camera_center(v.cam_from_world) for v in views]).reshape(-1, 3)
     apart = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
     least = min_baseline * apart.max(initial=0.0)
     out = []
