@@ -26,6 +26,7 @@ from .matcher import MaskedBatchNorm1d, Matcher, MatcherConfig, autocast, config
 
 TRAINABLE = ("all", "3d_top")
 CHECKPOINT = "checkpoint.pt"
+BEST = "best.pt"                # the weights of the lowest validation loss (`TrainConfig.patience`)
 # what `train_matcher` needs of a checkpoint to resume it
 RESUME_KEYS = ("matcher_config", "train_config", "model", "optimizer", "scheduler", "step", "rng", "history")
 HISTORY = "history.json"
@@ -48,12 +49,18 @@ class TrainConfig:
     checkpoint_every: int = 100
     seed: int = 0
     bf16: bool = False              # forward in bfloat16 autocast (`matcher.autocast`; the loss in float32)
+    # Stop at the validation plateau: after `patience` validations in a row without a new lowest
+    # validation loss the run ends, and the model takes the weights of that lowest one (the
+    # schedule stays the one of `steps`). 0: every step, the last weights.
+    patience: int = 0
 
     def __post_init__(self):
         if self.trainable not in TRAINABLE:
             raise ValueError(f"trainable must be one of {TRAINABLE}, got {self.trainable!r}")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
+        if self.patience < 0:
+            raise ValueError(f"patience must be >= 0, got {self.patience}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -187,6 +194,18 @@ def validate(model: Matcher, pairs: list[dict], batch_size: int = 8,
     return {"loss": float(torch.cat(losses).mean()), "precision": precision, "recall": recall, **counts}
 
 
+def lowest_validation(val: list[dict]) -> dict | None:
+    """The validation record of lowest loss (the first of equals); None when there is none."""
+    return min(val, key=lambda v: v["loss"]) if val else None
+
+
+def plateaued(val: list[dict], patience: int) -> bool:
+    """Whether the last `patience` validations of `val` brought no new lowest loss (never for
+    patience 0)."""
+    best = lowest_validation(val)
+    return patience > 0 and best is not None and len(val) - 1 - val.index(best) >= patience
+
+
 def _rng_state() -> dict:
     state = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available():
@@ -215,7 +234,9 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     validation loss / precision / recall every `val_every` steps) for plotting. An existing
     checkpoint is resumed, if it was written with the same `config` and matcher config (else
     ValueError naming the fields that differ: another run needs another `out_dir`). `stop_at`
-    ends the run early at that step (an interruption). Returns the history. Torch's random
+    ends the run early at that step (an interruption). With `config.patience` the run also ends
+    at the validation plateau (`plateaued`), the weights of the lowest validation loss kept in
+    `out_dir/best.pt` and loaded into `model` at the end. Returns the history. Torch's random
     generator runs seeded by `config.seed` inside and is restored after: the caller's random
     state is left as it was."""
     devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
@@ -233,6 +254,8 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
         raise ValueError(f"batch_size {config.batch_size} is not divisible by the world size {world}")
     if len(train_pairs) == 0:
         raise ValueError("no training pairs")
+    if config.patience and not val_pairs:
+        raise ValueError(f"patience {config.patience} stops at the validation plateau: give validation pairs")
     model.to(device)
     params = set_trainable(model, config)
     optimizer = torch.optim.Adam(parameter_groups(model, params, config))
@@ -262,10 +285,26 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
             "scheduler": scheduler.state_dict(), "step": step, "rng": _rng_state(), "history": history})
         io.write_json(out_dir / HISTORY, history)
 
+    best_path = out_dir / BEST
+
+    def validated() -> bool:
+        """Validate (rank 0), keep the weights of a new lowest loss; whether the plateau is reached
+        (the same answer on every rank)."""
+        if rank == 0:
+            history["val"].append({"step": step, **validate(model, val_pairs, config.batch_size, device, config.bf16)})
+            if config.patience and lowest_validation(history["val"]) is history["val"][-1]:
+                io.save_checkpoint(best_path, {"step": step, "model": model.state_dict()})
+        stop = torch.tensor([int(rank == 0 and plateaued(history["val"], config.patience))], device=device)
+        if world > 1:
+            torch.distributed.broadcast(stop, 0)
+        return bool(stop)
+
     end = config.steps if stop_at is None else min(stop_at, config.steps)
+    if plateaued(history["val"], config.patience):     # a resumed run that had stopped
+        end = step
     bar = tqdm(total=config.steps, initial=step, disable=not progress or rank != 0, desc="train", leave=False)
-    if val_pairs and rank == 0 and step == 0 and not history["val"]:   # the starting point of the curves
-        history["val"].append({"step": 0, **validate(model, val_pairs, config.batch_size, device, config.bf16)})
+    if val_pairs and step == 0 and not history["val"] and validated():   # the starting point of the curves
+        end = step
     train_mode(model)
     while step < end:
         picked = batch_indices(step, len(train_pairs), config.batch_size, config.seed)[rank::world]
@@ -285,14 +324,18 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
         step += 1
         bar.update(1)
         bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
-        if val_pairs and rank == 0 and (step % config.val_every == 0 or step == config.steps):
-            history["val"].append({"step": step, **validate(model, val_pairs, config.batch_size, device, config.bf16)})
+        if val_pairs and (step % config.val_every == 0 or step == config.steps):
+            if validated():
+                end = step
             train_mode(model)
         if step % config.checkpoint_every == 0 or step == end:
             save()
     bar.close()
     if step == end:
         save()
+    if config.patience and (step == config.steps or plateaued(history["val"], config.patience)):
+        load_matcher_state(model, io.load_checkpoint(best_path, ("step", "model"))["model"], source=str(best_path),
+                           source_config=asdict(model.config))
     return history
 
 

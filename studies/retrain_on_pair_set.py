@@ -53,7 +53,7 @@ def pair_set_scale(instances: int, pairs: int, angle: tuple[float, float], steps
                                matcher_release=dataclasses.replace(
                                    S.matcher_release, instances=(start, start + instances), pairs=pairs,
                                    steps=steps or S.matcher_release.steps,
-                                   variant_steps=() if steps else S.matcher_release.variant_steps))
+                                   variant_recipes=() if steps else S.matcher_release.variant_recipes))
 
 
 def main():

@@ -17,6 +17,7 @@ from lfm3d.io import CorruptFileError
 from lfm3d.matcher import Matcher
 from lfm3d.signalnet import UNet
 from lfm3d.signals import Oracle
+from lfm3d.train import plateaued
 
 
 def released_smoke():
@@ -47,12 +48,19 @@ def check_matcher_card(name: str, variant, seed: int, scale, folder=None) -> dic
     config = matchers.variant_config("release", variant)
     assert card["architecture"] == json.loads(json.dumps(dataclasses.asdict(config)))
     assert card["recipe"]["scale"] == "release"
-    recipe = json.loads(json.dumps(dataclasses.asdict(scale.for_release_matcher(variant.name).matcher_release)))
-    assert recipe.pop("variant_steps") == []       # always, as trained; cards before it lack the field
-    assert {k: v for k, v in card["recipe"]["release"].items() if k != "variant_steps"} == recipe
+    trained_as = scale.for_release_matcher(variant.name).matcher_release
+    recipe = json.loads(json.dumps(dataclasses.asdict(trained_as)))
+    assert recipe.pop("variant_recipes") == []       # always, as trained
+    carded = dict(card["recipe"]["release"])
+    assert carded.pop("variant_recipes", []) == carded.pop("variant_steps", []) == []   # (its name before)
+    defaults = json.loads(json.dumps(dataclasses.asdict(MatcherReleaseScale())))
+    assert {**{k: defaults[k] for k in recipe}, **carded} == recipe   # a field a card lacks came later: its default
     assert card["recipe"]["seed"] == seed and card["recipe"]["train"]["seed"] == seed
-    assert card["steps"] == card["curve"][-1]["step"] == card["recipe"]["train"]["steps"] == \
-        card["recipe"]["release"]["steps"] == scale.matcher_release.steps_of(variant.name)
+    assert card["recipe"]["train"]["steps"] == card["recipe"]["release"]["steps"] == trained_as.steps
+    assert card["recipe"]["train"].get("patience", 0) == trained_as.patience
+    assert card["recipe"]["train"].get("bf16", False) == trained_as.bf16
+    assert card["steps"] == card["curve"][-1]["step"] <= trained_as.steps    # fewer: stopped at the plateau
+    assert card["steps"] == trained_as.steps or plateaued(card["curve"], trained_as.patience)
     assert card["commit"] and card["machine"] and card["wall_s"] > 0 and card["train_loss"]
     # written in the smallest encoding within the tolerance it was chosen at (0.5 points: uncarded)
     assert card["dtype"] == release._smallest_encoding(card["precision"], tolerance=card.get("encoding_tolerance", 0.005))
@@ -80,9 +88,10 @@ def test_every_staged_matcher_card_matches_its_weights_and_the_next_recipe(name)
 def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage(monkeypatch, tmp_path, capsys):
     monkeypatch.setenv("LFM3D_MODELS", str(tmp_path))
     now = get_scale("release").matcher_release          # a next release: the shoe 2D matcher longer
-    planted = dataclasses.replace(now, variant_steps=tuple(
-        (n, s) for n, s in now.variant_steps if n != "SG-Finetuned (shoe)") + (("SG-Finetuned (shoe)", 3000),))
-    assert release.next_matchers(now) == {} == release.NEXT_MATCHERS    # the release itself: nothing to stage
+    planted = dataclasses.replace(now, variant_recipes=tuple(
+        (n, r) for n, r in now.variant_recipes if n != "SG-Finetuned (shoe)") + (("SG-Finetuned (shoe)", (("steps", 3000),)),))
+    assert release.next_matchers(now) == {}                 # the release itself: nothing to stage
+    monkeypatch.setattr(release, "NEXT_MATCHERS", {})
     assert release.main(["--next", "--list"]) == 0 and "no next release is pending" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         release.main(["--next", "--only", "matcher-sg-finetuned-shoe-seed0"])
@@ -91,7 +100,7 @@ def test_release_next_trains_into_models_next_and_refuses_what_it_does_not_stage
     assert sorted(release.NEXT_MATCHERS) == ["matcher-sg-finetuned-shoe-seed0", "matcher-sg-finetuned-shoe-seed1"]
     calls = []
     monkeypatch.setattr(release, "release_matcher", lambda *a, **k: calls.append((a, k)) or {
-        "curve": [{"precision": 0.5, "recall": 0.2}], "steps": 3000, "dtype": "int4-delta", "bytes": 1})
+        "curve": [{"step": 3000, "precision": 0.5, "recall": 0.2}], "steps": 3000, "dtype": "int4-delta", "bytes": 1})
     name = "matcher-sg-finetuned-shoe-seed0"
     assert release.main(["--next", "--only", name]) == 0
     (args, kwargs), = calls
@@ -174,7 +183,7 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
     with pytest.raises(models.ModelMismatchError, match="signal_gate"):
         methods.load_variant(wider, variant.name, 1)
     longer = dataclasses.replace(S, matcher_release=dataclasses.replace(
-        S.matcher_release, variant_steps=((variant.name, 4),)))      # a recipe of more steps: not this model
+        S.matcher_release, variant_recipes=((variant.name, (("steps", 4),)),)))   # a recipe of more steps: not this model
     with pytest.raises(models.ModelMismatchError, match="trained for 3 steps.*for 4"):
         methods.load_variant(longer, variant.name, 1)
     card = release.release_matcher(longer, variant, 1, progress=False)      # trained anew at its own steps
@@ -446,25 +455,47 @@ def test_one_seed_variants_are_released_for_the_first_seed_only():
     assert every == {v.name for v in matchers.all_variants()}      # release trains every variant of the tables
 
 
-def test_variant_steps_train_and_key_a_release_matcher_at_its_own_steps():
-    """A variant of `variant_steps` is trained, keyed and described at its own steps; the others
-    keep the recipe's, and so keep their artefacts (no retraining of what is unchanged)."""
+def test_variant_recipes_train_and_key_a_release_matcher_by_its_own_recipe():
+    """A variant of `variant_recipes` is trained, keyed and described by its own recipe (steps,
+    pair set, bf16, patience); the others keep the recipe's, and so keep their artefacts (no
+    retraining of what is unchanged)."""
     S = get_scale("smoke")
     long, short = "LFM-3D NOCS (shoe)", "SG-Finetuned (shoe)"
-    r = MatcherReleaseScale(variants=(short, long), steps=3, variant_steps=((long, 7),))
+    own = (("steps", 7), ("instances", (100, 104)), ("pairs", 6), ("bf16", True), ("patience", 2))
+    r = MatcherReleaseScale(variants=(short, long), steps=3, variant_recipes=((long, own),))
     L = dataclasses.replace(S, matcher_release=r)
     assert (r.steps_of(long), r.steps_of(short)) == (7, 3)
-    assert matchers.release_training_config(L.for_release_matcher(long), 1).steps == 7
-    assert matchers.release_training_config(L.for_release_matcher(short), 1).steps == 3
-    as_if_all = dataclasses.replace(S, matcher_release=dataclasses.replace(r, steps=7, variant_steps=()))
-    as_before = dataclasses.replace(S, matcher_release=dataclasses.replace(r, variant_steps=()))
+    cfg = matchers.release_training_config(L.for_release_matcher(long), 1)
+    assert (cfg.steps, cfg.bf16, cfg.patience) == (7, True, 2)
+    cfg = matchers.release_training_config(L.for_release_matcher(short), 1)
+    assert (cfg.steps, cfg.bf16, cfg.patience) == (3, False, 0)
+    pairs = datasets.pair_config(L.for_release_matcher(long), "release-train", ["shoe"])
+    assert pairs.instances == (100, 101, 102, 103) and pairs.n_pairs == 6
+    as_if_all = dataclasses.replace(S, matcher_release=dataclasses.replace(r, variant_recipes=(), **dict(own)))
+    as_before = dataclasses.replace(S, matcher_release=dataclasses.replace(r, variant_recipes=()))
     for name, same in ((long, as_if_all), (short, as_before)):
         variant = matchers.variant_by_name(name)
         assert matchers.release_artefact(L.for_release_matcher(name), variant, 1).key == \
             matchers.release_artefact(same, variant, 1).key
-    assert "3 steps (7: LFM-3D NOCS (shoe))" in results.results_header(L, 0)
+    assert "3 steps (7, instances (100, 104), pairs 6, bf16 True, patience 2: LFM-3D NOCS (shoe))" in \
+        results.results_header(L, 0)
     with pytest.raises(ValueError, match="not released"):
-        MatcherReleaseScale(variants=(short,), variant_steps=((long, 7),))
+        MatcherReleaseScale(variants=(short,), variant_recipes=((long, (("steps", 7),)),))
+    with pytest.raises(ValueError, match="not recipe fields"):
+        MatcherReleaseScale(variants=(short,), variant_recipes=((short, (("seeds", (3,)),)),))
+
+
+def test_the_next_release_retrains_the_shoe_matchers_on_four_times_the_pairs():
+    """What `release --next` stages: the seven shoe matchers, 8192 pairs of 256 instances, bf16,
+    stopped at the plateau; the camera and generic ones unchanged (not staged)."""
+    shoe = {"SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)", "LFM-3D NOCS (shoe, rendered NOCS)"}
+    assert {v.name for v, _ in release.NEXT_MATCHERS.values()} == shoe and len(release.NEXT_MATCHERS) == 7
+    S = release.NEXT_SCALE.for_release_matcher("LFM-3D NOCS (shoe)")
+    r = S.matcher_release
+    assert r.pairs >= 4 * get_scale("release").matcher_release.pairs and r.instances[1] - r.instances[0] >= 256
+    assert r.instances[1] <= S.train.val_instances[0]          # no validation instance among them
+    assert r.bf16 and r.patience > 0
+    assert matchers.release_training_config(S, 0).patience == r.patience
 
 
 def test_all_released_weights_stay_under_60_mb():

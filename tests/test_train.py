@@ -20,8 +20,9 @@ from lfm3d.geometry import apply_homography
 from lfm3d.groundtruth import homography_labels
 from lfm3d.matcher import Matcher, MatcherConfig
 from lfm3d.signals import Oracle
+from lfm3d import train
 from lfm3d.train import (CHECKPOINT, HISTORY, TrainConfig, assignment_nll, load_trained, lr_factor, main, pair_matcher,
-                         train_matcher, validate)
+                         plateaued, train_matcher, validate)
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parent.parent
@@ -142,6 +143,42 @@ def test_interrupted_run_resumes_to_the_same_weights(tmp_path):
     assert json.dumps(h_whole, sort_keys=True) == json.dumps(h_resumed, sort_keys=True)   # NaN-aware
     loaded = load_trained(tmp_path / "b" / CHECKPOINT)
     assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), whole.state_dict().values()))
+
+
+def test_plateau_is_patience_validations_without_a_new_lowest_loss():
+    val = [{"loss": x} for x in (5.0, 4.0, 3.0, 3.0, 3.5, 3.1)]
+    assert not plateaued(val, 0) and not plateaued([], 2)
+    assert plateaued(val, 3) and not plateaued(val, 4)      # the first 3.0 is the lowest; a tie is no gain
+    assert not plateaued(val[:4], 3)
+
+
+def test_training_stops_at_the_validation_plateau_with_the_lowest_loss_weights(tmp_path, monkeypatch):
+    """A planted validation curve (lowest at step 2, patience 3): the run stops at step 5 with the
+    weights it had at step 2 (a run interrupted there), and a rerun trains no further."""
+    losses = [5.0, 4.0, 3.0, 3.2, 3.1, 3.3]
+
+    def planted(model, pairs, *args, **kwargs):       # the n-th validation's loss
+        seen.append(len(seen))
+        return {"loss": losses[seen[-1]], "precision": 0.5, "recall": 0.5}
+
+    monkeypatch.setattr(train, "validate", planted)
+    pairs, val = synthetic_pairs(6, 24, 32, seed=3), synthetic_pairs(2, 24, 32, seed=4)
+    cfg = TrainConfig(steps=20, batch_size=2, lr=1e-3, val_every=1, checkpoint_every=1, patience=3)
+    seen = []
+    model = tiny()
+    history = train_matcher(model, pairs, tmp_path / "a", cfg, val, device="cpu", progress=False)
+    assert len(history["train"]) == 5 and [v["step"] for v in history["val"]] == [0, 1, 2, 3, 4, 5]
+    seen = []
+    at_2 = tiny()
+    train_matcher(at_2, pairs, tmp_path / "b", cfg, val, device="cpu", progress=False, stop_at=2)
+    for (name, a), b in zip(model.state_dict().items(), at_2.state_dict().values()):
+        assert torch.equal(a, b), name
+    seen = list(range(6))     # a rerun of the stopped run: no step, no validation (would fail), the same weights
+    again = tiny(seed=9)
+    assert train_matcher(again, pairs, tmp_path / "a", cfg, val, device="cpu", progress=False) == history
+    assert all(torch.equal(a, b) for a, b in zip(again.state_dict().values(), model.state_dict().values()))
+    with pytest.raises(ValueError, match="validation pairs"):
+        train_matcher(tiny(), pairs, tmp_path / "c", cfg, None, device="cpu", progress=False)
 
 
 def test_3d_top_trains_only_the_3d_branch_and_top_layers(tmp_path):

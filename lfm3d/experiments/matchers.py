@@ -282,8 +282,12 @@ def stage1_or_pretrained(scale: str | Scale, progress: bool = True) -> Matcher:
 
 # ---------------------------------------------------------------------- release matchers
 def release_training_config(scale: str | Scale, seed: int) -> train.TrainConfig:
+    """The stage-2 recipe with the release recipe's steps, bf16 and patience (`scale` as
+    `Scale.for_release_matcher` gives it) at training seed `seed`."""
     S = get_scale(scale)
-    return train_config_from_scale(S, "stage2", steps=S.matcher_release.steps, seed=seed)
+    r = S.matcher_release
+    return train_config_from_scale(S, "stage2", steps=r.steps, seed=seed, bf16=r.bf16 or S.train.bf16,
+                                   patience=r.patience)
 
 
 def release_artefact(scale: str | Scale, variant: Variant, seed: int) -> Artefact:

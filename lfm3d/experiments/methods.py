@@ -82,9 +82,9 @@ def load_variant(scale: str | Scale, name: str, seed: int | None = None, progres
         config = variant_config(S, variant)
         model = Matcher(config, pretrained=False)
         card = models.load_model(release_name(variant, seed), model, asdict(config), lightglue_base(config))
-        steps = S.matcher_release.steps_of(name)
-        if card["steps"] != steps:
-            raise models.ModelMismatchError(f"released model {card['name']!r} was trained for {card['steps']} steps, "
+        steps, trained = S.matcher_release.steps_of(name), card["recipe"]["train"]["steps"]   # schedules' lengths
+        if trained != steps:
+            raise models.ModelMismatchError(f"released model {card['name']!r} was trained for {trained} steps, "
                                             f"scale {S.name!r} trains {name!r} for {steps}: retrain it (`make train`)")
         return model.eval()
     if seed not in (None, S.seed):

@@ -197,6 +197,9 @@ def release_matcher(scale: str | Scale, variant: matchers.Variant, seed: int, pr
                      "instance_range": list(S.matcher_release.instances),
                      "val_instance_range": list(S.train.val_instances)},
             "code": made["code"], "steps": len(history["train"]), "train_cpu_s": cost["train_cpu_s"],
+            # the step whose weights these are: the lowest validation loss's with a patience, else the last
+            "selected_step": (train.lowest_validation(history["val"])["step"] if S.matcher_release.patience
+                              else len(history["train"])),
             "wall_s": cost["wall_s"], "machine": sessions[-1].get("machine"), "commit": sessions[-1].get("commit"),
             "sessions": cost["sessions"],
             "curve": [{k: v[k] for k in ("step", "loss", "precision", "recall")} for v in history["val"]],
@@ -526,8 +529,9 @@ def _main_next(p: argparse.ArgumentParser, args) -> int:
 def _prepare(scale: str | Scale, names: list[str]) -> None:
     """Render and featurise the training and validation pairs of release matchers `names`."""
     for name in names:
+        variant = release_matchers(scale)[name][0]
         for split in ("release-train", "val"):
-            matchers.variant_pairs(scale, release_matchers(scale)[name][0], True, split)
+            matchers.variant_pairs(get_scale(scale).for_release_matcher(variant.name), variant, True, split)
 
 
 def _repack(scale: str | Scale, of: dict, names: list[str], folder: Path | None = None) -> None:
@@ -538,8 +542,10 @@ def _repack(scale: str | Scale, of: dict, names: list[str], folder: Path | None 
 
 
 def _report(name: str, card: dict, t0: float, how: str = "trained", path: Path | None = None) -> None:
-    last = card["curve"][-1]
-    print(f"{name}: {how}, {card['steps']} steps, validation precision {100 * last['precision']:.1f} % recall "
+    chosen = card.get("selected_step", card["steps"])      # cards before patience: the last
+    last = next(v for v in card["curve"] if v["step"] == chosen)
+    print(f"{name}: {how}, {card['steps']} steps (weights of step {chosen}), validation precision "
+          f"{100 * last['precision']:.1f} % recall "
           f"{100 * last['recall']:.1f} %, {card['dtype']}, {card['bytes'] / 1e6:.1f} MB -> "
           f"{path or models.weights_path(name)} ({time.time() - t0:.0f} s)")
 

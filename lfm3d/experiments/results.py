@@ -401,11 +401,13 @@ def write_results_markdown(figures_dir: str | Path) -> Path:
 
 
 def _release_steps(r) -> str:
-    """'750 steps', or with `variant_steps`: '750 steps (1500: A, B)' (a MatcherReleaseScale)."""
-    by_steps = {}
-    for name, steps in r.variant_steps:
-        by_steps.setdefault(steps, []).append(name)
-    return f"{r.steps} steps" + "".join(f" ({steps}: {', '.join(names)})" for steps, names in by_steps.items())
+    """'750 steps', or with `variant_recipes`: '750 steps (1500: A, B; 6000, pairs 8192: C)' (a
+    MatcherReleaseScale)."""
+    by_recipe = {}
+    for name, recipe in r.variant_recipes:
+        by_recipe.setdefault(recipe, []).append(name)
+    say = lambda recipe: ", ".join(str(v) if k == "steps" else f"{k} {v}" for k, v in recipe)  # noqa: E731
+    return f"{r.steps} steps" + "".join(f" ({say(recipe)}: {', '.join(names)})" for recipe, names in by_recipe.items())
 
 
 def results_header(scale, seed: int) -> str:

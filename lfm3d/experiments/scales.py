@@ -130,17 +130,20 @@ class MatcherReleaseScale:
     `variants` (matchers.Variant names) trained for every seed in `seeds`, `one_seed_variants`
     for the first seed only, each on the pair sets of its classes (a generic variant: every
     seen class), `pairs` pairs a class (`DataScale.train_angle`) of its instances [instances),
-    validated like every stage-2 matcher (`TrainScale.val_instances`)."""
+    validated like every stage-2 matcher (`TrainScale.val_instances`); `variant_recipes` trains
+    some variants by another recipe (other steps, another pair set)."""
     variants: tuple[str, ...] = ()
     seeds: tuple[int, ...] = (0, 1)
     one_seed_variants: tuple[str, ...] = ()
     instances: tuple[int, int] = (100, 164)
     pairs: int = 2048
     image_size: int = 256
-    steps: int = 750
-    # (variant name, steps) of those trained for other than `steps` (the schedule's shape
-    # stretched: `train.lr_factor` scales its phases with the steps).
-    variant_steps: tuple[tuple[str, int], ...] = ()
+    steps: int = 750                 # the schedule's length (`train.lr_factor` scales its phases with it)
+    bf16: bool = False               # the forward in bfloat16 autocast (`TrainConfig.bf16`)
+    patience: int = 0                # stop at the validation plateau (`TrainConfig.patience`; 0: all `steps`)
+    # (variant name, ((field, value), ...)) of the variants trained by another recipe than the
+    # fields above say, e.g. ("SG-Finetuned (shoe)", (("steps", 1500),)): `of_variant` applies it.
+    variant_recipes: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
     # Load them from models/ (checked against their cards); False: train them on first use
     # into runs/ like every other variant (the smoke preset's tiny stand-ins).
     from_models: bool = False
@@ -149,9 +152,14 @@ class MatcherReleaseScale:
         both = set(self.variants) & set(self.one_seed_variants)
         if both:
             raise ValueError(f"{sorted(both)} are both in variants and one_seed_variants")
-        stray = {name for name, _ in self.variant_steps} - set(self.names)
+        stray = {name for name, _ in self.variant_recipes} - set(self.names)
         if stray:
-            raise ValueError(f"variant_steps names {sorted(stray)}, which are not released")
+            raise ValueError(f"variant_recipes names {sorted(stray)}, which are not released")
+        fields = {f.name for f in dataclasses.fields(self)} - {"variants", "seeds", "one_seed_variants",
+                                                              "variant_recipes", "from_models"}
+        unknown = {k for _, recipe in self.variant_recipes for k, _ in recipe} - fields
+        if unknown:
+            raise ValueError(f"variant_recipes sets {sorted(unknown)}, which are not recipe fields {sorted(fields)}")
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -163,12 +171,12 @@ class MatcherReleaseScale:
         return self.seeds if name in self.variants else self.seeds[:1] if name in self.one_seed_variants else ()
 
     def steps_of(self, name: str) -> int:
-        """The training steps of release matcher `name`."""
-        return dict(self.variant_steps).get(name, self.steps)
+        """The training steps (the schedule's length) of release matcher `name`."""
+        return self.of_variant(name).steps
 
     def of_variant(self, name: str) -> MatcherReleaseScale:
-        """This release recipe as `name` is trained: its own `steps`, no `variant_steps`."""
-        return dataclasses.replace(self, steps=self.steps_of(name), variant_steps=())
+        """This release recipe as `name` is trained: its own fields, no `variant_recipes`."""
+        return dataclasses.replace(self, variant_recipes=(), **dict(dict(self.variant_recipes).get(name, ())))
 
     def releases(self) -> tuple[tuple[str, int], ...]:
         """(variant name, training seed) of every release matcher."""
@@ -185,18 +193,25 @@ RELEASE_MATCHERS = MatcherReleaseScale(
     variants=("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)"),
     one_seed_variants=("SG-Finetuned (camera)", "SG + MDE (camera)", "LFM-3D MDE (camera)", "SG-Finetuned (generic)",
                        "LFM-3D MDE (generic)", "LFM-3D NOCS (shoe, rendered NOCS)"),
-    variant_steps=tuple((name, 1500) for name in ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)",
-                                                  "LFM-3D NOCS (shoe, rendered NOCS)")),
+    variant_recipes=tuple((name, (("steps", 1500),)) for name in (
+        "SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)", "LFM-3D NOCS (shoe, rendered NOCS)")),
     from_models=True)
 
 # The next release of the matchers, staged into models/next/ a few a session when its matchers
 # take longer than a session to train (`python -m lfm3d.experiments.release --next`; a model
 # already there with its recipe's key is kept, not retrained; one the code no longer keys so,
 # e.g. after an edit of lfm3d/matcher.py, lfm3d/train.py or experiments/matchers.py, is stale
-# and retrained only with --retrain-stale) and promoted together (their files moved to models/,
-# its variant_steps into RELEASE_MATCHERS) once all are there: every row of a comparison keeps
-# one schedule. None is pending: the 1500-step shoe matchers were promoted.
-NEXT_RELEASE_MATCHERS = RELEASE_MATCHERS
+# and retrained only with --retrain-stale: an edit there also orphans a half-trained run in
+# runs/) and promoted together (their files moved to models/, its variant_recipes into
+# RELEASE_MATCHERS) once all are there: every row of a comparison keeps one schedule.
+# Pending: the seven shoe matchers on 4x the pairs (8192 of 256 instances instead of 2048 of 64;
+# the 2048-pair runs fit their pairs by step ~1000, docs/studies.md), in bf16 (parity at 300 steps:
+# studies/results/bf16_parity.md), each until its validation loss stops falling (6 validations,
+# 600 steps, without a new lowest; the schedule's length 6000 steps), the weights of the lowest kept.
+NEXT_SHOE_RECIPE = (("steps", 6000), ("instances", (100, 356)), ("pairs", 8192), ("bf16", True), ("patience", 6))
+NEXT_RELEASE_MATCHERS = dataclasses.replace(RELEASE_MATCHERS, variant_recipes=tuple(
+    (name, NEXT_SHOE_RECIPE) for name in ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)",
+                                          "LFM-3D NOCS (shoe, rendered NOCS)")))
 
 
 @dataclass(frozen=True)
@@ -231,7 +246,7 @@ SCALES: dict[str, Scale] = {
                             steps=3, batch_size=2, image_size=32, eval_every=3, eval_views=4, eval_instance_views=2),
         # the release recipe at smoke size, trained on first use (tests load it from a temporary LFM3D_MODELS)
         matcher_release=dataclasses.replace(RELEASE_MATCHERS, instances=(100, 102), pairs=4, image_size=128, steps=3,
-                                            variant_steps=(), from_models=False),
+                                            variant_recipes=(), from_models=False),
     ),
     "small": Scale(name="small"),
     # The paper's regime as far as a 2-core CPU allows: the release signal networks and
