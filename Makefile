@@ -18,7 +18,7 @@ export OMP_NUM_THREADS ?= 2
 # Headless OpenGL through EGL with Mesa's software rasterizer (llvmpipe).
 GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libopengl0
 
-.PHONY: setup test unit notebooks figures train bench lab clean
+.PHONY: setup test unit notebooks figures train train-next bench lab clean
 setup: $(VENV)/.installed
 
 # Headless OpenGL (EGL, Mesa llvmpipe) from Debian when run as root and missing; then the venv,
@@ -85,6 +85,19 @@ endif
 lab: setup
 	@test -x $(VENV)/bin/jupyter-lab || $(PIP) install -q --disable-pip-version-check jupyterlab
 	$(VENV)/bin/jupyter-lab notebooks/
+
+
+# The next release's matchers (scales.NEXT_RELEASE_MATCHERS) into models/next/ (models/README.md):
+# their pair sets (both cores), then two queues of one thread each, the headline pair (2D and
+# LFM-3D) of seed 0 first, then seed 1's; resumable (a rerun continues each run where it stopped
+# and keeps what is staged).
+NEXT = OMP_NUM_THREADS=1 $(PY) -m lfm3d.experiments.release --next
+NEXT_QUEUE0 = matcher-sg-finetuned-shoe-seed0 matcher-sg-finetuned-shoe-seed1 matcher-sg-nocs-shoe-seed0 \
+  matcher-lfm-3d-nocs-shoe-rendered-nocs-seed0
+NEXT_QUEUE1 = matcher-lfm-3d-nocs-shoe-seed0 matcher-lfm-3d-nocs-shoe-seed1 matcher-sg-nocs-shoe-seed1
+train-next: setup
+	OMP_NUM_THREADS=2 $(PY) -m lfm3d.experiments.release --next --prepare
+	$(NEXT) --only $(NEXT_QUEUE0) & q0=$$!; $(NEXT) --only $(NEXT_QUEUE1) & q1=$$!; wait $$q0 && wait $$q1
 
 bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

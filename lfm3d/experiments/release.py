@@ -403,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scale", type=cli.scale, default="release",
                    help="whose recipe (default release); runs/<scale>/ holds the training, models/ the result")
     p.add_argument("--device", choices=("cuda", "cpu"), default=None,
-                   help="where the matchers train (default: cuda when torch sees one); the signal networks train on the CPU")
+                   help="where the matchers and signal networks train (default: cuda when torch sees one)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PATH=VALUE",
                    help="override one recipe value of the scale (scales.py), e.g. train.bf16=true, matcher_release.steps=3000")
     p.add_argument("--export", metavar="DIR",
