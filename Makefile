@@ -73,12 +73,12 @@ ifneq ($(SCALE)$(DEVICE)$(SET),release)
 	$(PY) -m lfm3d.experiments.release $(TRAIN_ARGS)
 else
 	$(RELEASE) --only nocs-shoe & nocs=$$!; $(RELEASE) --only inverse-depth-seen & depth=$$!; \
-	wait $$nocs && wait $$depth
+	wait $$nocs; a=$$?; wait $$depth; b=$$?; test $$a = 0 -a $$b = 0
 	$(RELEASE) --prepare --only $(SHOE:=-seed0) matcher-lfm-3d-nocs-shoe-rendered-nocs-seed0 & shoe=$$!; \
 	$(RELEASE) --prepare --only matcher-sg-mde-camera-seed0 matcher-lfm-3d-mde-camera-seed0 & camera=$$!; \
-	wait $$shoe && wait $$camera
+	wait $$shoe; a=$$?; wait $$camera; b=$$?; test $$a = 0 -a $$b = 0
 	$(RELEASE) --prepare --only matcher-lfm-3d-mde-generic-seed0
-	$(RELEASE) --only $(QUEUE0) & q0=$$!; $(RELEASE) --only $(QUEUE1) & q1=$$!; wait $$q0 && wait $$q1
+	$(RELEASE) --only $(QUEUE0) & q0=$$!; $(RELEASE) --only $(QUEUE1) & q1=$$!; wait $$q0; a=$$?; wait $$q1; b=$$?; test $$a = 0 -a $$b = 0
 endif
 
 # JupyterLab is not a dependency of the package: installed into the venv on first use.
@@ -97,7 +97,7 @@ NEXT_QUEUE0 = matcher-sg-finetuned-shoe-seed0 matcher-sg-finetuned-shoe-seed1 ma
 NEXT_QUEUE1 = matcher-lfm-3d-nocs-shoe-seed0 matcher-lfm-3d-nocs-shoe-seed1 matcher-sg-nocs-shoe-seed1
 train-next: setup
 	OMP_NUM_THREADS=2 $(PY) -m lfm3d.experiments.release --next --prepare
-	$(NEXT) --only $(NEXT_QUEUE0) & q0=$$!; $(NEXT) --only $(NEXT_QUEUE1) & q1=$$!; wait $$q0 && wait $$q1
+	$(NEXT) --only $(NEXT_QUEUE0) & q0=$$!; $(NEXT) --only $(NEXT_QUEUE1) & q1=$$!; wait $$q0; a=$$?; wait $$q1; b=$$?; test $$a = 0 -a $$b = 0
 
 bench: setup
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

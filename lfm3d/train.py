@@ -26,7 +26,7 @@ from .matcher import MaskedBatchNorm1d, Matcher, MatcherConfig, autocast, config
 
 TRAINABLE = ("all", "3d_top")
 CHECKPOINT = "checkpoint.pt"
-BEST = "best.pt"                # the weights of the lowest validation loss (`TrainConfig.patience`)
+MODEL = "model.pt"              # the trained model `main` writes: {"matcher_config", "model", "history"}
 # what `train_matcher` needs of a checkpoint to resume it
 RESUME_KEYS = ("matcher_config", "train_config", "model", "optimizer", "scheduler", "step", "rng", "history")
 HISTORY = "history.json"
@@ -235,8 +235,8 @@ def train_matcher(model: Matcher, train_pairs: list[dict], out_dir: str | Path, 
     checkpoint is resumed, if it was written with the same `config` and matcher config (else
     ValueError naming the fields that differ: another run needs another `out_dir`). `stop_at`
     ends the run early at that step (an interruption). With `config.patience` the run also ends
-    at the validation plateau (`plateaued`), the weights of the lowest validation loss kept in
-    `out_dir/best.pt` and loaded into `model` at the end. Returns the history. Torch's random
+    at the validation plateau (`plateaued`), and `model` ends with the weights of the lowest
+    validation loss (kept in the checkpoint beside the last ones). Returns the history. Torch's random
     generator runs seeded by `config.seed` inside and is restored after: the caller's random
     state is left as it was."""
     devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
@@ -261,7 +261,7 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
     optimizer = torch.optim.Adam(parameter_groups(model, params, config))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
     history: dict = {"train": [], "val": []}
-    step = 0
+    step, best = 0, None        # best: {"step", "model"} of the lowest validation loss (with a patience)
     checkpoint_path = out_dir / CHECKPOINT
     if resume and checkpoint_path.exists():
         state = io.load_checkpoint(checkpoint_path, RESUME_KEYS)
@@ -271,6 +271,7 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         step, history = int(state["step"]), state["history"]
+        best = state.get("best")
         _set_rng_state(state["rng"])
     net = model
     if world > 1 or (torch.distributed.is_available() and torch.distributed.is_initialized()):
@@ -282,29 +283,31 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
         io.save_checkpoint(checkpoint_path, {
             "matcher_config": asdict(model.config), "train_config": asdict(config),
             "model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "scheduler": scheduler.state_dict(), "step": step, "rng": _rng_state(), "history": history})
+            "scheduler": scheduler.state_dict(), "step": step, "rng": _rng_state(), "history": history,
+            **({"best": best} if best is not None else {})})
         io.write_json(out_dir / HISTORY, history)
 
-    best_path = out_dir / BEST
-
     def validated() -> bool:
-        """Validate (rank 0), keep the weights of a new lowest loss; whether the plateau is reached
-        (the same answer on every rank)."""
+        """Validate (rank 0); with a patience, every rank keeps its weights at a new lowest loss.
+        Returns whether the plateau is reached (the same answer on every rank)."""
+        nonlocal best
         if rank == 0:
             history["val"].append({"step": step, **validate(model, val_pairs, config.batch_size, device, config.bf16)})
-            if config.patience and lowest_validation(history["val"]) is history["val"][-1]:
-                io.save_checkpoint(best_path, {"step": step, "model": model.state_dict()})
-        stop = torch.tensor([int(rank == 0 and plateaued(history["val"], config.patience))], device=device)
+        flags = torch.tensor([int(rank == 0 and lowest_validation(history["val"]) is history["val"][-1]),
+                              int(rank == 0 and plateaued(history["val"], config.patience))], device=device)
         if world > 1:
-            torch.distributed.broadcast(stop, 0)
-        return bool(stop)
+            torch.distributed.broadcast(flags, 0)
+        if config.patience and flags[0]:
+            best = {"step": step, "model": {k: v.detach().clone() for k, v in model.state_dict().items()}}
+        return bool(flags[1])
 
     end = config.steps if stop_at is None else min(stop_at, config.steps)
-    if plateaued(history["val"], config.patience):     # a resumed run that had stopped
+    stopped = plateaued(history["val"], config.patience)    # a resumed run that had stopped
+    if stopped:
         end = step
     bar = tqdm(total=config.steps, initial=step, disable=not progress or rank != 0, desc="train", leave=False)
     if val_pairs and step == 0 and not history["val"] and validated():   # the starting point of the curves
-        end = step
+        end, stopped = step, True
     train_mode(model)
     while step < end:
         picked = batch_indices(step, len(train_pairs), config.batch_size, config.seed)[rank::world]
@@ -326,16 +329,15 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
         bar.set_postfix(loss=f"{float(loss.detach()):.3f}")
         if val_pairs and (step % config.val_every == 0 or step == config.steps):
             if validated():
-                end = step
+                end, stopped = step, True
             train_mode(model)
         if step % config.checkpoint_every == 0 or step == end:
             save()
     bar.close()
     if step == end:
         save()
-    if config.patience and (step == config.steps or plateaued(history["val"], config.patience)):
-        load_matcher_state(model, io.load_checkpoint(best_path, ("step", "model"))["model"], source=str(best_path),
-                           source_config=asdict(model.config))
+    if config.patience and (step == config.steps or stopped):
+        load_matcher_state(model, best["model"], source=f"{checkpoint_path} (best)", source_config=asdict(model.config))
     return history
 
 
@@ -419,8 +421,11 @@ def main(argv: list[str] | None = None) -> None:
         if args.init:
             load_matcher_checkpoint(model, args.init, allow_2d_into_3d=True)
         val = load_feature_pairs(args.val_pairs) if args.val_pairs else None
-        train_matcher(model, load_feature_pairs(args.pairs), args.out, train_config, val, device=device,
-                      progress=not distributed)
+        history = train_matcher(model, load_feature_pairs(args.pairs), args.out, train_config, val, device=device,
+                                progress=not distributed)
+        if _distributed()[0] == 0:      # the model as trained: with a patience, the lowest validation loss's weights
+            io.save_checkpoint(Path(args.out) / MODEL, {"matcher_config": asdict(matcher_config),
+                                                        "model": model.cpu().state_dict(), "history": history})
     finally:
         if distributed:
             torch.distributed.destroy_process_group()

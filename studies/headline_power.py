@@ -94,7 +94,7 @@ def main():
     S = get_scale(args.scale)
     first, end = args.extra_instances
     d = S.data
-    if first < d.train_instances + d.test_instances or end > S.matcher_release.instances[0]:
+    if not d.train_instances + d.test_instances <= first < end <= S.matcher_release.instances[0]:
         p.error(f"--extra-instances {first} {end} reach the training or test instances (train 0-{d.train_instances - 1}, "
                 f"test up to {d.train_instances + d.test_instances - 1}, release training from "
                 f"{S.matcher_release.instances[0]})")

@@ -53,7 +53,9 @@ def pair_set_scale(instances: int, pairs: int, angle: tuple[float, float], steps
                                matcher_release=dataclasses.replace(
                                    S.matcher_release, instances=(start, start + instances), pairs=pairs,
                                    steps=steps or S.matcher_release.steps,
-                                   variant_recipes=() if steps else S.matcher_release.variant_recipes))
+                                   variant_recipes=() if steps else tuple(   # each variant's steps only
+                                       (n, tuple((k, v) for k, v in r if k == "steps"))
+                                       for n, r in S.matcher_release.variant_recipes)))
 
 
 def main():

@@ -184,7 +184,7 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
         methods.load_variant(wider, variant.name, 1)
     longer = dataclasses.replace(S, matcher_release=dataclasses.replace(
         S.matcher_release, variant_recipes=((variant.name, (("steps", 4),)),)))   # a recipe of more steps: not this model
-    with pytest.raises(models.ModelMismatchError, match="trained for 3 steps.*for 4"):
+    with pytest.raises(models.ModelMismatchError, match="another recipe.*steps 3 \\(card\\) vs 4 \\(scale\\)"):
         methods.load_variant(longer, variant.name, 1)
     card = release.release_matcher(longer, variant, 1, progress=False)      # trained anew at its own steps
     assert card["steps"] == card["recipe"]["release"]["steps"] == card["recipe"]["train"]["steps"] == 4
@@ -477,7 +477,7 @@ def test_variant_recipes_train_and_key_a_release_matcher_by_its_own_recipe():
         variant = matchers.variant_by_name(name)
         assert matchers.release_artefact(L.for_release_matcher(name), variant, 1).key == \
             matchers.release_artefact(same, variant, 1).key
-    assert "3 steps (7, instances (100, 104), pairs 6, bf16 True, patience 2: LFM-3D NOCS (shoe))" in \
+    assert "3 steps (up to 7, instances (100, 104), pairs 6, bf16 True, patience 2: LFM-3D NOCS (shoe))" in \
         results.results_header(L, 0)
     with pytest.raises(ValueError, match="not released"):
         MatcherReleaseScale(variants=(short,), variant_recipes=((long, (("steps", 7),)),))

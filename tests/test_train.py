@@ -173,6 +173,13 @@ def test_training_stops_at_the_validation_plateau_with_the_lowest_loss_weights(t
     train_matcher(at_2, pairs, tmp_path / "b", cfg, val, device="cpu", progress=False, stop_at=2)
     for (name, a), b in zip(model.state_dict().items(), at_2.state_dict().values()):
         assert torch.equal(a, b), name
+    seen = []                 # interrupted after the lowest (step 4), resumed: the step-2 weights come back from the checkpoint
+    train_matcher(tiny(), pairs, tmp_path / "c", cfg, val, device="cpu", progress=False, stop_at=4)
+    again_c = tiny(seed=7)
+    assert train_matcher(again_c, pairs, tmp_path / "c", cfg, val, device="cpu", progress=False) == history
+    assert all(torch.equal(a, b) for a, b in zip(again_c.state_dict().values(), at_2.state_dict().values()))
+    last = load_trained(tmp_path / "c" / CHECKPOINT)        # the checkpoint's own weights: the last step's
+    assert not all(torch.equal(a, b) for a, b in zip(last.state_dict().values(), at_2.state_dict().values()))
     seen = list(range(6))     # a rerun of the stopped run: no step, no validation (would fail), the same weights
     again = tiny(seed=9)
     assert train_matcher(again, pairs, tmp_path / "a", cfg, val, device="cpu", progress=False) == history
@@ -212,6 +219,8 @@ def test_torchrun_ddp_world_size_one_matches_a_plain_run(tmp_path):
     train_matcher(plain, pairs, tmp_path / "plain", TrainConfig(**train), device="cpu", progress=False)
     for name, value in plain.state_dict().items():
         assert torch.allclose(value.float(), ddp["model"][name].float(), atol=1e-6), name
+    written = load_trained(tmp_path / "ddp" / "model.pt")      # the model as trained, for load_trained
+    assert all(torch.equal(a, b) for a, b in zip(written.state_dict().values(), ddp["model"].values()))
 
 
 # --- cached feature pairs ------------------------------------------------------------------

@@ -28,7 +28,7 @@ from .estimators import make_source
 from .matchers import (Variant, ensure_variant, release_artefact, stage1_or_pretrained, train_release_variant,
                        variant_artefact, variant_by_name, variant_config)
 from .rows import PRETRAINED_2D
-from .scales import Scale, get_scale
+from .scales import MatcherReleaseScale, Scale, get_scale
 
 
 def release_name(variant: Variant, seed: int) -> str:
@@ -49,6 +49,12 @@ def _lightglue_base(layers: int) -> models.Base:
     return models.Base(pretrained_lightglue_base(layers),
                        f"{distribution}=={metadata.version(distribution)} {relative}",
                        models.sha256_file(wheel_file(distribution, relative)))
+
+
+# what of a release recipe a released model must have been trained by (`load_variant`), with the
+# value a card that lacks the field (written before it) was trained at
+RECIPE_DEFAULTS = {k: json.loads(json.dumps(getattr(MatcherReleaseScale(), k)))
+                   for k in ("steps", "instances", "pairs", "image_size", "bf16", "patience")}
 
 
 def is_released(scale: str | Scale, name: str) -> bool:
@@ -82,10 +88,13 @@ def load_variant(scale: str | Scale, name: str, seed: int | None = None, progres
         config = variant_config(S, variant)
         model = Matcher(config, pretrained=False)
         card = models.load_model(release_name(variant, seed), model, asdict(config), lightglue_base(config))
-        steps, trained = S.matcher_release.steps_of(name), card["recipe"]["train"]["steps"]   # schedules' lengths
-        if trained != steps:
-            raise models.ModelMismatchError(f"released model {card['name']!r} was trained for {trained} steps, "
-                                            f"scale {S.name!r} trains {name!r} for {steps}: retrain it (`make train`)")
+        recipe, carded = asdict(S.for_release_matcher(name).matcher_release), card["recipe"]["release"]
+        differ = [f"{k} {carded.get(k, v0)} (card) vs {recipe[k]} (scale)" for k, v0 in RECIPE_DEFAULTS.items()
+                  if json.dumps(carded.get(k, v0)) != json.dumps(recipe[k])]   # a field a card lacks: its default
+        if differ:
+            raise models.ModelMismatchError(f"released model {card['name']!r} was trained by another recipe than "
+                                            f"scale {S.name!r} gives {name!r}: {'; '.join(differ)}: retrain it "
+                                            "(`make train`)")
         return model.eval()
     if seed not in (None, S.seed):
         raise ValueError(f"{name!r} is not a release matcher of scale {S.name!r}: only seed {S.seed} is trained")

@@ -406,7 +406,8 @@ def _release_steps(r) -> str:
     by_recipe = {}
     for name, recipe in r.variant_recipes:
         by_recipe.setdefault(recipe, []).append(name)
-    say = lambda recipe: ", ".join(str(v) if k == "steps" else f"{k} {v}" for k, v in recipe)  # noqa: E731
+    say = lambda recipe: ", ".join(  # noqa: E731  (with a patience, `steps` is the schedule's length: at most)
+        (f"up to {v}" if dict(recipe).get("patience") else str(v)) if k == "steps" else f"{k} {v}" for k, v in recipe)
     return f"{r.steps} steps" + "".join(f" ({say(recipe)}: {', '.join(names)})" for recipe, names in by_recipe.items())
 
 
