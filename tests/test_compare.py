@@ -57,8 +57,15 @@ def test_compare_flag_prints_writes_a_summary_and_results_md_quotes_it(tmp_path,
     (tmp_path / "results.json").write_text(json.dumps(A))
     md = results.write_results_markdown(tmp_path).read_text()
     compared = len(results.claims(A)) + len(results.targets(A))
-    assert ("of 3 records in common, 1 identical, 1 within 1e-09, 1 moved (at most by 3); 1 appeared, 1 vanished; "
+    assert "moved records by table | split: fig4 | shoe: 1" in out
+    assert ("of 3 records in common, 1 identical, 1 within 1e-09, 1 moved (at most by 3; by table | split: fig4 | shoe 1); "
+            "1 appeared, 1 vanished; "
             f"{compared - 2} of {compared} verdicts the same.") in md
+    assert "(the last measured rerun of the same code against another, `rerun.json`)" in md
+    nbrun.main(["--compare", str(a), str(b), str(summary), "--about", "run B against run A"])   # what the runs are
+    assert "**Rerun agreement** (run B against run A, `rerun.json`)" in results.write_results_markdown(tmp_path).read_text()
+    with pytest.raises(SystemExit):
+        nbrun.main(["--about", "no comparison"])
 
 
 @pytest.mark.parametrize("content", ["not json", json.dumps({"a": 1}), json.dumps([{"table": "t"}])])

@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+from collections import Counter
 from pathlib import Path
 
 from lfm3d.io import write_json
@@ -74,6 +75,8 @@ def compare_results(a: list[dict], b: list[dict], tolerance: float = TOLERANCE, 
     return {
         "common": len(common), "identical": identical, "within_tolerance": len(common) - identical - len(moved),
         "moved": len(moved), "tolerance": tolerance,
+        # where the moved records are: "table | split" -> how many
+        "moved_where": dict(Counter(f"{k[0]} | {k[2]}" for k, _ in moved).most_common()),
         "largest_moves": [dict(zip(KEY[:4], k[:4]), a=[ka[k].get(f) for f in FIELDS], b=[kb[k].get(f) for f in FIELDS],
                                move=m) for k, m in moved[:top]],
         "appeared": [label(k) for k in _sorted(set(kb) - set(ka))],
@@ -97,6 +100,8 @@ def summary_text(summary: dict, name_a: str = "A", name_b: str = "B") -> str:
     s = summary
     lines = [f"{name_a} vs {name_b}: {s['common']} records in common: {s['identical']} identical, "
              f"{s['within_tolerance']} within {s['tolerance']:g}, {s['moved']} moved"]
+    if s.get("moved_where"):
+        lines.append("  moved records by table | split: " + "; ".join(f"{w}: {n}" for w, n in s["moved_where"].items()))
     for m in s["largest_moves"]:
         lines.append(f"  moved by {m['move']:.3g}: {m['table']} | {m['row']} | {m['split']} | {m['metric']}: "
                      f"{_triple(m['a'])} -> {_triple(m['b'])}")
@@ -120,10 +125,12 @@ def rerun_note(path: str | Path) -> str:
         v = s["verdicts"]
     except (ValueError, KeyError, TypeError) as e:
         raise ValueError(f"{path}: not a rerun summary of `nbrun --compare` ({e.__class__.__name__}: {e})") from e
-    return (f"\n**Rerun agreement** (the last measured rerun of the same code against another, "
-            f"`{path.name}`): of {s['common']} records in common, {s['identical']} identical, "
+    about = s.get("about") or "the last measured rerun of the same code against another"
+    return (f"\n**Rerun agreement** ({about}, `{path.name}`): of {s['common']} records in common, "
+            f"{s['identical']} identical, "
             f"{s['within_tolerance']} within {s['tolerance']:g}, {s['moved']} moved"
-            + (f" (at most by {s['largest_moves'][0]['move']:.3g})" if s["largest_moves"] else "")
+            + (f" (at most by {s['largest_moves'][0]['move']:.3g}; by table | split: "
+               + "; ".join(f"{w} {n}" for w, n in s.get("moved_where", {}).items()) + ")" if s["largest_moves"] else "")
             + f"; {len(s['appeared'])} appeared, {len(s['vanished'])} vanished; "
             f"{v['compared'] - len(v['changed'])} of {v['compared']} verdicts the same.\n")
 
@@ -139,8 +146,9 @@ def _load(path: str) -> list[dict]:
     return records
 
 
-def cli(paths: list[str]) -> int:
-    """`--compare A.json B.json [SUMMARY.json]`: print the comparison, write the summary."""
+def cli(paths: list[str], about: str | None = None) -> int:
+    """`--compare A.json B.json [SUMMARY.json]`: print the comparison, write the summary (with
+    `about`, what the two runs are, when given: RESULTS.md quotes it)."""
     if len(paths) not in (2, 3):
         print(f"--compare: give A.json B.json and optionally SUMMARY.json, got {len(paths)} paths", file=sys.stderr)
         return 2
@@ -152,6 +160,6 @@ def cli(paths: list[str]) -> int:
     summary = compare_results(a, b)
     print(summary_text(summary, paths[0], paths[1]))
     if len(paths) == 3:
-        write_json(paths[2], summary)
+        write_json(paths[2], {**summary, **({"about": about} if about else {})})
         print(f"wrote {paths[2]}")
     return 0 if agrees(summary) else 1

@@ -138,9 +138,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="only rewrite RESULTS.md from results.json (headed by the records' own scale and seed)")
     ap.add_argument("--compare", nargs="+", metavar="JSON",
                     help="only compare two results files: A.json B.json [SUMMARY.json] (lfm3d.experiments.compare)")
+    ap.add_argument("--about", help="with --compare: what the two runs are, written to SUMMARY.json for RESULTS.md")
     args = ap.parse_args(argv)
+    if args.about and not args.compare:
+        ap.error("--about describes the runs of --compare")
     if args.compare:
-        return compare.cli(args.compare)
+        return compare.cli(args.compare, args.about)
     if args.timeout < 1:
         ap.error(f"--timeout must be >= 1 second, got {args.timeout}")
     if not Path(args.output_dir).is_absolute():     # as the notebooks take it (notebook_setup)
