@@ -261,7 +261,7 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
     optimizer = torch.optim.Adam(parameter_groups(model, params, config))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, config))
     history: dict = {"train": [], "val": []}
-    step, best = 0, None        # best: {"step", "model"} of the lowest validation loss (with a patience)
+    step, best = 0, None        # best: the weights of the lowest validation loss (with a patience)
     checkpoint_path = out_dir / CHECKPOINT
     if resume and checkpoint_path.exists():
         state = io.load_checkpoint(checkpoint_path, RESUME_KEYS)
@@ -298,7 +298,7 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
         if world > 1:
             torch.distributed.broadcast(flags, 0)
         if config.patience and flags[0]:
-            best = {"step": step, "model": {k: v.detach().clone() for k, v in model.state_dict().items()}}
+            best = {k: v.detach().clone() for k, v in model.state_dict().items()}
         return bool(flags[1])
 
     end = config.steps if stop_at is None else min(stop_at, config.steps)
@@ -337,8 +337,15 @@ def _train_matcher(model: Matcher, train_pairs: list[dict], out_dir: Path, confi
     if step == end:
         save()
     if config.patience and (step == config.steps or stopped):
-        load_matcher_state(model, best["model"], source=f"{checkpoint_path} (best)", source_config=asdict(model.config))
+        load_matcher_state(model, best, source=f"{checkpoint_path} (best)", source_config=asdict(model.config))
     return history
+
+
+def save_trained(path: str | Path, model: Matcher, history: dict, **extra) -> Path:
+    """Write a trained matcher as `load_trained` reads it: {"matcher_config", "model" (on the CPU),
+    "history", **extra}."""
+    return io.save_checkpoint(path, {"matcher_config": asdict(model.config), "model": model.cpu().state_dict(),
+                                     "history": history, **extra})
 
 
 def load_trained(path: str | Path, allow_2d_into_3d: bool = False, config: MatcherConfig | None = None) -> Matcher:
@@ -424,8 +431,7 @@ def main(argv: list[str] | None = None) -> None:
         history = train_matcher(model, load_feature_pairs(args.pairs), args.out, train_config, val, device=device,
                                 progress=not distributed)
         if _distributed()[0] == 0:      # the model as trained: with a patience, the lowest validation loss's weights
-            io.save_checkpoint(Path(args.out) / MODEL, {"matcher_config": asdict(matcher_config),
-                                                        "model": model.cpu().state_dict(), "history": history})
+            save_trained(Path(args.out) / MODEL, model, history)
     finally:
         if distributed:
             torch.distributed.destroy_process_group()

@@ -184,7 +184,7 @@ def test_a_release_matcher_is_written_with_its_card_and_loaded_by_seed(monkeypat
         methods.load_variant(wider, variant.name, 1)
     longer = dataclasses.replace(S, matcher_release=dataclasses.replace(
         S.matcher_release, variant_recipes=((variant.name, (("steps", 4),)),)))   # a recipe of more steps: not this model
-    with pytest.raises(models.ModelMismatchError, match="another recipe.*steps 3 \\(card\\) vs 4 \\(scale\\)"):
+    with pytest.raises(models.ModelMismatchError, match="another recipe.*steps: 3 \\(card\\) vs 4 \\(scale\\)"):
         methods.load_variant(longer, variant.name, 1)
     card = release.release_matcher(longer, variant, 1, progress=False)      # trained anew at its own steps
     assert card["steps"] == card["recipe"]["release"]["steps"] == card["recipe"]["train"]["steps"] == 4

@@ -15,7 +15,6 @@ from tqdm.auto import tqdm
 from lfm3d import featurepairs, train
 from lfm3d.featurepairs import pair_views
 from lfm3d.features import DESCRIPTOR_DIMS
-from lfm3d.io import save_checkpoint
 from lfm3d.matcher import Matcher, MatcherConfig, lightglue_config
 from lfm3d.shapes import SEEN_CATEGORIES
 from lfm3d.signals import SIGNAL_DIMS
@@ -201,8 +200,7 @@ def _train_cached(artefact: Artefact, config: MatcherConfig, train_config: train
         train.load_matcher_checkpoint(model, init, allow_2d_into_3d=True)
     fit, val = holdout(pairs, seed=train_config.seed) if val is None else (pairs, val)
     history = train.train_matcher(model, fit, artefact.folder, train_config, val, progress=progress)
-    save_checkpoint(done, {"matcher_config": asdict(config), "model": model.cpu().state_dict(),
-                           "history": history, "params": artefact.params})
+    train.save_trained(done, model, history, params=artefact.params)
     return done
 
 

@@ -89,8 +89,8 @@ def load_variant(scale: str | Scale, name: str, seed: int | None = None, progres
         model = Matcher(config, pretrained=False)
         card = models.load_model(release_name(variant, seed), model, asdict(config), lightglue_base(config))
         recipe, carded = asdict(S.for_release_matcher(name).matcher_release), card["recipe"]["release"]
-        differ = [f"{k} {carded.get(k, v0)} (card) vs {recipe[k]} (scale)" for k, v0 in RECIPE_DEFAULTS.items()
-                  if json.dumps(carded.get(k, v0)) != json.dumps(recipe[k])]   # a field a card lacks: its default
+        differ = io.config_differences({k: carded.get(k, v0) for k, v0 in RECIPE_DEFAULTS.items()},  # absent: default
+                                       {k: recipe[k] for k in RECIPE_DEFAULTS}, ("card", "scale"))
         if differ:
             raise models.ModelMismatchError(f"released model {card['name']!r} was trained by another recipe than "
                                             f"scale {S.name!r} gives {name!r}: {'; '.join(differ)}: retrain it "
