@@ -146,7 +146,8 @@ def angle_histogram(angles: dict[str, "np.ndarray"], bands: dict[str, tuple[floa
 
 def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
     """Matcher training curves (`lfm3d.train` history per model name, or a log of window means):
-    training loss (moving average over `smooth` steps), validation loss, validation match
+    training loss (moving average over `smooth` steps), validation loss (a star at the history's
+    `selected_step`, where it names one: the step whose weights the model kept), validation match
     precision and recall."""
     fig, axes = plt.subplots(1, 3, figsize=(12.0, 3.2))
     for k, (name, history) in enumerate(histories.items()):
@@ -162,6 +163,9 @@ def training_curves_figure(histories: dict[str, dict], smooth: int = 10):
         if val:
             steps = [r["step"] for r in val]
             axes[1].plot(steps, [r["loss"] for r in val], "o-", ms=3, color=colour, label=name)
+            kept = [r for r in val if "selected_step" in history and r["step"] == history["selected_step"]]
+            if kept:
+                axes[1].plot(kept[0]["step"], kept[0]["loss"], "*", ms=10, color=colour)
             axes[2].plot(steps, [r["recall"] for r in val], "o-", ms=3, color=colour, label=f"{name} recall")
             axes[2].plot(steps, [r["precision"] for r in val], "s--", ms=3, color=colour, alpha=0.6)
     for ax, title in zip(axes, ("training loss", "validation loss", "validation recall (-), precision (--)")):

@@ -90,3 +90,15 @@ def test_the_release_command_at_smoke_on_the_cpu_then_the_torchrun_route(tmp_pat
     assert run.returncode == 0, run.stderr[-2000:]
     history = json.loads((tmp_path / "export" / CHEAP / "history.json").read_text())
     assert len(history["train"]) == 2 and history["val"]
+
+
+def test_the_training_summary_reads_the_step_whose_weights_the_model_kept():
+    val = [{"step": s, "loss": loss, "precision": p, "recall": r}
+           for s, loss, p, r in ((100, 2.0, 0.30, 0.10), (200, 1.0, 0.50, 0.25), (300, 1.5, 0.40, 0.20))]
+    train = [{"step": s, "loss": 1.0} for s in range(300)]
+    table = release.training_summary({"stopped": {"train": train, "val": val, "selected_step": 200},
+                                      "to the end": {"train": train, "val": val}, "untrained": {}})
+    rows = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[1:] for line in table.splitlines()[2:]}
+    assert rows["stopped"][:5] == ["300", "200", "1.000", "50.0", "25.0 |"]
+    assert rows["to the end"][:5] == ["300", "300", "1.500", "40.0", "20.0 |"]
+    assert rows["untrained"][:2] == ["0", "–"]

@@ -579,17 +579,22 @@ def matcher_histories(scale: str | Scale, retrain: bool = False) -> tuple[dict[s
               f"{card['machine']}, sha256 {card['sha256'][:12]}" for name, card in cards.items()]
     histories = {"stage 1": load_checkpoint(stage1)["history"]} if stage1 is not None else {}
     histories.update({name: load_checkpoint(path)["history"] for name, path in checkpoints.items()})
-    histories.update({name: {"train": card["train_loss"], "val": card["curve"]} for name, card in cards.items()})
+    histories.update({name: {"train": card["train_loss"], "val": card["curve"],
+                             "selected_step": card.get("selected_step", card["steps"])}   # older cards: the last
+                      for name, card in cards.items()})
     return histories, lines
 
 
 def training_summary(histories: dict[str, dict]) -> str:
-    """A markdown table of `matcher_histories`: steps and the last validation loss, precision and
-    recall (%) of each matcher."""
-    rows = ["| model | steps | final val. loss | val. precision | val. recall |", "| --- | --- | --- | --- | --- |"]
+    """A markdown table of `matcher_histories`: steps trained, the step whose weights the model
+    has (`selected_step` where the history names one, as a plateau-stopped release card does;
+    else the last) and that step's validation loss, precision and recall (%)."""
+    rows = ["| model | steps | weights of step | val. loss | val. precision | val. recall |",
+            "| --- | --- | --- | --- | --- | --- |"]
     for name, h in histories.items():
-        last = h["val"][-1] if h.get("val") else {}
+        val = h.get("val") or [{}]
+        chosen = next((v for v in val if "selected_step" in h and v.get("step") == h["selected_step"]), val[-1])
         steps = h["train"][-1]["step"] + 1 if h.get("train") else 0
-        rows.append(f"| {name} | {steps} | {last.get('loss', float('nan')):.3f} | "
-                    f"{100 * last.get('precision', float('nan')):.1f} | {100 * last.get('recall', float('nan')):.1f} |")
+        rows.append(f"| {name} | {steps} | {chosen.get('step', '–')} | {chosen.get('loss', float('nan')):.3f} | "
+                    f"{100 * chosen.get('precision', float('nan')):.1f} | {100 * chosen.get('recall', float('nan')):.1f} |")
     return "\n".join(rows) + "\n"
