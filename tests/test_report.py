@@ -211,3 +211,20 @@ def test_targets_are_read_off_the_records_at_every_seed():
     assert acc[0] == "+8.6" and acc[3] == "missed (lower end -1.0)"   # 40.2 - 31.6 in the paper; ours contains 0
     assert found[f"{ft} − 2D matcher (pretrained): Acc@15 on shoe, paired (points)"][::3] == ("+23.0", "met")
     assert found[f"{ft} Acc@15 (%)"][1:] == ("–", "≥ 15", results.MISSING)
+
+
+def test_the_power_note_reads_the_headline_intervals_and_halves_them_for_four_times_the_instances():
+    S = results.get_scale("release")
+    ref = "SG-Finetuned (shoe)"
+    recs = [asdict(Record("table1", "LFM-3D NOCS (shoe)", "shoe", f"acc@15 - {ref}", 4.7, -3.0, 14.0, "release", 0)),
+            asdict(Record("table1", seed_row("LFM-3D NOCS (shoe)", 1), "shoe", f"acc@15 - {seed_row(ref, 1)}",
+                          7.8, 0.0, 15.0, "release", 0)),
+            # neither is the headline comparison: the rendered-NOCS bound, another split
+            asdict(Record("table1", "LFM-3D NOCS (shoe, rendered NOCS)", "shoe", f"acc@15 - {ref}", 76.6, 67.0, 87.0,
+                          "release", 0)),
+            asdict(Record("table1", "LFM-3D NOCS (shoe)", "camera", f"acc@15 - {ref}", 0.0, -20.0, 20.0, "release", 0))]
+    note = results.power_note(recs, "release")
+    assert f"{S.data.test_pairs} pairs a seen class, of {S.data.test_instances} instances" in note
+    assert "±7.5–8.5 points" in note and "about ±3.8–4.2" in note     # half-widths 7.5 and 8.5, halved
+    assert f"({4 * S.data.test_instances} instances, {4 * S.data.test_pairs} pairs)" in note
+    assert results.power_note(recs[2:], "release") == ""
