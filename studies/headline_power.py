@@ -96,12 +96,13 @@ def main():
     p.add_argument("--scale", default="release")
     p.add_argument("--extra-instances", type=int, nargs=2, metavar=("FIRST", "END"),
                    help="the extra pairs' instances of every split (default: EXTRA)")
-    p.add_argument("--extra-pairs", type=int, help="the extra pairs of every split (default: EXTRA)")
+    p.add_argument("--extra-pairs", type=int, help="the extra pairs of every split, the unseen one's over its "
+                   "four classes (default: EXTRA)")
     args = p.parse_args()
     S = get_scale(args.scale)
     d = S.data
-    extra_of = {split: (tuple(args.extra_instances or EXTRA[split][0]), args.extra_pairs or EXTRA[split][1])
-                for split in args.splits}
+    extra_of = {split: (tuple(EXTRA[split][0] if args.extra_instances is None else args.extra_instances),
+                        EXTRA[split][1] if args.extra_pairs is None else args.extra_pairs) for split in args.splits}
     for split, ((first, end), _) in extra_of.items():
         if not d.train_instances + d.test_instances <= first < end <= S.matcher_release.instances[0]:
             p.error(f"{split}: extra instances {first}-{end - 1} reach the training or test instances (train "

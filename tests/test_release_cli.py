@@ -102,3 +102,9 @@ def test_the_training_summary_reads_the_step_whose_weights_the_model_kept():
     assert rows["stopped"][:5] == ["300", "200", "1.000", "50.0", "25.0 |"]
     assert rows["to the end"][:5] == ["300", "300", "1.500", "40.0", "20.0 |"]
     assert rows["untrained"][:2] == ["0", "–"]
+    # a model.pt of a run with a patience holds the lowest validation loss's weights; without, the last
+    kept = release._kept_history({"history": {"train": train, "val": val}, "params": {"train": {"patience": 2}}})
+    assert kept["selected_step"] == 200
+    assert "selected_step" not in release._kept_history({"history": {"train": train, "val": val}})
+    with pytest.raises(ValueError, match="no validation at the selected step 250"):
+        release.training_summary({"wrong": {"train": train, "val": val, "selected_step": 250}})

@@ -222,9 +222,11 @@ def test_the_power_note_reads_the_headline_intervals_and_halves_them_for_four_ti
             # neither is the headline comparison: the rendered-NOCS bound, another split
             asdict(Record("table1", "LFM-3D NOCS (shoe, rendered NOCS)", "shoe", f"acc@15 - {ref}", 76.6, 67.0, 87.0,
                           "release", 0)),
-            asdict(Record("table1", "LFM-3D NOCS (shoe)", "camera", f"acc@15 - {ref}", 0.0, -20.0, 20.0, "release", 0))]
+            asdict(Record("table1", "LFM-3D NOCS (shoe)", "camera", f"acc@15 - {ref}", 0.0, -20.0, 20.0, "release", 0)),
+            *(asdict(Record("table1", row, "shoe", "acc@15", 10.0, 5.0, 15.0, "release", 0))
+              for row in (ref, seed_row(ref, 1)))]
     note = results.power_note(recs, "release")
     assert f"{S.data.test_pairs} pairs a seen class, of {S.data.test_instances} instances" in note
-    assert "±7.5–8.5 points" in note and "about ±3.8–4.2" in note     # half-widths 7.5 and 8.5, halved
+    assert "±7.5–8.5 points" in note and "about ±3.8–4.2, enough" in note     # half-widths 7.5 and 8.5, halved
     assert f"({4 * S.data.test_instances} instances, {4 * S.data.test_pairs} pairs)" in note
     assert results.power_note(recs[2:], "release") == ""

@@ -543,7 +543,7 @@ def _repack(scale: str | Scale, of: dict, names: list[str], folder: Path | None 
 
 def _report(name: str, card: dict, t0: float, how: str = "trained", path: Path | None = None) -> None:
     chosen = card.get("selected_step", card["steps"])      # cards before patience: the last
-    last = next(v for v in card["curve"] if v["step"] == chosen)
+    last = kept_validation(card["curve"], chosen)
     print(f"{name}: {how}, {card['steps']} steps (weights of step {chosen}), validation precision "
           f"{100 * last['precision']:.1f} % recall "
           f"{100 * last['recall']:.1f} %, {card['dtype']}, {card['bytes'] / 1e6:.1f} MB -> "
@@ -578,11 +578,29 @@ def matcher_histories(scale: str | Scale, retrain: bool = False) -> tuple[dict[s
     lines += [f"{name:40s} {card['name']}: {card['steps']} steps, {card['train_cpu_s'] / 3600:.1f} CPU-h, "
               f"{card['machine']}, sha256 {card['sha256'][:12]}" for name, card in cards.items()]
     histories = {"stage 1": load_checkpoint(stage1)["history"]} if stage1 is not None else {}
-    histories.update({name: load_checkpoint(path)["history"] for name, path in checkpoints.items()})
+    histories.update({name: _kept_history(load_checkpoint(path)) for name, path in checkpoints.items()})
     histories.update({name: {"train": card["train_loss"], "val": card["curve"],
                              "selected_step": card.get("selected_step", card["steps"])}   # older cards: the last
                       for name, card in cards.items()})
     return histories, lines
+
+
+def _kept_history(state: dict) -> dict:
+    """The history of a trained model.pt (`train.save_trained`) with the `selected_step` whose
+    weights it holds where its training had a patience (the lowest validation loss's)."""
+    history, patience = state["history"], state.get("params", {}).get("train", {}).get("patience", 0)
+    return {**history, "selected_step": train.lowest_validation(history["val"])["step"]} if patience else history
+
+
+def kept_validation(val: list[dict], selected_step: int | None = None) -> dict:
+    """The validation record of the weights a model kept: the one at `selected_step`, else the
+    last; {} without validations. A selected step with no validation is a ValueError."""
+    if selected_step is None or not val:
+        return val[-1] if val else {}
+    found = [v for v in val if v["step"] == selected_step]
+    if not found:
+        raise ValueError(f"no validation at the selected step {selected_step} (validated at {[v['step'] for v in val]})")
+    return found[0]
 
 
 def training_summary(histories: dict[str, dict]) -> str:
@@ -592,8 +610,7 @@ def training_summary(histories: dict[str, dict]) -> str:
     rows = ["| model | steps | weights of step | val. loss | val. precision | val. recall |",
             "| --- | --- | --- | --- | --- | --- |"]
     for name, h in histories.items():
-        val = h.get("val") or [{}]
-        chosen = next((v for v in val if "selected_step" in h and v.get("step") == h["selected_step"]), val[-1])
+        chosen = kept_validation(h.get("val") or [], h.get("selected_step"))
         steps = h["train"][-1]["step"] + 1 if h.get("train") else 0
         rows.append(f"| {name} | {steps} | {chosen.get('step', '–')} | {chosen.get('loss', float('nan')):.3f} | "
                     f"{100 * chosen.get('precision', float('nan')):.1f} | {100 * chosen.get('recall', float('nan')):.1f} |")

@@ -403,24 +403,25 @@ def write_results_markdown(figures_dir: str | Path) -> Path:
 def power_note(records: list[dict], scale) -> str:
     """RESULTS.md's sentence on the size of the test set: the widths the headline comparison's
     paired Acc@15 intervals (Table 1, LFM-3D minus the finetuned 2D matcher, shoe, every training
-    seed) have at its instances, what four times as many would give, and where that set is
-    evaluated; "" when the records have no such interval."""
+    seed) have at its instances, what the square-root rule predicts for four times as many, and
+    where that set is evaluated; "" when the records have no such interval."""
     d = get_scale(scale).data
     row = "LFM-3D NOCS (shoe)"
-    ref = LFM3D_REFERENCES[row]
-    halves = [(r["ci_high"] - r["ci_low"]) / 2 for r in records
-              if r["table"] == "table1" and r["split"] == "shoe" and r["metric"].startswith(f"acc@15 - {ref}")
-              and (r["row"] == row or r["row"].startswith(f"{row} (training seed "))
-              and r["ci_low"] is not None and r["ci_high"] is not None]
+    found = [_find(records, "table1", rows[0], "shoe", f"acc@15 - {rows[1]}")
+             for _, rows in _seeds(records, row, LFM3D_REFERENCES[row])]
+    halves = [(r["ci_high"] - r["ci_low"]) / 2 for r in found
+              if r is not None and r["ci_low"] is not None and r["ci_high"] is not None]
     if not halves:
         return ""
+    predicted = max(halves) / 2
     return (f"\n**Test-set size.** {d.test_pairs} pairs a seen class, of {d.test_instances} instances: the paired "
-            f"Acc@15 intervals of {row} against {ref} are ±{min(halves):.1f}–{max(halves):.1f} points wide here. A "
-            "cluster-bootstrap interval narrows with the square root of the instances, so four times as many "
-            f"({4 * d.test_instances} instances, {4 * d.test_pairs} pairs) would give about "
-            f"±{min(halves) / 2:.1f}–{max(halves) / 2:.1f}, enough to tell a 6-point effect from 0. That set is "
-            "evaluated by `studies/headline_power.py`, outside `make figures`, whose time on 2 cores it would "
-            "lengthen by half or more (docs/studies.md gives its results and time).\n")
+            f"Acc@15 intervals of {row} against {LFM3D_REFERENCES[row]} are ±{min(halves):.1f}–{max(halves):.1f} "
+            "points wide here. A cluster-bootstrap interval narrows with the square root of the instances, so four "
+            f"times as many ({4 * d.test_instances} instances, {4 * d.test_pairs} pairs) should give about "
+            f"±{min(halves) / 2:.1f}–{predicted:.1f}"
+            + (", enough to tell a 6-point effect from 0" if predicted < 6 else "")
+            + ". That set is evaluated by `studies/headline_power.py`, outside `make figures`, whose time on 2 cores "
+            "it would lengthen by half or more (docs/studies.md gives its measured widths and time).\n")
 
 
 def _release_steps(r) -> str:

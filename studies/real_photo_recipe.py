@@ -1,0 +1,135 @@
+"""Which finetuning recipe keeps the pretrained matcher's general ability on real photographs?
+A pilot on the shoe 2D matcher: SG-Finetuned (shoe) finetuned from the pretrained ALIKED
+LightGlue on the release pair set (2048 pairs of instances 100-163, 256 px, 256 keypoints) for
+`--steps` steps in bf16 at training seed 0, the release recipe (lr 3e-4, every layer, the
+release schedule shortened to those steps) and one change at a time:
+
+    homography 25 %   a quarter of the training pairs are homography pairs of the photos and
+                      textures of `data.write_homography_pairs` (2 of a batch of 8 on average)
+    lr 1e-4           a third of the release rate (3e-4), for every layer: all of them
+                      are pretrained
+    top 3 layers      only the last 3 of the 9 layers and the assignment head train
+
+Each is measured on its held-out validation pairs (90-120 deg, training-range instances
+900-915: the training's own curve, last step) and on every pair of the full temple ring's 30-60
+deg band (the band where the release's generic matchers lose to the pretrained one), against
+the pretrained 2D matcher, paired, as studies/temple_ring.py (intervals over the pairs of one
+object). The release model SG-Finetuned (shoe) (its full release recipe) is the reference.
+Nothing here is a test pair; the temple band that chooses is also the one reported, so a recipe
+chosen here needs its own check.
+
+    OMP_NUM_THREADS=2 python studies/real_photo_recipe.py [--steps 500] [--recipes ...]
+    (a try at another scale: --scale smoke --steps 3)
+"""
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from page import tee  # noqa: E402
+
+from lfm3d import io, realdata, statistics, train  # noqa: E402
+from lfm3d.data import HomographySetConfig, write_homography_pairs  # noqa: E402
+from lfm3d.evaluation import Method, evaluate_pairs, memoized_matcher  # noqa: E402
+from lfm3d.experiments.cache import Artefact, run_dir  # noqa: E402
+from lfm3d.experiments.datasets import (HOMOGRAPHY_CODE, ensure_features, features_artefact,  # noqa: E402
+                                        temple_evaluation_pairs)
+from lfm3d.experiments.matchers import (_matcher_artefact, _train_cached, _variant_inputs,  # noqa: E402
+                                        release_training_config, variant_by_name, variant_config, variant_pairs)
+from lfm3d.experiments.methods import StoredForward, at_match_threshold, learned_method  # noqa: E402
+from lfm3d.experiments.release import training_summary  # noqa: E402
+from lfm3d.experiments.rows import PRETRAINED_2D  # noqa: E402
+from lfm3d.experiments.scales import get_scale  # noqa: E402
+from lfm3d.shards import ShardDataset  # noqa: E402
+
+NAME = "SG-Finetuned (shoe)"
+# recipe -> (changes to the release TrainConfig, the homography pairs' share of the training pairs)
+RECIPES = {"release recipe": ({}, 0.0), "homography 25 %": ({}, 0.25), "lr 1e-4": ({"lr": 1e-4}, 0.0),
+           "top 3 layers": ({"trainable": "3d_top", "top_layers": 3}, 0.0)}
+HOMOGRAPHY_SEED_OFFSET = 11     # the homography pairs' seed offset (part of their cache key)
+BAND = (30.0, 60.0)
+COLUMNS = ("Acc@5", "Acc@10", "Acc@15")
+
+
+def homography_features(S, n_pairs: int) -> tuple[Artefact, list[dict]]:
+    """`n_pairs` homography pairs at the training image size with their training features
+    (made on first use, cached in runs/): (features artefact, feature pairs)."""
+    config = HomographySetConfig(n_pairs=n_pairs, image_size=S.data.train_image_size or S.data.image_size,
+                                 seed=S.seed + HOMOGRAPHY_SEED_OFFSET)
+    pairs = Artefact(S.name, "homography", "study-real-photo", config.params(), code=HOMOGRAPHY_CODE)
+    dataset = ShardDataset(write_homography_pairs(pairs.folder, config))
+    feats = ensure_features(pairs, dataset, S.features.extractor, S.train.max_keypoints)
+    return features_artefact(pairs, S.features.extractor, S.train.max_keypoints), feats
+
+
+def train_recipe(S, recipe: str, steps: int) -> Path:
+    """The model.pt of `recipe` (RECIPES) trained for `steps` (resumable, cached in runs/)."""
+    changes, share = RECIPES[recipe]
+    variant = variant_by_name(NAME)
+    Sr = S.for_release_matcher(NAME)
+    fit, val = (variant_pairs(Sr, variant, True, split) for split in ("release-train", "val"))
+    inputs = _variant_inputs(Sr, variant, "release-train") + _variant_inputs(Sr, variant, "val")
+    rendered = len(fit)
+    if share:
+        artefact, extra = homography_features(Sr, round(rendered * share / (1 - share)))
+        fit, inputs = fit + extra, inputs + [artefact]
+    config = dataclasses.replace(release_training_config(Sr, 0), steps=steps, bf16=True, patience=0, **changes)
+    slug = "".join(c if c.isalnum() else "-" for c in recipe.lower())
+    artefact = _matcher_artefact(Sr, f"study-real-photo-{slug}", variant_config(Sr, variant), config,
+                                 {"variant": dataclasses.asdict(variant), "homography_share": share}, tuple(inputs))
+    print(f"{recipe}: {len(fit)} training pairs ({1 - rendered / len(fit):.1%} homography), {steps} steps -> "
+          f"{artefact.folder}",
+          flush=True)
+    return _train_cached(artefact, variant_config(Sr, variant), config, fit, None, True, val)
+
+
+def trained_method(S, label: str, path: Path) -> Method:
+    """A Method of the 2D matcher in `path` (float32, the scale's match threshold, stored forwards;
+    as `methods.learned_method` builds one for a named variant)."""
+    model = at_match_threshold(S, train.load_trained(path))
+    return Method(label, S.features.extractor,
+                  memoized_matcher(train.pair_matcher(StoredForward(model, run_dir(S.name, "predictions")))))
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--steps", type=int, default=500)
+    p.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
+    p.add_argument("--boot", type=int, default=1000)
+    p.add_argument("--scale", default="release")
+    p.add_argument("--train-only", action="store_true", help="train (or resume) the recipes, evaluate nothing "
+                   "(recipes can train in processes of their own, then one run evaluates them all)")
+    args = p.parse_args()
+    S = get_scale(args.scale)
+    if args.train_only:
+        for recipe in args.recipes:
+            print(f"{recipe}: {train_recipe(S, recipe, args.steps)}")
+        return
+    tee(__file__)
+    paths = {recipe: train_recipe(S, recipe, args.steps) for recipe in args.recipes}
+    print(f"\nScale `{S.name}`: {NAME} finetuned {args.steps} steps in bf16 (seed 0) by each recipe; validation "
+          "on held-out training-range instances (last step); the temple ring "
+          f"({realdata.TEMPLE_RING_DIR.name}) {BAND[0]:.0f}-{BAND[1]:.0f} deg at the scale's real-image settings "
+          f"({S.features.real_max_keypoints} keypoints), float32 forwards.\n")
+    print(training_summary({recipe: io.load_checkpoint(path)["history"] for recipe, path in paths.items()}))
+    release = S.for_release_matcher(NAME).matcher_release.steps
+    methods = [learned_method(S, PRETRAINED_2D), learned_method(S, NAME, label=f"{NAME}, release ({release} steps)")]
+    methods += [trained_method(S, f"{NAME}, {recipe} ({args.steps} steps)", path) for recipe, path in paths.items()]
+    pairs = temple_evaluation_pairs(S, BAND, realdata.TEMPLE_RING_DIR)
+    records = evaluate_pairs(pairs, methods, S.features.real_max_keypoints)
+    rows = {r["method"]: r for r in statistics.summarize(records, args.boot)}
+    diffs = {d["method"]: d for d in statistics.paired_differences(records, PRETRAINED_2D, "Acc@15", args.boot)}
+    print(f"\nTemple ring {BAND[0]:.0f}-{BAND[1]:.0f} deg, {len(pairs)} pairs\n")
+    print("| row | " + " | ".join(COLUMNS) + " | Acc@15 - pretrained [95 %] |")
+    print("|---" * (len(COLUMNS) + 2) + "|")
+    for m in methods:
+        d = diffs.get(m.name)
+        gap = "" if d is None else f"{d['difference']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}]"
+        print(f"| {m.name} | " + " | ".join(f"{rows[m.name][c]:.1f}" for c in COLUMNS) + f" | {gap} |", flush=True)
+    print("\nOne object: the intervals resample its pairs, which share views; they are not intervals over objects.")
+
+
+if __name__ == "__main__":
+    main()
