@@ -542,7 +542,7 @@ def _repack(scale: str | Scale, of: dict, names: list[str], folder: Path | None 
 
 
 def _report(name: str, card: dict, t0: float, how: str = "trained", path: Path | None = None) -> None:
-    chosen = card.get("selected_step", card["steps"])      # cards before patience: the last
+    chosen = card_selected_step(card)
     last = kept_validation(card["curve"], chosen)
     print(f"{name}: {how}, {card['steps']} steps (weights of step {chosen}), validation precision "
           f"{100 * last['precision']:.1f} % recall "
@@ -580,7 +580,7 @@ def matcher_histories(scale: str | Scale, retrain: bool = False) -> tuple[dict[s
     histories = {"stage 1": load_checkpoint(stage1)["history"]} if stage1 is not None else {}
     histories.update({name: _kept_history(load_checkpoint(path)) for name, path in checkpoints.items()})
     histories.update({name: {"train": card["train_loss"], "val": card["curve"],
-                             "selected_step": card.get("selected_step", card["steps"])}   # older cards: the last
+                             "selected_step": card_selected_step(card)}
                       for name, card in cards.items()})
     return histories, lines
 
@@ -590,6 +590,11 @@ def _kept_history(state: dict) -> dict:
     weights it holds where its training had a patience (the lowest validation loss's)."""
     history, patience = state["history"], state.get("params", {}).get("train", {}).get("patience", 0)
     return {**history, "selected_step": train.lowest_validation(history["val"])["step"]} if patience else history
+
+
+def card_selected_step(card: dict) -> int:
+    """The step whose weights a release card's file holds (cards written before patience: the last)."""
+    return card.get("selected_step", card["steps"])
 
 
 def kept_validation(val: list[dict], selected_step: int | None = None) -> dict:
