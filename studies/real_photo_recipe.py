@@ -47,7 +47,9 @@ from lfm3d.shards import ShardDataset  # noqa: E402
 NAME = "SG-Finetuned (shoe)"
 # recipe -> (changes to the release TrainConfig, the homography pairs' share of the training pairs)
 RECIPES = {"release recipe": ({}, 0.0), "homography 25 %": ({}, 0.25), "lr 1e-4": ({"lr": 1e-4}, 0.0),
-           "top 3 layers": ({"trainable": "3d_top", "top_layers": 3}, 0.0)}
+           "top 3 layers": ({"trainable": "3d_top", "top_layers": 3}, 0.0),
+           # the second round: the one change that helped, more of it and with the lower rate
+           "homography 50 %": ({}, 0.5), "homography 25 % + lr 1e-4": ({"lr": 1e-4}, 0.25)}
 HOMOGRAPHY_SEED_OFFSET = 11     # the homography pairs' seed offset (part of their cache key)
 BAND = (30.0, 60.0)
 COLUMNS = ("Acc@5", "Acc@10", "Acc@15")
@@ -80,8 +82,7 @@ def train_recipe(S, recipe: str, steps: int) -> Path:
     artefact = _matcher_artefact(Sr, f"study-real-photo-{slug}", variant_config(Sr, variant), config,
                                  {"variant": dataclasses.asdict(variant), "homography_share": share}, tuple(inputs))
     print(f"{recipe}: {len(fit)} training pairs ({1 - rendered / len(fit):.1%} homography), {steps} steps -> "
-          f"{artefact.folder}",
-          flush=True)
+          f"runs/{Sr.name}/matcher/{artefact.folder.name}", flush=True)
     return _train_cached(artefact, variant_config(Sr, variant), config, fit, None, True, val)
 
 
@@ -120,14 +121,19 @@ def main():
     pairs = temple_evaluation_pairs(S, BAND, realdata.TEMPLE_RING_DIR)
     records = evaluate_pairs(pairs, methods, S.features.real_max_keypoints)
     rows = {r["method"]: r for r in statistics.summarize(records, args.boot)}
-    diffs = {d["method"]: d for d in statistics.paired_differences(records, PRETRAINED_2D, "Acc@15", args.boot)}
+    control = f"{NAME}, release recipe ({args.steps} steps)"
+    diffs = {ref: {d["method"]: d for d in statistics.paired_differences(records, ref, "Acc@15", args.boot)}
+             for ref in (PRETRAINED_2D, control)}
     print(f"\nTemple ring {BAND[0]:.0f}-{BAND[1]:.0f} deg, {len(pairs)} pairs\n")
-    print("| row | " + " | ".join(COLUMNS) + " | Acc@15 - pretrained [95 %] |")
-    print("|---" * (len(COLUMNS) + 2) + "|")
+    print("| row | " + " | ".join(COLUMNS) + " | Acc@15 - pretrained [95 %] | Acc@15 - release recipe, same steps |")
+    print("|---" * (len(COLUMNS) + 3) + "|")
     for m in methods:
-        d = diffs.get(m.name)
-        gap = "" if d is None else f"{d['difference']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}]"
-        print(f"| {m.name} | " + " | ".join(f"{rows[m.name][c]:.1f}" for c in COLUMNS) + f" | {gap} |", flush=True)
+        gaps = []
+        for ref in (PRETRAINED_2D, control):
+            d = None if m.name == PRETRAINED_2D else diffs[ref].get(m.name)
+            gaps.append("" if d is None else f"{d['difference']:+.1f} [{d['lo']:+.1f}, {d['hi']:+.1f}]")
+        print(f"| {m.name} | " + " | ".join(f"{rows[m.name][c]:.1f}" for c in COLUMNS) + f" | {' | '.join(gaps)} |",
+              flush=True)
     print("\nOne object: the intervals resample its pairs, which share views; they are not intervals over objects.")
 
 
