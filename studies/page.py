@@ -20,13 +20,14 @@ class _Tee:
         self.stream.flush()
 
 
-def tee(study_file: str, results: Path = RESULTS) -> Path:
-    """Start the page of the study `study_file` (its `__file__`) in `results`; returns its path."""
+def tee(study_file: str, results: Path = RESULTS, suffix: str = "") -> Path:
+    """Start the page of the study `study_file` (its `__file__`) in `results`, named by its
+    stem and `suffix` (a run that writes another page of the study); returns its path."""
     stem = Path(study_file).stem
     results.mkdir(exist_ok=True)
-    path = results / f"{stem}.md"
+    path = results / f"{stem}{suffix}.md"
     page = path.open("w")
-    page.write(f"# {stem}\n\nWritten by `python studies/{stem}.py {' '.join(sys.argv[1:])}` "
+    page.write(f"# {stem}{suffix}\n\nWritten by `python studies/{stem}.py {' '.join(sys.argv[1:])}` "
                "(docs/studies.md reads it).\n\n```\n")
     atexit.register(lambda: (page.write("```\n"), page.close()))
     sys.stdout = _Tee(sys.stdout, page)

@@ -100,31 +100,34 @@ def main():
     p.add_argument("--recipes", nargs="+", default=list(RECIPES), choices=list(RECIPES))
     p.add_argument("--boot", type=int, default=1000)
     p.add_argument("--scale", default="release")
+    p.add_argument("--band", type=float, nargs=2, default=BAND, metavar=("LO", "HI"),
+                   help="the temple ring's band (deg), default 30-60 (another band checks a choice made there)")
     p.add_argument("--train-only", action="store_true", help="train (or resume) the recipes, evaluate nothing "
                    "(recipes can train in processes of their own, then one run evaluates them all)")
     args = p.parse_args()
-    S = get_scale(args.scale)
+    S, band = get_scale(args.scale), tuple(args.band)
     if args.train_only:
         for recipe in args.recipes:
             print(f"{recipe}: {train_recipe(S, recipe, args.steps)}")
         return
-    tee(__file__)
+    tee(__file__, suffix="" if band == BAND else f"-{band[0]:.0f}-{band[1]:.0f}")
     paths = {recipe: train_recipe(S, recipe, args.steps) for recipe in args.recipes}
     print(f"\nScale `{S.name}`: {NAME} finetuned {args.steps} steps in bf16 (seed 0) by each recipe; validation "
           "on held-out training-range instances (last step); the temple ring "
-          f"({realdata.TEMPLE_RING_DIR.name}) {BAND[0]:.0f}-{BAND[1]:.0f} deg at the scale's real-image settings "
+          f"({realdata.TEMPLE_RING_DIR.name}) {band[0]:.0f}-{band[1]:.0f} deg at the scale's real-image settings "
           f"({S.features.real_max_keypoints} keypoints), float32 forwards.\n")
     print(training_summary({recipe: io.load_checkpoint(path)["history"] for recipe, path in paths.items()}))
     release = S.for_release_matcher(NAME).matcher_release.steps
-    methods = [learned_method(S, PRETRAINED_2D), learned_method(S, NAME, label=f"{NAME}, release ({release} steps)")]
+    methods = [learned_method(S, PRETRAINED_2D)]     # and on the band that chooses, the release model
+    methods += [learned_method(S, NAME, label=f"{NAME}, release ({release} steps)")] if band == BAND else []
     methods += [trained_method(S, f"{NAME}, {recipe} ({args.steps} steps)", path) for recipe, path in paths.items()]
-    pairs = temple_evaluation_pairs(S, BAND, realdata.TEMPLE_RING_DIR)
+    pairs = temple_evaluation_pairs(S, band, realdata.TEMPLE_RING_DIR)
     records = evaluate_pairs(pairs, methods, S.features.real_max_keypoints)
     rows = {r["method"]: r for r in statistics.summarize(records, args.boot)}
     control = f"{NAME}, release recipe ({args.steps} steps)"
     diffs = {ref: {d["method"]: d for d in statistics.paired_differences(records, ref, "Acc@15", args.boot)}
              for ref in (PRETRAINED_2D, control)}
-    print(f"\nTemple ring {BAND[0]:.0f}-{BAND[1]:.0f} deg, {len(pairs)} pairs\n")
+    print(f"\nTemple ring {band[0]:.0f}-{band[1]:.0f} deg, {len(pairs)} pairs\n")
     print("| row | " + " | ".join(COLUMNS) + " | Acc@15 - pretrained [95 %] | Acc@15 - release recipe, same steps |")
     print("|---" * (len(COLUMNS) + 3) + "|")
     for m in methods:
