@@ -2,23 +2,27 @@
 A pilot on the shoe 2D matcher: SG-Finetuned (shoe) finetuned from the pretrained ALIKED
 LightGlue on the release pair set (2048 pairs of instances 100-163, 256 px, 256 keypoints) for
 `--steps` steps in bf16 at training seed 0, the release recipe (lr 3e-4, every layer, the
-release schedule shortened to those steps) and one change at a time:
+release schedule shortened to those steps) and one change at a time, each a field of the
+release recipe (`scales.MatcherReleaseScale`) or of its TrainConfig:
 
     homography 25 %   a quarter of the training pairs are homography pairs of the photos and
-                      textures of `data.write_homography_pairs` (2 of a batch of 8 on average)
-    lr 1e-4           a third of the release rate (3e-4), for every layer: all of them
-                      are pretrained
+                      textures (`matchers.release_homography_config`; 2 of a batch of 8 on average)
+    lr 1e-4           a third of the release rate (3e-4) for the pretrained layers (all of a 2D
+                      matcher's)
     top 3 layers      only the last 3 of the 9 layers and the assignment head train
+
+then a second round: homography 50 %, and homography 25 % with lr 1e-4.
 
 Each is measured on its held-out validation pairs (90-120 deg, training-range instances
 900-915: the training's own curve, last step) and on every pair of the full temple ring's 30-60
 deg band (the band where the release's generic matchers lose to the pretrained one), against
-the pretrained 2D matcher, paired, as studies/temple_ring.py (intervals over the pairs of one
-object). The release model SG-Finetuned (shoe) (its full release recipe) is the reference.
-Nothing here is a test pair; the temple band that chooses is also the one reported, so a recipe
-chosen here needs its own check.
+the pretrained 2D matcher and the release recipe, paired, as studies/temple_ring.py (intervals
+over the pairs of one object). The release model SG-Finetuned (shoe) (its full release recipe)
+is the reference. Nothing here is a test pair. The band that chooses is also the one reported,
+so `--band 0 30` checks a choice on a band that did not make it (its own page; the pretrained
+matcher and the recipes named only).
 
-    OMP_NUM_THREADS=2 python studies/real_photo_recipe.py [--steps 500] [--recipes ...]
+    OMP_NUM_THREADS=2 python studies/real_photo_recipe.py [--steps 500] [--recipes ...] [--band 0 30]
     (a try at another scale: --scale smoke --steps 3)
 """
 import argparse
@@ -31,56 +35,40 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from page import tee  # noqa: E402
 
 from lfm3d import io, realdata, statistics, train  # noqa: E402
-from lfm3d.data import HomographySetConfig, write_homography_pairs  # noqa: E402
 from lfm3d.evaluation import Method, evaluate_pairs, memoized_matcher  # noqa: E402
-from lfm3d.experiments.cache import Artefact, run_dir  # noqa: E402
-from lfm3d.experiments.datasets import (HOMOGRAPHY_CODE, ensure_features, features_artefact,  # noqa: E402
-                                        temple_evaluation_pairs)
-from lfm3d.experiments.matchers import (_matcher_artefact, _train_cached, _variant_inputs,  # noqa: E402
-                                        release_training_config, variant_by_name, variant_config, variant_pairs)
+from lfm3d.experiments.cache import run_dir  # noqa: E402
+from lfm3d.experiments.datasets import temple_evaluation_pairs  # noqa: E402
+from lfm3d.experiments.matchers import (_matcher_artefact, _train_cached, release_inputs,  # noqa: E402
+                                        release_training_config, release_training_pairs, variant_by_name,
+                                        variant_config, variant_pairs)
 from lfm3d.experiments.methods import StoredForward, at_match_threshold, learned_method  # noqa: E402
 from lfm3d.experiments.release import training_summary  # noqa: E402
 from lfm3d.experiments.rows import PRETRAINED_2D  # noqa: E402
 from lfm3d.experiments.scales import get_scale  # noqa: E402
-from lfm3d.shards import ShardDataset  # noqa: E402
 
 NAME = "SG-Finetuned (shoe)"
-# recipe -> (changes to the release TrainConfig, the homography pairs' share of the training pairs)
-RECIPES = {"release recipe": ({}, 0.0), "homography 25 %": ({}, 0.25), "lr 1e-4": ({"lr": 1e-4}, 0.0),
-           "top 3 layers": ({"trainable": "3d_top", "top_layers": 3}, 0.0),
+# recipe -> (changes to the release recipe, `scales.MatcherReleaseScale`; to its TrainConfig)
+RECIPES = {"release recipe": ({}, {}), "homography 25 %": ({"homography_share": 0.25}, {}),
+           "lr 1e-4": ({"lr": 1e-4}, {}), "top 3 layers": ({}, {"trainable": "3d_top", "top_layers": 3}),
            # the second round: the one change that helped, more of it and with the lower rate
-           "homography 50 %": ({}, 0.5), "homography 25 % + lr 1e-4": ({"lr": 1e-4}, 0.25)}
-HOMOGRAPHY_SEED_OFFSET = 11     # the homography pairs' seed offset (part of their cache key)
+           "homography 50 %": ({"homography_share": 0.5}, {}),
+           "homography 25 % + lr 1e-4": ({"homography_share": 0.25, "lr": 1e-4}, {})}
 BAND = (30.0, 60.0)
 COLUMNS = ("Acc@5", "Acc@10", "Acc@15")
 
 
-def homography_features(S, n_pairs: int) -> tuple[Artefact, list[dict]]:
-    """`n_pairs` homography pairs at the training image size with their training features
-    (made on first use, cached in runs/): (features artefact, feature pairs)."""
-    config = HomographySetConfig(n_pairs=n_pairs, image_size=S.data.train_image_size or S.data.image_size,
-                                 seed=S.seed + HOMOGRAPHY_SEED_OFFSET)
-    pairs = Artefact(S.name, "homography", "study-real-photo", config.params(), code=HOMOGRAPHY_CODE)
-    dataset = ShardDataset(write_homography_pairs(pairs.folder, config))
-    feats = ensure_features(pairs, dataset, S.features.extractor, S.train.max_keypoints)
-    return features_artefact(pairs, S.features.extractor, S.train.max_keypoints), feats
-
-
 def train_recipe(S, recipe: str, steps: int) -> Path:
     """The model.pt of `recipe` (RECIPES) trained for `steps` (resumable, cached in runs/)."""
-    changes, share = RECIPES[recipe]
+    release_changes, train_changes = RECIPES[recipe]
     variant = variant_by_name(NAME)
     Sr = S.for_release_matcher(NAME)
-    fit, val = (variant_pairs(Sr, variant, True, split) for split in ("release-train", "val"))
-    inputs = _variant_inputs(Sr, variant, "release-train") + _variant_inputs(Sr, variant, "val")
-    rendered = len(fit)
-    if share:
-        artefact, extra = homography_features(Sr, round(rendered * share / (1 - share)))
-        fit, inputs = fit + extra, inputs + [artefact]
-    config = dataclasses.replace(release_training_config(Sr, 0), steps=steps, bf16=True, patience=0, **changes)
+    Sr = dataclasses.replace(Sr, matcher_release=dataclasses.replace(Sr.matcher_release, **release_changes))
+    fit, val = release_training_pairs(Sr, variant), variant_pairs(Sr, variant, True, "val")
+    rendered = Sr.matcher_release.pairs
+    config = dataclasses.replace(release_training_config(Sr, 0), steps=steps, bf16=True, patience=0, **train_changes)
     slug = "".join(c if c.isalnum() else "-" for c in recipe.lower())
     artefact = _matcher_artefact(Sr, f"study-real-photo-{slug}", variant_config(Sr, variant), config,
-                                 {"variant": dataclasses.asdict(variant), "homography_share": share}, tuple(inputs))
+                                 {"variant": dataclasses.asdict(variant)}, release_inputs(Sr, variant))
     print(f"{recipe}: {len(fit)} training pairs ({1 - rendered / len(fit):.1%} homography), {steps} steps -> "
           f"runs/{Sr.name}/matcher/{artefact.folder.name}", flush=True)
     return _train_cached(artefact, variant_config(Sr, variant), config, fit, None, True, val)

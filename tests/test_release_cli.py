@@ -6,6 +6,7 @@ import shlex
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -108,3 +109,47 @@ def test_the_training_summary_reads_the_step_whose_weights_the_model_kept():
     assert "selected_step" not in release._kept_history({"history": {"train": train, "val": val}})
     with pytest.raises(ValueError, match="no validation at the selected step 250"):
         release.training_summary({"wrong": {"train": train, "val": val, "selected_step": 250}})
+
+
+def test_a_homography_share_adds_photo_pairs_to_the_release_training_pairs(tmp_path, monkeypatch):
+    """`matcher_release.homography_share` s adds round(n s / (1 - s)) homography pairs to the n
+    rendered ones, re-keys the matcher, and gives a 3D variant its estimator's signal on each
+    photo; a rendered-geometry source cannot have them."""
+    from lfm3d.experiments import matchers
+    monkeypatch.setenv("LFM3D_RUNS", str(tmp_path / "runs"))
+    S = get_scale("smoke")
+    shared = release.with_overrides(S, ["matcher_release.homography_share=0.5"])
+    variant = matchers.variant_by_name("SG-Finetuned (camera)")
+    n = S.matcher_release.pairs
+    assert matchers.release_homography_config(S, variant) is None
+    assert matchers.release_homography_config(shared, variant).n_pairs == n
+    generic = matchers.variant_by_name("SG-Finetuned (generic)")
+    quarter = release.with_overrides(S, ["matcher_release.homography_share=0.25"])
+    assert matchers.release_homography_config(quarter, generic).n_pairs == round(n * len(generic.categories) / 3)
+    assert matchers.release_artefact(shared, variant, 0).key != matchers.release_artefact(S, variant, 0).key
+    with pytest.raises(ValueError, match="homography_share must be in"):
+        release.with_overrides(S, ["matcher_release.homography_share=1"])
+    oracle = matchers.variant_by_name("LFM-3D NOCS (shoe, rendered NOCS)")
+    with pytest.raises(ValueError, match="no rendered geometry for the signal source 'oracle_nocs'"):
+        matchers.release_artefact(shared, oracle, 0)
+
+    pairs = matchers.release_training_pairs(shared, variant, progress=False)
+    rendered = matchers.variant_pairs(S, variant, False, "release-train")
+    assert len(pairs) == 2 * n and all(a["keypoints0"].shape == b["keypoints0"].shape and
+                                       (a["keypoints0"] == b["keypoints0"]).all() for a, b in zip(pairs, rendered))
+    homography = pairs[n:]
+    assert all(tuple(p["image_size0"]) == (S.matcher_release.image_size,) * 2 for p in homography)
+    assert sum(int((p["gt_matches0"] >= 0).sum()) for p in homography) > 0
+
+    class Planted:     # a depth estimator that sees the photo: its mean brightness at every pixel
+        def __call__(self, view):
+            rgb = view["rgb"].astype(np.float32)
+            return np.broadcast_to(rgb.mean(-1, keepdims=True), rgb.shape[:2] + (1,)).copy(), np.ones(rgb.shape[:2], bool)
+
+    monkeypatch.setattr(matchers, "make_source", lambda spec, scale, category: Planted())
+    camera_3d = matchers.variant_by_name("LFM-3D MDE (camera)")
+    with_signal = matchers.release_homography_pairs(shared.for_release_matcher(camera_3d.name), camera_3d, False)
+    assert len(with_signal) == n
+    for p in with_signal:     # min-max normalised inverse depth at the keypoints (featurepairs.keypoint_signal)
+        assert p["signal0"].shape == (len(p["keypoints0"]), 1) and np.isfinite(p["signal0"]).all()
+        assert p["signal0"].min() >= 0 and p["signal0"].max() <= 1

@@ -15,7 +15,7 @@ def test_benchmarks_are_speed_benchmarks_and_studies_write_their_page():
     for study in STUDIES:
         source = study.read_text()
         compile(source, str(study), "exec")
-        assert "from page import tee" in source and "tee(__file__)" in source, study.name
+        assert "from page import tee" in source and "tee(__file__" in source, study.name
         assert "benchmarks/" not in source, study.name
 
 
@@ -27,6 +27,11 @@ def test_a_study_page_holds_its_command_and_output(tmp_path):
     page = (tmp_path / "sweep_x.md").read_text()
     assert page == "# sweep_x\n\nWritten by `python studies/sweep_x.py --pairs 3` (docs/studies.md reads it).\n\n" \
                    "```\nrow 1\n```\n"
+    # another page of the same study (another band, another split) is its own file
+    code = code.replace(f"Path({str(tmp_path)!r})", f"Path({str(tmp_path)!r}), suffix='-0-30'")
+    subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, check=True)
+    assert (tmp_path / "sweep_x-0-30.md").read_text().startswith("# sweep_x-0-30\n\nWritten by `python studies/sweep_x.py")
+    assert (tmp_path / "sweep_x.md").read_text() == page
 
 
 def test_documentation_links_resolve():

@@ -13,15 +13,17 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from lfm3d import featurepairs, train
+from lfm3d.data import HomographySetConfig, write_homography_pairs
 from lfm3d.featurepairs import pair_views
 from lfm3d.features import DESCRIPTOR_DIMS
 from lfm3d.matcher import Matcher, MatcherConfig, lightglue_config
+from lfm3d.shards import ShardDataset
 from lfm3d.shapes import SEEN_CATEGORIES
 from lfm3d.signals import SIGNAL_DIMS
 
 from .cache import Artefact, cached_file, seeded
-from .datasets import (ensure_features, ensure_homography_pairs, ensure_pairs, features_artefact, homography_artefact,
-                       pairs_artefact)
+from .datasets import (HOMOGRAPHY_CODE, ensure_features, ensure_homography_pairs, ensure_pairs, features_artefact,
+                       homography_artefact, pairs_artefact)
 from .estimators import make_source, source_artefact
 from .scales import Scale, get_scale
 
@@ -167,6 +169,73 @@ def variant_pairs(scale: str | Scale, variant: Variant, progress: bool = True, s
     return out
 
 
+# The release homography pairs' seed: `Scale.seed` + this
+RELEASE_HOMOGRAPHY_SEED_OFFSET = 11
+
+
+def release_homography_config(scale: str | Scale, variant: Variant) -> HomographySetConfig | None:
+    """The homography pairs of photos and textures (`data.write_homography_pairs`) mixed into the
+    release training pairs of `variant`: `MatcherReleaseScale.homography_share` of them all, at
+    the release image size (`scale` as `Scale.for_release_matcher` gives it); None: share 0."""
+    S = get_scale(scale)
+    r = S.matcher_release
+    if not r.homography_share:
+        return None
+    rendered = r.pairs * len(variant.categories)
+    return HomographySetConfig(n_pairs=round(rendered * r.homography_share / (1 - r.homography_share)),
+                               image_size=r.image_size, seed=S.seed + RELEASE_HOMOGRAPHY_SEED_OFFSET)
+
+
+def _release_homography_artefacts(S: Scale, variant: Variant) -> tuple[Artefact, ...]:
+    """The artefacts of `release_homography_pairs`: () at share 0, else (pairs, features) and,
+    for a 3D variant, the signals at their keypoints."""
+    config = release_homography_config(S, variant)
+    if config is None:
+        return ()
+    if variant.source_spec not in (None, "nocs_net", "depth_net"):
+        raise ValueError(f"{variant.name}: homography pairs of photos have no rendered geometry for the signal "
+                         f"source {variant.source_spec!r}; give it homography_share 0")
+    pairs = Artefact(S.name, "homography", "release-photos", config.params(), code=HOMOGRAPHY_CODE)
+    features = features_artefact(pairs, S.features.extractor, S.train.max_keypoints)
+    if variant.signal is None:
+        return pairs, features
+    source = source_artefact(variant.source_spec, S, variant.categories[0])
+    return pairs, features, Artefact(S.name, "signals_at_keypoints", f"release-photos-{variant.source_spec}",
+                                     {"spec": variant.source_spec}, (features, source), SIGNAL_CODE)
+
+
+def release_homography_pairs(scale: str | Scale, variant: Variant, progress: bool = True) -> list[dict]:
+    """The feature pairs of `release_homography_config` ([] at share 0), rendered, featurised and
+    (a 3D variant) given the signal of the variant's estimator run on the photo, as on a real
+    photo at test time (no mask: the whole image); cached."""
+    S = get_scale(scale)
+    artefacts = _release_homography_artefacts(S, variant)
+    if not artefacts:
+        return []
+    dataset = ShardDataset(write_homography_pairs(artefacts[0].folder, release_homography_config(S, variant),
+                                                  progress=progress))
+    pairs = ensure_features(artefacts[0], dataset, S.features.extractor, S.train.max_keypoints, progress=progress)
+    if variant.signal is None:
+        return pairs
+
+    def build():
+        source = make_source(variant.source_spec, S, variant.categories[0])
+        return [{f"signal{side}": featurepairs.keypoint_signal(*source({"rgb": dataset[i][f"image{side}"]}),
+                                                               pairs[i][f"keypoints{side}"]) for side in "01"}
+                for i in tqdm(range(len(pairs)), desc=f"signals {variant.source_spec}", disable=not progress,
+                              leave=False)]
+
+    signals = cached_file(artefacts[2].folder / "signals.npz", build, featurepairs.save_feature_pairs,
+                          featurepairs.load_feature_pairs)
+    return [{**p, **q} for p, q in zip(pairs, signals)]
+
+
+def release_training_pairs(scale: str | Scale, variant: Variant, progress: bool = True) -> list[dict]:
+    """The release training pairs of `variant`: its rendered "release-train" pairs, then its
+    `release_homography_pairs`."""
+    return variant_pairs(scale, variant, progress, "release-train") + release_homography_pairs(scale, variant, progress)
+
+
 def holdout(pairs: list[dict], fraction: float = 0.05, seed: int = 0) -> tuple[list[dict], list[dict]]:
     """(train, validation): a fixed random `fraction` of the training pairs held out for the
     validation curves (never the test pairs)."""
@@ -280,12 +349,14 @@ def stage1_or_pretrained(scale: str | Scale, progress: bool = True) -> Matcher:
 
 # ---------------------------------------------------------------------- release matchers
 def release_training_config(scale: str | Scale, seed: int) -> train.TrainConfig:
-    """The stage-2 recipe with the release recipe's steps, bf16 and patience (`scale` as
-    `Scale.for_release_matcher` gives it) at training seed `seed`."""
+    """The stage-2 recipe with the release recipe's steps, bf16, patience and rate of the
+    pretrained layers (the 3D branch's rate unchanged) (`scale` as `Scale.for_release_matcher`
+    gives it) at training seed `seed`."""
     S = get_scale(scale)
-    r = S.matcher_release
-    return train_config_from_scale(S, "stage2", steps=r.steps, seed=seed, bf16=r.bf16 or S.train.bf16,
-                                   patience=r.patience)
+    r, t = S.matcher_release, S.train
+    rates = {} if not r.lr else {"lr": r.lr, "signal_lr_factor": round(t.signal_lr_factor * t.lr / r.lr, 9)}
+    return train_config_from_scale(S, "stage2", steps=r.steps, seed=seed, bf16=r.bf16 or t.bf16,
+                                   patience=r.patience, **rates)
 
 
 def release_artefact(scale: str | Scale, variant: Variant, seed: int) -> Artefact:
@@ -293,9 +364,16 @@ def release_artefact(scale: str | Scale, variant: Variant, seed: int) -> Artefac
     finetuned from the pretrained backbone like `ensure_variant`, on the release pair set,
     validated on the held-out training-range instances."""
     S = get_scale(scale)
-    inputs = _variant_inputs(S, variant, "release-train") + _variant_inputs(S, variant, "val")
     return _matcher_artefact(S, f"release-{variant.name}-seed{seed}", variant_config(S, variant),
-                             release_training_config(S, seed), {"variant": asdict(variant)}, tuple(inputs))
+                             release_training_config(S, seed), {"variant": asdict(variant)}, release_inputs(S, variant))
+
+
+def release_inputs(scale: str | Scale, variant: Variant) -> tuple[Artefact, ...]:
+    """What a release matcher of `variant` trains and validates on: its rendered training
+    features (and 3D signals), its homography pairs', its validation features (and signals)."""
+    S = get_scale(scale)
+    return tuple(_variant_inputs(S, variant, "release-train") + list(_release_homography_artefacts(S, variant)[1:])
+                 + _variant_inputs(S, variant, "val"))
 
 
 def train_release_variant(scale: str | Scale, variant: Variant, seed: int, progress: bool = True) -> Path:
@@ -303,6 +381,6 @@ def train_release_variant(scale: str | Scale, variant: Variant, seed: int, progr
     S = get_scale(scale)
     if _stage1_artefacts(S) is not None:
         raise ValueError("release matchers finetune the pretrained lightglue backbone (no stage 1)")
-    fit, val = (variant_pairs(S, variant, progress, split) for split in ("release-train", "val"))
+    fit, val = release_training_pairs(S, variant, progress), variant_pairs(S, variant, progress, "val")
     return _train_cached(release_artefact(S, variant, seed), variant_config(S, variant),
                          release_training_config(S, seed), fit, None, progress, val)

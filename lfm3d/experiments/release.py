@@ -357,8 +357,9 @@ def export_pairs(scale: str | Scale, name: str, folder: str | Path) -> tuple[Pat
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
-    for split, suffix in (("release-train", "train"), ("val", "val")):
-        paths.append(save_feature_pairs(folder / f"{name}-{suffix}.npz", matchers.variant_pairs(S, variant, True, split)))
+    for suffix, pairs in (("train", matchers.release_training_pairs(S, variant)),
+                          ("val", matchers.variant_pairs(S, variant, True, "val"))):
+        paths.append(save_feature_pairs(folder / f"{name}-{suffix}.npz", pairs))
     recipe = {"matcher": asdict(matchers.variant_config(S, variant)),
               "train": asdict(matchers.release_training_config(S, seed))}
     command = (f"torchrun --nproc_per_node=K -m lfm3d.train --pairs {paths[0]} --val-pairs {paths[1]} "

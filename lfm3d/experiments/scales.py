@@ -141,6 +141,13 @@ class MatcherReleaseScale:
     steps: int = 750                 # the schedule's length (`train.lr_factor` scales its phases with it)
     bf16: bool = False               # the forward in bfloat16 autocast (`TrainConfig.bf16`)
     patience: int = 0                # stop at the validation plateau (`TrainConfig.patience`; 0: all `steps`)
+    # the share of the training pairs that are homography pairs of photos and textures, beside
+    # the rendered `pairs` (`matchers.release_homography_config`): a guard of the pretrained
+    # matcher's ability on real photos (studies/real_photo_recipe.py)
+    homography_share: float = 0.0
+    # the pretrained layers' rate (0: `TrainScale.lr`); the new 3D branch keeps its own rate,
+    # `TrainScale.lr` x `signal_lr_factor` (studies/real_photo_recipe.py)
+    lr: float = 0.0
     # (variant name, ((field, value), ...)) of the variants trained by another recipe than the
     # fields above say, e.g. ("SG-Finetuned (shoe)", (("steps", 1500),)): `of_variant` applies it.
     variant_recipes: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
@@ -149,6 +156,10 @@ class MatcherReleaseScale:
     from_models: bool = False
 
     def __post_init__(self):
+        if self.lr < 0:
+            raise ValueError(f"lr must be >= 0 (0: the stage-2 rate), got {self.lr}")
+        if not 0 <= self.homography_share < 1:
+            raise ValueError(f"homography_share must be in [0, 1), got {self.homography_share}")
         both = set(self.variants) & set(self.one_seed_variants)
         if both:
             raise ValueError(f"{sorted(both)} are both in variants and one_seed_variants")
@@ -207,11 +218,15 @@ RELEASE_MATCHERS = MatcherReleaseScale(
 # Pending: the seven shoe matchers on 4x the pairs (8192 of 256 instances instead of 2048 of 64;
 # the 2048-pair runs fit their pairs by step ~1000, docs/studies.md), in bf16 (parity at 300 steps:
 # studies/results/bf16_parity.md), each until its validation loss stops falling (6 validations,
-# 600 steps, without a new lowest; the schedule's length 6000 steps), the weights of the lowest kept.
-NEXT_SHOE_RECIPE = (("steps", 6000), ("instances", (100, 356)), ("pairs", 8192), ("bf16", True), ("patience", 6))
+# 600 steps, without a new lowest; the schedule's length 6000 steps), the weights of the lowest
+# kept; the pretrained layers at lr 1e-4 and a quarter of homography pairs, the recipe that kept
+# the pretrained matcher's ability on the temple ring in studies/real_photo_recipe.py (the
+# rendered-NOCS reference without them: a photo has no rendered NOCS).
+NEXT_SHOE_RECIPE = (("steps", 6000), ("instances", (100, 356)), ("pairs", 8192), ("bf16", True), ("patience", 6),
+                    ("lr", 1e-4), ("homography_share", 0.25))
 NEXT_RELEASE_MATCHERS = dataclasses.replace(RELEASE_MATCHERS, variant_recipes=tuple(
-    (name, NEXT_SHOE_RECIPE) for name in ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)",
-                                          "LFM-3D NOCS (shoe, rendered NOCS)")))
+    (name, NEXT_SHOE_RECIPE) for name in ("SG-Finetuned (shoe)", "SG + NOCS (shoe)", "LFM-3D NOCS (shoe)")) + (
+    ("LFM-3D NOCS (shoe, rendered NOCS)", tuple(f for f in NEXT_SHOE_RECIPE if f[0] != "homography_share")),))
 
 
 @dataclass(frozen=True)
