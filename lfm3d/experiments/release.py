@@ -528,11 +528,13 @@ def _main_next(p: argparse.ArgumentParser, args) -> int:
 
 
 def _prepare(scale: str | Scale, names: list[str]) -> None:
-    """Render and featurise the training and validation pairs of release matchers `names`."""
+    """Render and featurise the training (homography pairs too) and validation pairs of release
+    matchers `names`."""
     for name in names:
         variant = release_matchers(scale)[name][0]
-        for split in ("release-train", "val"):
-            matchers.variant_pairs(get_scale(scale).for_release_matcher(variant.name), variant, True, split)
+        S = get_scale(scale).for_release_matcher(variant.name)
+        matchers.release_training_pairs(S, variant)
+        matchers.variant_pairs(S, variant, True, "val")
 
 
 def _repack(scale: str | Scale, of: dict, names: list[str], folder: Path | None = None) -> None:
