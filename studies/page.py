@@ -1,6 +1,7 @@
 """A study's results page: `tee(__file__)` copies everything the study prints, under the
 command that ran it, to studies/results/<study>.md (written as it goes; a rerun replaces it)."""
 import atexit
+import shlex
 import sys
 from pathlib import Path
 
@@ -27,7 +28,7 @@ def tee(study_file: str, results: Path = RESULTS, suffix: str = "") -> Path:
     results.mkdir(exist_ok=True)
     path = results / f"{stem}{suffix}.md"
     page = path.open("w")
-    page.write(f"# {stem}{suffix}\n\nWritten by `python studies/{stem}.py {' '.join(sys.argv[1:])}` "
+    page.write(f"# {stem}{suffix}\n\nWritten by `python studies/{stem}.py {shlex.join(sys.argv[1:])}` "
                "(docs/studies.md reads it).\n\n```\n")
     atexit.register(lambda: (page.write("```\n"), page.close()))
     sys.stdout = _Tee(sys.stdout, page)

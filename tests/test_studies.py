@@ -32,6 +32,10 @@ def test_a_study_page_holds_its_command_and_output(tmp_path):
     subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, check=True)
     assert (tmp_path / "sweep_x-0-30.md").read_text().startswith("# sweep_x-0-30\n\nWritten by `python studies/sweep_x.py")
     assert (tmp_path / "sweep_x.md").read_text() == page
+    # an argument with spaces is quoted, so the command runs as written
+    code = code.replace("'--pairs', '3'", "'--recipes', 'lr 1e-4'")
+    subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, check=True)
+    assert "`python studies/sweep_x.py --recipes 'lr 1e-4'`" in (tmp_path / "sweep_x-0-30.md").read_text()
 
 
 def test_documentation_links_resolve():
