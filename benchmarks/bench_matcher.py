@@ -340,8 +340,13 @@ def main() -> None:
                   f"| {r['pairs_per_s']:.1f} |")
     precision_rows = [r for r in rows if "what" in r]
     if precision_rows:
+        sys.path.insert(0, str(REPO))
+        from lfm3d.matcher import native_bf16
+        hardware = (f"CPU capability {torch.backends.cpu.get_cpu_capability()}" if device == "cpu"
+                    else torch.cuda.get_device_name())
         print(f"\n## float32 against bfloat16 autocast, release matcher (lightglue, 9 layers, NOCS + PE), {device}, "
-              f"{args.threads} thread(s), {clock} (wall), timed interleaved\n")
+              f"{args.threads} thread(s), {clock} (wall), timed interleaved\n\n{hardware}, native bfloat16: "
+              f"{'yes' if native_bf16(device) else 'no (emulated: expect bf16 slower than fp32)'}\n")
         print("| what | keypoints | fp32 ms | bf16 ms | fp32 / bf16 |\n|---|---|---|---|---|")
         for r in precision_rows:
             print(f"| {r['what']} | {r['keypoints']} | {r['fp32_ms']:.0f} ({r['fp32_wall_ms']:.0f}) | "

@@ -22,6 +22,7 @@ real ones, absent = all real):
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
 
 import torch
@@ -250,13 +251,34 @@ def superglue_normalize_keypoints(keypoints: torch.Tensor, image_size: torch.Ten
     return (keypoints - size[:, None] / 2) / (0.7 * size.max(-1).values[:, None, None])
 
 
+def native_bf16(device: str | torch.device) -> bool:
+    """Whether `device` computes bfloat16 matrix products in hardware: a CUDA GPU that supports
+    them, a CPU with AVX512-BF16 or AMX. Elsewhere (an AVX2-only CPU, say) torch emulates them,
+    several times slower than float32 (`make bench`)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return device.type == "cpu" and (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
+
+
+_warned_emulated_bf16: set[str] = set()
+
+
 def autocast(device: str | torch.device, bf16: bool):
     """Mixed precision for the matcher's forward: bfloat16 for the matrix products (linear
     layers, attention), float32 for the rest (`torch.autocast`'s policy), and the parts that are
     precision-sensitive kept in float32 or float64 by the matcher itself: the positional encoding
     of the 3D signal, the attention softmax, the final projection and similarity, the double
-    softmax / Sinkhorn and so the log-assignment and the loss. A no-op with `bf16=False`."""
+    softmax / Sinkhorn and so the log-assignment and the loss. A no-op with `bf16=False`. On a
+    device without `native_bf16` it still runs bfloat16 (the recipe asked for), with a warning,
+    once per device type, that float32 would be faster there."""
     device_type = torch.device(device).type
+    if bf16 and device_type not in _warned_emulated_bf16 and not native_bf16(device):
+        _warned_emulated_bf16.add(device_type)
+        warnings.warn(f"bfloat16 autocast on a {device_type} without native bfloat16 "
+                      f"(capability {torch.backends.cpu.get_cpu_capability() if device_type == 'cpu' else 'cuda'}): "
+                      "torch emulates it, several times slower than float32 (bf16=False, or for "
+                      "make train --set train.bf16=false, runs a float32 recipe instead)", stacklevel=2)
     return torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16)
 
 

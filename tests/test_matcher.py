@@ -1,4 +1,5 @@
 import math
+import warnings
 
 import pytest
 import torch
@@ -7,7 +8,7 @@ from lfm3d.featurepairs import collate_pairs, synthetic_pairs
 from lfm3d.io import wheel_file
 from lfm3d.train import assignment_nll
 from lfm3d.matcher import (LIGHTGLUE_WEIGHTS, CheckpointMismatchError, LightGlueAttention, Matcher, MatcherConfig,
-                           autocast, lightglue_config,
+                           autocast, lightglue_config, native_bf16,
                            load_matcher_state, load_superglue_weights, log_optimal_transport, positional_encoding)
 
 torch.set_num_threads(1)
@@ -373,6 +374,26 @@ def test_bf16_attention_equals_float32_attention_and_keeps_masked_rows_finite(ex
     assert torch.equal(out[0, :, 12:].float(), torch.zeros_like(reference[0, :, 12:]))
     out.float().sum().backward()
     assert all(torch.isfinite(t.grad.float()).all() for t in (q16, k16, v16))
+
+
+@pytest.mark.parametrize("avx512_bf16, amx, native", [(True, False, True), (False, True, True), (False, False, False)])
+def test_bf16_autocast_warns_once_where_the_cpu_emulates_bfloat16(avx512_bf16, amx, native, monkeypatch):
+    """A CPU with AVX512-BF16 or AMX runs bfloat16 natively, silently; one with neither (AVX2
+    only) still autocasts, with one warning that float32 would be faster."""
+    from lfm3d import matcher
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(matcher, "_warned_emulated_bf16", set())
+    assert native_bf16("cpu") is native
+    with pytest.warns(UserWarning, match="without native bfloat16") if not native else warnings.catch_warnings():
+        if native:
+            warnings.simplefilter("error")
+        with autocast("cpu", bf16=True):
+            assert torch.get_autocast_dtype("cpu") == torch.bfloat16 and torch.is_autocast_enabled("cpu")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                # once: the second region is silent
+        with autocast("cpu", bf16=True), autocast("cpu", bf16=False):
+            pass
 
 
 @pytest.mark.parametrize("backbone", ["superglue", "lightglue"])
