@@ -275,10 +275,11 @@ def autocast(device: str | torch.device, bf16: bool):
     device_type = torch.device(device).type
     if bf16 and device_type not in _warned_emulated_bf16 and not native_bf16(device):
         _warned_emulated_bf16.add(device_type)
-        warnings.warn(f"bfloat16 autocast on a {device_type} without native bfloat16 "
-                      f"(capability {torch.backends.cpu.get_cpu_capability() if device_type == 'cpu' else 'cuda'}): "
-                      "torch emulates it, several times slower than float32 (bf16=False, or for "
-                      "make train --set train.bf16=false, runs a float32 recipe instead)", stacklevel=2)
+        hardware = (f"CPU (capability {torch.backends.cpu.get_cpu_capability()})" if device_type == "cpu"
+                    else torch.cuda.get_device_name(device) if device_type == "cuda" else device_type)
+        warnings.warn(f"bfloat16 autocast on a {hardware} without native bfloat16: "
+                      "torch emulates it, several times slower than float32 (`make bench`); a float32 "
+                      "recipe (bf16=False, e.g. make train --set train.bf16=false) runs faster here", stacklevel=2)
     return torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16)
 
 
