@@ -8,7 +8,7 @@ the paired difference to the pretrained matcher with a 95 % bootstrap interval o
 object: the pairs share it, so the intervals speak of this object's views, not of objects.
 
     OMP_NUM_THREADS=2 python studies/temple_ring.py [--rows "SG-Finetuned (shoe)" ...] [--pairs-per-band 0]
-        [--bands 0 30 60 90 120]
+        [--bands 0 30 60 90 120] [--page=-all-rows]
 """
 import argparse
 import sys
@@ -38,8 +38,9 @@ def main():
     p.add_argument("--bands", type=float, nargs="*", default=[b[0] for b in BANDS],
                    help="the bands to evaluate, by their lower edge (default: all five)")
     p.add_argument("--n-boot", type=int, default=1000)
+    p.add_argument("--page", default="", help="suffix of the results page (another page of the study)")
     args = p.parse_args()
-    tee(__file__)
+    tee(__file__, suffix=args.page)
     S = get_scale("release")
     names = [PRETRAINED_2D, *GENERIC_ROWS, *(r for r in args.rows if r not in GENERIC_ROWS)]
     methods = [learned_method(S, name) for name in names]
