@@ -108,7 +108,7 @@ def main():
             p.error(f"{split}: extra instances {first}-{end - 1} reach the training or test instances (train "
                     f"0-{d.train_instances - 1}, test up to {d.train_instances + d.test_instances - 1}, release "
                     f"training from {S.matcher_release.instances[0]})")
-    tee(__file__)
+    tee(__file__, suffix="" if args.splits == ["shoe"] else "-" + "-".join(args.splits))   # a page a choice of splits
     print(f"Scale `{S.name}` (release models, float32, {S.features.max_keypoints} keypoints, threshold "
           f"{S.match_threshold}), 90-120 deg. Test sets: the pairs of `make figures` (instances "
           f"{d.train_instances}-{d.train_instances + d.test_instances - 1}) and extra pairs of new instances "
