@@ -341,11 +341,9 @@ def main() -> None:
     precision_rows = [r for r in rows if "what" in r]
     if precision_rows:
         sys.path.insert(0, str(REPO))
-        from lfm3d.matcher import native_bf16
-        hardware = (f"CPU capability {torch.backends.cpu.get_cpu_capability()}" if device == "cpu"
-                    else torch.cuda.get_device_name())
+        from lfm3d.matcher import hardware_name, native_bf16
         print(f"\n## float32 against bfloat16 autocast, release matcher (lightglue, 9 layers, NOCS + PE), {device}, "
-              f"{args.threads} thread(s), {clock} (wall), timed interleaved\n\n{hardware}, native bfloat16: "
+              f"{args.threads} thread(s), {clock} (wall), timed interleaved\n\n{hardware_name(device)}, native bfloat16: "
               f"{'yes' if native_bf16(device) else 'no (emulated: expect bf16 slower than fp32)'}\n")
         print("| what | keypoints | fp32 ms | bf16 ms | fp32 / bf16 |\n|---|---|---|---|---|")
         for r in precision_rows:

@@ -261,6 +261,14 @@ def native_bf16(device: str | torch.device) -> bool:
     return device.type == "cpu" and (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported())
 
 
+def hardware_name(device: str | torch.device) -> str:
+    """What computes on `device`, in words: 'CPU (capability AVX2)', a GPU's name."""
+    device = torch.device(device)
+    if device.type == "cpu":
+        return f"CPU (capability {torch.backends.cpu.get_cpu_capability()})"
+    return torch.cuda.get_device_name(device) if device.type == "cuda" else device.type
+
+
 _warned_emulated_bf16: set[str] = set()
 
 
@@ -275,11 +283,9 @@ def autocast(device: str | torch.device, bf16: bool):
     device_type = torch.device(device).type
     if bf16 and device_type not in _warned_emulated_bf16 and not native_bf16(device):
         _warned_emulated_bf16.add(device_type)
-        hardware = (f"CPU (capability {torch.backends.cpu.get_cpu_capability()})" if device_type == "cpu"
-                    else torch.cuda.get_device_name(device) if device_type == "cuda" else device_type)
-        warnings.warn(f"bfloat16 autocast on a {hardware} without native bfloat16: "
-                      "torch emulates it, several times slower than float32 (`make bench`); a float32 "
-                      "recipe (bf16=False, e.g. make train --set train.bf16=false) runs faster here", stacklevel=2)
+        warnings.warn(f"bfloat16 autocast on a {hardware_name(device)} without native bfloat16: torch "
+                      "emulates it, several times slower than float32 (`make bench`); a float32 recipe "
+                      "(bf16=False) runs faster here", stacklevel=2)
     return torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16)
 
 
